@@ -1,0 +1,315 @@
+//! The command line: `mocapfix [COMMAND]`. Without a command the desktop app opens on the
+//! built-in demo recording.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use mocapfix::demo::DemoConfig;
+use mocapfix::io::{self, LoadOptions, Opened, SaveOptions};
+use mocapfix::model::stats::{dead_markers, marker_stats, missing_fraction};
+use mocapfix::model::{LengthUnit, MarkerIndex};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "mocapfix",
+    version,
+    about = "Inspect and correct optical motion-capture marker data"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Summarise a recording: frames, rate, missing data per marker, dead markers
+    Info {
+        file: PathBuf,
+        #[command(flatten)]
+        load: LoadArgs,
+        /// Print one JSON object instead of a table
+        #[arg(long)]
+        json: bool,
+    },
+    /// Convert between formats (by extension: .c3d, .trc, .csv, .tsv)
+    Convert {
+        input: PathBuf,
+        output: PathBuf,
+        #[command(flatten)]
+        load: LoadArgs,
+        /// Length unit to write (default: the input's unit)
+        #[arg(long, value_parser = parse_units)]
+        out_units: Option<LengthUnit>,
+        /// Overwrite an existing output without keeping OUTPUT.bak
+        #[arg(long)]
+        no_backup: bool,
+    },
+    /// Write the synthetic AudioMaze-like demo recording, with its ground truth beside it
+    Demo {
+        /// Output file (.c3d, .csv, .tsv or .trc); the truth goes to NAME.truth.EXT and NAME.truth.json
+        output: PathBuf,
+        /// Length of the recording in seconds
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Random seed: the same seed gives the same recording
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Open files in the desktop app
+    Open { files: Vec<PathBuf> },
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct LoadArgs {
+    /// Marker model: a preset (audiomaze32, cmu41) or a TOML file; default: a preset whose labels the file carries
+    #[arg(long)]
+    model: Option<String>,
+    /// The file's length unit, where it does not say or says wrong (m, cm, mm)
+    #[arg(long, value_parser = parse_units)]
+    units: Option<LengthUnit>,
+    /// The file's sample rate, where it does not say or says wrong
+    #[arg(long)]
+    rate_hz: Option<f64>,
+}
+
+fn parse_units(s: &str) -> Result<LengthUnit, String> {
+    LengthUnit::parse(s).ok_or_else(|| format!("unknown unit \"{s}\" (m, cm, mm)"))
+}
+
+impl LoadArgs {
+    fn open(&self, path: &Path) -> Result<Opened> {
+        let opts = LoadOptions {
+            units: self.units,
+            rate_hz: self.rate_hz,
+        };
+        if let Some(r) = self.rate_hz
+            && !(r.is_finite() && r > 0.0)
+        {
+            bail!("--rate-hz must be a positive number, got {r}");
+        }
+        let model = self.model.as_deref().map(io::load_model).transpose()?;
+        Ok(io::open(path, &opts, model)?)
+    }
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        None => mocapfix::app::run(Vec::new()),
+        Some(Command::Open { files }) => mocapfix::app::run(files),
+        Some(Command::Info { file, load, json }) => info(&file, &load, json),
+        Some(Command::Convert {
+            input,
+            output,
+            load,
+            out_units,
+            no_backup,
+        }) => convert(&input, &output, &load, out_units, no_backup),
+        Some(Command::Demo {
+            output,
+            seconds,
+            seed,
+        }) => demo(&output, seconds, seed),
+    }
+}
+
+#[derive(Serialize)]
+struct InfoJson {
+    file: String,
+    format: String,
+    frames: usize,
+    rate_hz: f64,
+    duration_s: f64,
+    markers: usize,
+    file_markers: usize,
+    labels: Vec<String>,
+    units: String,
+    units_guessed: bool,
+    model: Option<String>,
+    up_axis: Option<String>,
+    up_axis_method: Option<String>,
+    missing_fraction: f64,
+    per_marker_missing: Vec<f64>,
+    per_marker_longest_gap_frames: Vec<usize>,
+    per_marker_longest_gap_s: Vec<f64>,
+    per_marker_gaps: Vec<usize>,
+    dead_markers: Vec<usize>,
+    warnings: Vec<String>,
+}
+
+fn info(path: &Path, load: &LoadArgs, json: bool) -> Result<()> {
+    let opened = load.open(path)?;
+    let rec = &opened.recording;
+    let all: Vec<MarkerIndex> = (0..rec.markers()).map(MarkerIndex).collect();
+    let stats: Vec<_> = all.iter().map(|&m| marker_stats(rec, m)).collect();
+    let up = rec.source.up;
+    let out = InfoJson {
+        file: path.display().to_string(),
+        format: rec.source.format.clone(),
+        frames: rec.frames(),
+        rate_hz: rec.rate_hz(),
+        duration_s: rec.duration_s(),
+        markers: rec.markers(),
+        file_markers: opened.file_markers,
+        labels: rec.labels().to_vec(),
+        units: rec.source.units.symbol().into(),
+        units_guessed: rec.source.units_guessed,
+        model: opened.model.as_ref().map(|m| m.name.clone()),
+        up_axis: up.map(|u| u.up.to_string()),
+        up_axis_method: up.map(|u| format!("{:?}", u.method)),
+        missing_fraction: missing_fraction(rec, &all),
+        per_marker_missing: stats.iter().map(|s| s.missing_fraction).collect(),
+        per_marker_longest_gap_frames: stats.iter().map(|s| s.longest_gap_frames).collect(),
+        per_marker_longest_gap_s: stats
+            .iter()
+            .map(|s| s.longest_gap_frames as f64 / rec.rate_hz())
+            .collect(),
+        per_marker_gaps: stats.iter().map(|s| s.gaps).collect(),
+        dead_markers: dead_markers(rec).iter().map(|m| m.one_based()).collect(),
+        warnings: rec.source.warnings.clone(),
+    };
+    if json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    println!("file        {} ({})", out.file, out.format);
+    println!(
+        "frames      {} at {} Hz ({:.2} s)",
+        out.frames, out.rate_hz, out.duration_s
+    );
+    if out.file_markers == out.markers {
+        println!("markers     {}", out.markers);
+    } else {
+        println!(
+            "markers     {} of the file's {} (those of the model)",
+            out.markers, out.file_markers
+        );
+    }
+    println!(
+        "units       {}{}",
+        out.units,
+        if out.units_guessed { " (guessed)" } else { "" }
+    );
+    match &opened.model {
+        Some(m) => println!(
+            "model       {}{}",
+            m.name,
+            if opened.model_auto {
+                " (matched by labels)"
+            } else {
+                ""
+            }
+        ),
+        None => println!("model       none (give --model to use one)"),
+    }
+    match up {
+        Some(u) => println!(
+            "up axis     {} (from {}, confidence {:.2})",
+            u.up,
+            match u.method {
+                mocapfix::model::UpAxisMethod::Declared => "the file",
+                mocapfix::model::UpAxisMethod::ModelBodies => "head above feet",
+                mocapfix::model::UpAxisMethod::CloudShape => "the marker cloud's shape",
+            },
+            u.confidence
+        ),
+        None => println!("up axis     unknown"),
+    }
+    println!(
+        "missing     {:.2} % of samples",
+        100.0 * out.missing_fraction
+    );
+    if out.dead_markers.is_empty() {
+        println!("dead        none");
+    } else {
+        let d: Vec<String> = out
+            .dead_markers
+            .iter()
+            .map(|&n| format!("{n} {}", out.labels[n - 1]))
+            .collect();
+        println!("dead        {}", d.join(", "));
+    }
+    for w in &out.warnings {
+        println!("warning     {w}");
+    }
+    println!();
+    println!("  #  marker               missing   gaps   longest gap");
+    for (i, s) in stats.iter().enumerate() {
+        println!(
+            "{:>3}  {:<18} {:>8.2} % {:>6}   {:>7} frames ({:.3} s)",
+            i + 1,
+            truncate(&out.labels[i], 18),
+            100.0 * s.missing_fraction,
+            s.gaps,
+            s.longest_gap_frames,
+            s.longest_gap_frames as f64 / out.rate_hz
+        );
+    }
+    Ok(())
+}
+
+fn truncate(s: &str, n: usize) -> String {
+    if s.chars().count() <= n {
+        s.to_owned()
+    } else {
+        let mut t: String = s.chars().take(n - 1).collect();
+        t.push('~');
+        t
+    }
+}
+
+fn convert(
+    input: &Path,
+    output: &Path,
+    load: &LoadArgs,
+    out_units: Option<LengthUnit>,
+    no_backup: bool,
+) -> Result<()> {
+    if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize())
+        && a == b
+    {
+        bail!("{}: input and output are the same file", input.display());
+    }
+    let opened = load.open(input)?;
+    let rec = &opened.recording;
+    let opts = SaveOptions {
+        units: out_units.unwrap_or(rec.source.units),
+        backup: !no_backup,
+    };
+    io::save(rec, output, &opts)?;
+    eprintln!(
+        "wrote {} ({} frames, {} markers, {})",
+        output.display(),
+        rec.frames(),
+        rec.markers(),
+        opts.units
+    );
+    Ok(())
+}
+
+fn demo(output: &Path, seconds: f64, seed: u64) -> Result<()> {
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 24.0 * 3600.0) {
+        bail!("--seconds must be between 0 and 86400, got {seconds}");
+    }
+    let cfg = DemoConfig {
+        seconds,
+        seed,
+        ..DemoConfig::default()
+    };
+    let t0 = std::time::Instant::now();
+    let demo = mocapfix::demo::generate(&cfg);
+    let written = mocapfix::demo::write(&demo, output)
+        .with_context(|| format!("writing the demo to {}", output.display()))?;
+    eprintln!(
+        "wrote {} frames x {} markers ({:.0} s at {} Hz) in {:.1} s:",
+        demo.recording.frames(),
+        demo.recording.markers(),
+        seconds,
+        demo.recording.rate_hz(),
+        t0.elapsed().as_secs_f64()
+    );
+    for p in written {
+        eprintln!("  {}", p.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,234 @@
+//! File formats. No UI.
+//!
+//! Every reader returns a [`Recording`] in millimetres with provenance `Measured` or
+//! `Missing`, and every error names the file and the problem. Writers never leave a
+//! half-written file: they write beside the target and rename (see [`atomic`]).
+
+pub mod atomic;
+pub mod c3d;
+pub mod csv;
+pub mod trc;
+
+use crate::model::axes::detect_up_from_cloud;
+use crate::model::{LengthUnit, MarkerModel, ModelError, Recording};
+use std::path::{Path, PathBuf};
+
+/// An I/O problem, always naming the file.
+#[derive(Debug, thiserror::Error)]
+pub enum IoError {
+    #[error("{}: {source}", path.display())]
+    Os {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: {problem}", path.display())]
+    Format { path: PathBuf, problem: String },
+    #[error("{}: {source}", path.display())]
+    Model {
+        path: PathBuf,
+        #[source]
+        source: ModelError,
+    },
+    #[error("{}: unknown file type (expected {expected})", path.display())]
+    UnknownType { path: PathBuf, expected: String },
+}
+
+impl IoError {
+    pub fn os(path: &Path, source: std::io::Error) -> Self {
+        IoError::Os {
+            path: path.to_owned(),
+            source,
+        }
+    }
+
+    pub fn format(path: &Path, problem: impl Into<String>) -> Self {
+        IoError::Format {
+            path: path.to_owned(),
+            problem: problem.into(),
+        }
+    }
+}
+
+/// What the user may tell a reader that the file does not say.
+#[derive(Clone, Debug, Default)]
+pub struct LoadOptions {
+    /// Override the length unit (otherwise declared by the file, or guessed for CSV).
+    pub units: Option<LengthUnit>,
+    /// Override the sample rate.
+    pub rate_hz: Option<f64>,
+}
+
+/// Options for writers.
+#[derive(Clone, Debug)]
+pub struct SaveOptions {
+    /// The unit to store lengths in.
+    pub units: LengthUnit,
+    /// Keep `NAME.bak` when overwriting an existing file.
+    pub backup: bool,
+}
+
+impl Default for SaveOptions {
+    fn default() -> Self {
+        SaveOptions {
+            units: LengthUnit::Millimetres,
+            backup: true,
+        }
+    }
+}
+
+/// File formats mocapfix knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    C3d,
+    Trc,
+    Csv,
+    EeglabSet,
+}
+
+pub const READ_FORMATS: &str = ".c3d, .trc, .csv, .tsv";
+pub const WRITE_FORMATS: &str = ".c3d, .trc, .csv, .tsv";
+
+impl Format {
+    pub fn from_path(path: &Path) -> Option<Format> {
+        let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+        match ext.as_str() {
+            "c3d" => Some(Format::C3d),
+            "trc" => Some(Format::Trc),
+            "csv" | "tsv" => Some(Format::Csv),
+            "set" => Some(Format::EeglabSet),
+            _ => None,
+        }
+    }
+}
+
+/// Reads any supported file, chosen by its extension.
+pub fn load(path: &Path, opts: &LoadOptions) -> Result<Recording, IoError> {
+    let mut rec = match Format::from_path(path) {
+        Some(Format::C3d) => c3d::read(path, opts)?,
+        Some(Format::Trc) => trc::read(path, opts)?,
+        Some(Format::Csv) => csv::read(path, opts)?,
+        Some(Format::EeglabSet) => {
+            return Err(IoError::format(
+                path,
+                "EEGLAB .set files are not supported yet (they arrive with the MAT codec); convert to C3D or CSV first",
+            ));
+        }
+        None => {
+            return Err(IoError::UnknownType {
+                path: path.to_owned(),
+                expected: READ_FORMATS.into(),
+            });
+        }
+    };
+    rec.source.path = Some(path.to_owned());
+    Ok(rec)
+}
+
+/// Writes a recording, format chosen by the extension, atomically.
+pub fn save(rec: &Recording, path: &Path, opts: &SaveOptions) -> Result<(), IoError> {
+    match Format::from_path(path) {
+        Some(Format::C3d) => c3d::write(rec, path, opts),
+        Some(Format::Trc) => trc::write(rec, path, opts),
+        Some(Format::Csv) => csv::write(rec, path, opts),
+        Some(Format::EeglabSet) => Err(IoError::format(
+            path,
+            "writing EEGLAB .set files is not supported yet; write .c3d or .csv",
+        )),
+        None => Err(IoError::UnknownType {
+            path: path.to_owned(),
+            expected: WRITE_FORMATS.into(),
+        }),
+    }
+}
+
+/// Reads a whole file, naming it on error.
+pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>, IoError> {
+    std::fs::read(path).map_err(|e| IoError::os(path, e))
+}
+
+/// Reads a marker model: a preset name (`audiomaze32`, `cmu41`) or a path to a TOML file.
+pub fn load_model(arg: &str) -> Result<MarkerModel, IoError> {
+    let path = Path::new(arg);
+    if path.exists() || arg.ends_with(".toml") {
+        let text = std::fs::read_to_string(path).map_err(|e| IoError::os(path, e))?;
+        MarkerModel::from_toml(&text).map_err(|source| IoError::Model {
+            path: path.to_owned(),
+            source,
+        })
+    } else {
+        MarkerModel::preset(arg).map_err(|source| IoError::Model {
+            path: path.to_owned(),
+            source,
+        })
+    }
+}
+
+/// A recording opened for work: its markers in model order when a model applies.
+#[derive(Clone, Debug)]
+pub struct Opened {
+    pub recording: Recording,
+    pub model: Option<MarkerModel>,
+    /// True when the model was picked because the file's labels match a preset.
+    pub model_auto: bool,
+    /// How many markers the file holds (the recording may keep fewer: the model's).
+    pub file_markers: usize,
+}
+
+/// Opens a file with a model: the given one, or a preset whose labels the file carries.
+/// The recording comes back in model order, with its up axis detected.
+pub fn open(
+    path: &Path,
+    opts: &LoadOptions,
+    model: Option<MarkerModel>,
+) -> Result<Opened, IoError> {
+    let rec = load(path, opts)?;
+    let (model, auto) = match model {
+        Some(m) => (Some(m), false),
+        None => (auto_model(&rec), true),
+    };
+    let mut opened = bind(rec, model).map_err(|source| IoError::Model {
+        path: path.to_owned(),
+        source,
+    })?;
+    opened.model_auto = auto && opened.model.is_some();
+    Ok(opened)
+}
+
+/// A preset every one of whose labels the recording carries.
+pub fn auto_model(rec: &Recording) -> Option<MarkerModel> {
+    crate::model::marker_model::PRESETS
+        .iter()
+        .filter_map(|(name, _)| MarkerModel::preset(name).ok())
+        .find(|m| m.bind(rec).is_ok_and(|b| b.by_label))
+}
+
+/// Reorders a recording into model order and detects its up axis.
+pub fn bind(rec: Recording, model: Option<MarkerModel>) -> Result<Opened, ModelError> {
+    let file_markers = rec.markers();
+    let mut rec = match &model {
+        Some(m) => {
+            let binding = m.bind(&rec)?;
+            let identity = binding.columns.len() == rec.markers()
+                && binding.columns.iter().enumerate().all(|(i, c)| c.0 == i);
+            if identity {
+                rec
+            } else {
+                rec.select_markers(&binding.columns)
+            }
+        }
+        None => rec,
+    };
+    if rec.source.up.is_none() {
+        rec.source.up = model
+            .as_ref()
+            .and_then(|m| m.detect_up(&rec))
+            .or_else(|| detect_up_from_cloud(&rec));
+    }
+    Ok(Opened {
+        recording: rec,
+        model,
+        model_auto: false,
+        file_markers,
+    })
+}

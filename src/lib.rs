@@ -1,0 +1,12 @@
+//! mocapfix: inspect and correct optical motion-capture marker data.
+//!
+//! Layers, with dependencies pointing one way (app -> demo/io -> model):
+//! - [`model`]: recordings, marker models, provenance. No I/O, no UI.
+//! - [`io`]: file formats. No UI.
+//! - [`demo`]: the synthetic AudioMaze-like demo recording with its ground truth.
+//! - [`app`]: the egui desktop application.
+
+pub mod app;
+pub mod demo;
+pub mod io;
+pub mod model;

@@ -1,0 +1,966 @@
+//! Marker models: which markers form rigid bodies, which are non-rigid, which mirror which,
+//! and every threshold of every correction stage. Loaded from TOML (format in README.md).
+//!
+//! In the TOML a marker is named by its 1-based index (`22`), its label (`"RKNE"`) or, in a
+//! list, a 1-based range (`"1-7"`). Inside, every reference is resolved once to a 0-based
+//! [`MarkerIndex`] and every rule is checked, so the engine never sees an inconsistent model.
+
+use super::axes::{UpAxisEstimate, detect_up_from_bodies};
+use super::index::MarkerIndex;
+use super::recording::{Recording, strip_subject_prefix};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+
+/// A marker model problem, naming the entry at fault.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ModelError {
+    #[error("not a valid marker model: {0}")]
+    Toml(String),
+    #[error("the model declares no markers: give `markers = N` or a `labels` list")]
+    NoMarkers,
+    #[error("`markers = {count}` but `labels` has {labels} entries")]
+    LabelCount { count: usize, labels: usize },
+    #[error("label \"{0}\" is given twice in `labels`")]
+    DuplicateLabel(String),
+    #[error("{entry}: marker {number} is out of range 1..={count}")]
+    OutOfRange {
+        entry: String,
+        number: i64,
+        count: usize,
+    },
+    #[error("{entry}: no marker is labelled \"{label}\"")]
+    UnknownLabel { entry: String, label: String },
+    #[error("{entry}: bad range \"{text}\"")]
+    BadRange { entry: String, text: String },
+    #[error("{entry}: names marker {marker} twice")]
+    DuplicateInEntry { entry: String, marker: MarkerIndex },
+    #[error("marker {marker} is in both {first} and {second}")]
+    MarkerInTwoEntries {
+        marker: MarkerIndex,
+        first: String,
+        second: String,
+    },
+    #[error("rigid body \"{name}\" has {count} markers; a rigid body needs at least 3")]
+    TooFewMarkers { name: String, count: usize },
+    #[error("rigid body name \"{0}\" is used twice")]
+    DuplicateBody(String),
+    #[error("{entry}: no rigid body is named \"{name}\"")]
+    UnknownBody { entry: String, name: String },
+    #[error("{entry}: {problem}")]
+    Invalid { entry: String, problem: String },
+    #[error("no preset model named \"{0}\" (presets: audiomaze32, cmu41)")]
+    UnknownPreset(String),
+    #[error(
+        "the recording has no marker labelled {missing} (the model expects labels; the file has {file_labels})"
+    )]
+    LabelsNotInRecording {
+        missing: String,
+        file_labels: String,
+    },
+    #[error(
+        "the model has {model} markers but the recording has only {recording} and no matching labels"
+    )]
+    TooFewRecordingMarkers { model: usize, recording: usize },
+}
+
+/// A marker reference as written in TOML.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum MarkerRef {
+    Number(i64),
+    Name(String),
+}
+
+// ---------------------------------------------------------------------------------------------
+// Parameters
+
+/// Rigid-body stages (within a block, between blocks, across subjects).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RigidParams {
+    /// Frames used for a body's template need at least this many of its markers.
+    pub template_min_markers: usize,
+    /// A frame is fitted when at least this many of the body's markers are present.
+    pub fit_min_markers: usize,
+    /// A present marker farther than this from the fitted template is an outlier (LED jump).
+    pub outlier_residual_mm: f64,
+    /// Fits whose present markers spread less than this across their second principal
+    /// axis (near-collinear triples) are gated out.
+    pub min_spread_mm: f64,
+    /// Longest gap bridged by interpolating over time, in seconds.
+    pub max_gap_s: f64,
+    /// A marker present in less than this fraction of a block's frames is dead in that block
+    /// (between-block and across-subject stages).
+    pub dead_fraction: f64,
+}
+
+impl Default for RigidParams {
+    fn default() -> Self {
+        RigidParams {
+            template_min_markers: 3,
+            fit_min_markers: 3,
+            outlier_residual_mm: 20.0,
+            min_spread_mm: 10.0,
+            max_gap_s: 1.0,
+            dead_fraction: 0.1,
+        }
+    }
+}
+
+/// Distance checks of non-rigid markers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistanceParams {
+    /// A sample farther than this many times the median distance is bad.
+    pub outlier_factor: f64,
+    /// Bad samples in runs up to this long are spline-interpolated, in seconds.
+    pub max_spline_gap_s: f64,
+}
+
+impl Default for DistanceParams {
+    fn default() -> Self {
+        DistanceParams {
+            outlier_factor: 1.5,
+            max_spline_gap_s: 0.25,
+        }
+    }
+}
+
+/// Same-posture interpolation of non-rigid markers.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PostureParams {
+    /// z-score of the geometric-mean distance above which a sample is bad.
+    pub z_bad: f64,
+    /// Samples below this percentile of the geometric-mean distance are good donors.
+    pub good_percentile: f64,
+    /// Donor frames are those within this percentile of posture distance (reference rule).
+    pub neighbour_percentile: f64,
+    /// Cap on the number of donor frames per query.
+    pub max_neighbours: usize,
+    /// Donors closer in time than this to the repaired frame are excluded, in seconds.
+    pub exclude_window_s: f64,
+}
+
+impl Default for PostureParams {
+    fn default() -> Self {
+        PostureParams {
+            z_bad: 1.5,
+            good_percentile: 90.0,
+            neighbour_percentile: 1.0,
+            max_neighbours: 50,
+            exclude_window_s: 0.5,
+        }
+    }
+}
+
+/// Learned recovery of a dead marker.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnedParams {
+    /// Training samples keep those whose input-to-origin distance is within this percentile.
+    pub keep_percentile: f64,
+}
+
+impl Default for LearnedParams {
+    fn default() -> Self {
+        LearnedParams {
+            keep_percentile: 90.0,
+        }
+    }
+}
+
+/// Every threshold of every stage. Defaults are those of the reference pipeline.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    pub rigid: RigidParams,
+    pub distance: DistanceParams,
+    pub posture: PostureParams,
+    pub learned: LearnedParams,
+}
+
+impl Params {
+    fn validate(&self) -> Result<(), ModelError> {
+        let bad = |entry: &str, problem: String| {
+            Err(ModelError::Invalid {
+                entry: format!("params.{entry}"),
+                problem,
+            })
+        };
+        let positive = |entry: &str, v: f64| -> Result<(), ModelError> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                bad(entry, format!("must be a positive number, got {v}"))
+            }
+        };
+        let percentile = |entry: &str, v: f64| -> Result<(), ModelError> {
+            if v.is_finite() && v > 0.0 && v <= 100.0 {
+                Ok(())
+            } else {
+                bad(entry, format!("must be a percentile in (0, 100], got {v}"))
+            }
+        };
+        let r = &self.rigid;
+        if r.template_min_markers < 3 || r.fit_min_markers < 3 {
+            return bad(
+                "rigid",
+                "a rigid fit needs at least 3 markers (template_min_markers, fit_min_markers)"
+                    .into(),
+            );
+        }
+        positive("rigid.outlier_residual_mm", r.outlier_residual_mm)?;
+        if !(r.min_spread_mm.is_finite() && r.min_spread_mm >= 0.0) {
+            return bad(
+                "rigid.min_spread_mm",
+                format!("must be >= 0, got {}", r.min_spread_mm),
+            );
+        }
+        positive("rigid.max_gap_s", r.max_gap_s)?;
+        if !(0.0..=1.0).contains(&r.dead_fraction) {
+            return bad(
+                "rigid.dead_fraction",
+                format!("must be in [0, 1], got {}", r.dead_fraction),
+            );
+        }
+        positive("distance.outlier_factor", self.distance.outlier_factor)?;
+        positive("distance.max_spline_gap_s", self.distance.max_spline_gap_s)?;
+        positive("posture.z_bad", self.posture.z_bad)?;
+        percentile("posture.good_percentile", self.posture.good_percentile)?;
+        percentile(
+            "posture.neighbour_percentile",
+            self.posture.neighbour_percentile,
+        )?;
+        if self.posture.max_neighbours == 0 {
+            return bad("posture.max_neighbours", "must be at least 1".into());
+        }
+        if !(self.posture.exclude_window_s.is_finite() && self.posture.exclude_window_s >= 0.0) {
+            return bad("posture.exclude_window_s", "must be >= 0".into());
+        }
+        percentile("learned.keep_percentile", self.learned.keep_percentile)?;
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The TOML file as written
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ModelFile {
+    name: String,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    description: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    markers: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    labels: Option<Vec<String>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    up: Option<UpFile>,
+    #[serde(default, rename = "rigid_body")]
+    rigid_bodies: Vec<RigidBodyFile>,
+    #[serde(default, rename = "non_rigid")]
+    non_rigid: Vec<NonRigidFile>,
+    #[serde(default, rename = "mirror")]
+    mirrors: Vec<MirrorFile>,
+    #[serde(default)]
+    params: Params,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct UpFile {
+    top: Vec<String>,
+    bottom: Vec<String>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RigidBodyFile {
+    name: String,
+    markers: Vec<MarkerRef>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NonRigidFile {
+    marker: MarkerRef,
+    neighbours: Vec<MarkerRef>,
+    bodies: Vec<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    posture_bodies: Option<Vec<String>>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MirrorFile {
+    name: String,
+    frame_body: String,
+    origin: [MarkerRef; 2],
+    target: [MarkerRef; 2],
+    inputs: Vec<[MarkerRef; 2]>,
+}
+
+// ---------------------------------------------------------------------------------------------
+// The resolved model
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RigidBody {
+    pub name: String,
+    pub markers: Vec<MarkerIndex>,
+}
+
+/// A marker between two rigid bodies.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NonRigidMarker {
+    pub marker: MarkerIndex,
+    /// The two connecting markers of the geometric-mean distance check.
+    pub neighbours: [MarkerIndex; 2],
+    /// The rigid bodies it connects (indices into `MarkerModel::rigid_bodies`).
+    pub bodies: Vec<usize>,
+    /// The rigid bodies that define the posture for same-posture interpolation.
+    pub posture_bodies: Vec<usize>,
+}
+
+/// Source side -> target side, for the learned stage.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MirrorMap {
+    pub name: String,
+    /// The body whose frame the mirroring happens in (its sagittal plane).
+    pub frame_body: usize,
+    /// `(source, target)` origin (waist) markers.
+    pub origin: (MarkerIndex, MarkerIndex),
+    /// `(source, target)` predicted (knee) markers.
+    pub target: (MarkerIndex, MarkerIndex),
+    /// `(source, target)` input (foot) markers.
+    pub inputs: Vec<(MarkerIndex, MarkerIndex)>,
+}
+
+/// Markers that are above (top) and below (bottom) in a standing person, for up detection.
+#[derive(Clone, Debug, PartialEq)]
+pub struct UpHint {
+    pub top: Vec<MarkerIndex>,
+    pub bottom: Vec<MarkerIndex>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct MarkerModel {
+    pub name: String,
+    pub description: String,
+    pub marker_count: usize,
+    pub labels: Option<Vec<String>>,
+    pub rigid_bodies: Vec<RigidBody>,
+    pub non_rigid: Vec<NonRigidMarker>,
+    pub mirrors: Vec<MirrorMap>,
+    pub up: Option<UpHint>,
+    pub params: Params,
+}
+
+/// How a model's markers map onto a recording's columns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Binding {
+    /// For each model marker, the recording column it reads.
+    pub columns: Vec<MarkerIndex>,
+    pub by_label: bool,
+}
+
+pub const PRESETS: [(&str, &str); 2] = [
+    (
+        "audiomaze32",
+        include_str!("../../assets/models/audiomaze32.toml"),
+    ),
+    ("cmu41", include_str!("../../assets/models/cmu41.toml")),
+];
+
+struct Resolver<'a> {
+    count: usize,
+    labels: HashMap<String, MarkerIndex>,
+    bodies: &'a [RigidBody],
+}
+
+impl Resolver<'_> {
+    fn one(&self, entry: &str, r: &MarkerRef) -> Result<MarkerIndex, ModelError> {
+        match r {
+            MarkerRef::Number(n) => {
+                if *n >= 1 && (*n as u64) <= self.count as u64 {
+                    MarkerIndex::from_one_based(*n as usize).ok_or(ModelError::OutOfRange {
+                        entry: entry.into(),
+                        number: *n,
+                        count: self.count,
+                    })
+                } else {
+                    Err(ModelError::OutOfRange {
+                        entry: entry.into(),
+                        number: *n,
+                        count: self.count,
+                    })
+                }
+            }
+            MarkerRef::Name(s) => {
+                if let Some(&m) = self.labels.get(&s.to_ascii_lowercase()) {
+                    return Ok(m);
+                }
+                if let Ok(n) = s.trim().parse::<i64>() {
+                    return self.one(entry, &MarkerRef::Number(n));
+                }
+                Err(ModelError::UnknownLabel {
+                    entry: entry.into(),
+                    label: s.clone(),
+                })
+            }
+        }
+    }
+
+    /// A list, where strings like `"1-7"` expand to 1-based ranges.
+    fn list(&self, entry: &str, refs: &[MarkerRef]) -> Result<Vec<MarkerIndex>, ModelError> {
+        let mut out = Vec::new();
+        for r in refs {
+            match r {
+                MarkerRef::Name(s)
+                    if !self.labels.contains_key(&s.to_ascii_lowercase()) && s.contains('-') =>
+                {
+                    let bad = || ModelError::BadRange {
+                        entry: entry.into(),
+                        text: s.clone(),
+                    };
+                    let (a, b) = s.split_once('-').ok_or_else(bad)?;
+                    let a: i64 = a.trim().parse().map_err(|_| bad())?;
+                    let b: i64 = b.trim().parse().map_err(|_| bad())?;
+                    if a > b {
+                        return Err(bad());
+                    }
+                    for n in a..=b {
+                        out.push(self.one(entry, &MarkerRef::Number(n))?);
+                    }
+                }
+                _ => out.push(self.one(entry, r)?),
+            }
+        }
+        let mut seen = std::collections::HashSet::new();
+        for &m in &out {
+            if !seen.insert(m) {
+                return Err(ModelError::DuplicateInEntry {
+                    entry: entry.into(),
+                    marker: m,
+                });
+            }
+        }
+        Ok(out)
+    }
+
+    fn body(&self, entry: &str, name: &str) -> Result<usize, ModelError> {
+        self.bodies
+            .iter()
+            .position(|b| b.name.eq_ignore_ascii_case(name))
+            .ok_or_else(|| ModelError::UnknownBody {
+                entry: entry.into(),
+                name: name.into(),
+            })
+    }
+}
+
+impl MarkerModel {
+    /// Parses and checks a model.
+    pub fn from_toml(text: &str) -> Result<Self, ModelError> {
+        let file: ModelFile = toml::from_str(text).map_err(|e| ModelError::Toml(e.to_string()))?;
+        Self::from_file(file)
+    }
+
+    /// A built-in model by name (`audiomaze32`, `cmu41`).
+    pub fn preset(name: &str) -> Result<Self, ModelError> {
+        PRESETS
+            .iter()
+            .find(|(n, _)| n.eq_ignore_ascii_case(name))
+            .ok_or_else(|| ModelError::UnknownPreset(name.into()))
+            .and_then(|(_, text)| Self::from_toml(text))
+    }
+
+    /// The default model: the AudioMaze 32-LED PhaseSpace suit.
+    pub fn audiomaze32() -> Self {
+        // The preset is compiled in and covered by tests, so this cannot fail at run time.
+        Self::preset("audiomaze32").expect("the built-in audiomaze32 preset is valid")
+    }
+
+    fn from_file(file: ModelFile) -> Result<Self, ModelError> {
+        let count = match (&file.markers, &file.labels) {
+            (Some(c), Some(l)) if *c != l.len() => {
+                return Err(ModelError::LabelCount {
+                    count: *c,
+                    labels: l.len(),
+                });
+            }
+            (Some(c), _) => *c,
+            (None, Some(l)) => l.len(),
+            (None, None) => 0,
+        };
+        if count == 0 {
+            return Err(ModelError::NoMarkers);
+        }
+        let mut labels = HashMap::new();
+        if let Some(ls) = &file.labels {
+            for (i, l) in ls.iter().enumerate() {
+                if labels
+                    .insert(l.to_ascii_lowercase(), MarkerIndex(i))
+                    .is_some()
+                {
+                    return Err(ModelError::DuplicateLabel(l.clone()));
+                }
+            }
+        }
+        let mut res = Resolver {
+            count,
+            labels,
+            bodies: &[],
+        };
+
+        // Which entry claimed each marker first, to report a marker named twice.
+        let mut owner: BTreeMap<MarkerIndex, String> = BTreeMap::new();
+        let mut claim = |m: MarkerIndex, entry: &str| match owner.get(&m) {
+            Some(first) => Err(ModelError::MarkerInTwoEntries {
+                marker: m,
+                first: first.clone(),
+                second: entry.to_owned(),
+            }),
+            None => {
+                owner.insert(m, entry.to_owned());
+                Ok(())
+            }
+        };
+
+        let mut bodies: Vec<RigidBody> = Vec::new();
+        for b in &file.rigid_bodies {
+            let entry = format!("rigid body \"{}\"", b.name);
+            if bodies.iter().any(|x| x.name.eq_ignore_ascii_case(&b.name)) {
+                return Err(ModelError::DuplicateBody(b.name.clone()));
+            }
+            let markers = res.list(&entry, &b.markers)?;
+            if markers.len() < 3 {
+                return Err(ModelError::TooFewMarkers {
+                    name: b.name.clone(),
+                    count: markers.len(),
+                });
+            }
+            for &m in &markers {
+                claim(m, &entry)?;
+            }
+            bodies.push(RigidBody {
+                name: b.name.clone(),
+                markers,
+            });
+        }
+        res.bodies = &bodies;
+
+        let mut non_rigid = Vec::new();
+        for n in &file.non_rigid {
+            let marker = res.one("non-rigid marker", &n.marker)?;
+            let entry = format!("non-rigid marker {marker}");
+            claim(marker, &entry)?;
+            let neighbours = res.list(&entry, &n.neighbours)?;
+            let neighbours: [MarkerIndex; 2] =
+                neighbours
+                    .try_into()
+                    .map_err(|v: Vec<MarkerIndex>| ModelError::Invalid {
+                        entry: entry.clone(),
+                        problem: format!("needs exactly 2 neighbours, has {}", v.len()),
+                    })?;
+            if neighbours.contains(&marker) {
+                return Err(ModelError::Invalid {
+                    entry,
+                    problem: "lists itself as a neighbour".into(),
+                });
+            }
+            if n.bodies.is_empty() {
+                return Err(ModelError::Invalid {
+                    entry,
+                    problem: "names no connecting rigid body".into(),
+                });
+            }
+            let body_list = |names: &[String]| -> Result<Vec<usize>, ModelError> {
+                names.iter().map(|b| res.body(&entry, b)).collect()
+            };
+            let bodies_i = body_list(&n.bodies)?;
+            let posture = match &n.posture_bodies {
+                Some(p) if p.is_empty() => {
+                    return Err(ModelError::Invalid {
+                        entry,
+                        problem: "posture_bodies is empty".into(),
+                    });
+                }
+                Some(p) => body_list(p)?,
+                None => bodies_i.clone(),
+            };
+            non_rigid.push(NonRigidMarker {
+                marker,
+                neighbours,
+                bodies: bodies_i,
+                posture_bodies: posture,
+            });
+        }
+
+        let mut mirrors = Vec::new();
+        for m in &file.mirrors {
+            let entry = format!("mirror \"{}\"", m.name);
+            let pair = |p: &[MarkerRef; 2]| -> Result<(MarkerIndex, MarkerIndex), ModelError> {
+                let a = res.one(&entry, &p[0])?;
+                let b = res.one(&entry, &p[1])?;
+                if a == b {
+                    return Err(ModelError::Invalid {
+                        entry: entry.clone(),
+                        problem: format!("maps marker {a} onto itself"),
+                    });
+                }
+                Ok((a, b))
+            };
+            let origin = pair(&m.origin)?;
+            let target = pair(&m.target)?;
+            let inputs = m.inputs.iter().map(&pair).collect::<Result<Vec<_>, _>>()?;
+            if inputs.is_empty() {
+                return Err(ModelError::Invalid {
+                    entry,
+                    problem: "has no input pairs".into(),
+                });
+            }
+            let mut seen = std::collections::HashSet::new();
+            for (a, b) in std::iter::once(origin)
+                .chain(std::iter::once(target))
+                .chain(inputs.iter().copied())
+            {
+                for x in [a, b] {
+                    if !seen.insert(x) {
+                        return Err(ModelError::DuplicateInEntry {
+                            entry: entry.clone(),
+                            marker: x,
+                        });
+                    }
+                }
+            }
+            mirrors.push(MirrorMap {
+                name: m.name.clone(),
+                frame_body: res.body(&entry, &m.frame_body)?,
+                origin,
+                target,
+                inputs,
+            });
+        }
+
+        let up = match &file.up {
+            None => None,
+            Some(u) => {
+                let group =
+                    |names: &[String], what: &str| -> Result<Vec<MarkerIndex>, ModelError> {
+                        let entry = format!("up.{what}");
+                        if names.is_empty() {
+                            return Err(ModelError::Invalid {
+                                entry,
+                                problem: "names no rigid body".into(),
+                            });
+                        }
+                        let mut out = Vec::new();
+                        for n in names {
+                            out.extend(&bodies[res.body(&entry, n)?].markers);
+                        }
+                        Ok(out)
+                    };
+                Some(UpHint {
+                    top: group(&u.top, "top")?,
+                    bottom: group(&u.bottom, "bottom")?,
+                })
+            }
+        };
+
+        file.params.validate()?;
+
+        Ok(MarkerModel {
+            name: file.name,
+            description: file.description,
+            marker_count: count,
+            labels: file.labels,
+            rigid_bodies: bodies,
+            non_rigid,
+            mirrors,
+            up,
+            params: file.params,
+        })
+    }
+
+    /// Writes the model back as TOML (1-based indices; labels where the model has them).
+    pub fn to_toml(&self) -> String {
+        let r = |m: MarkerIndex| match &self.labels {
+            Some(l) => MarkerRef::Name(l[m.0].clone()),
+            None => MarkerRef::Number(m.one_based() as i64),
+        };
+        let body_names = |b: &[usize]| -> Vec<String> {
+            b.iter()
+                .map(|&i| self.rigid_bodies[i].name.clone())
+                .collect()
+        };
+        let body_of = |markers: &[MarkerIndex]| -> Vec<String> {
+            self.rigid_bodies
+                .iter()
+                .filter(|b| b.markers.iter().any(|m| markers.contains(m)))
+                .map(|b| b.name.clone())
+                .collect()
+        };
+        let file = ModelFile {
+            name: self.name.clone(),
+            description: self.description.clone(),
+            markers: Some(self.marker_count),
+            labels: self.labels.clone(),
+            up: self.up.as_ref().map(|u| UpFile {
+                top: body_of(&u.top),
+                bottom: body_of(&u.bottom),
+            }),
+            rigid_bodies: self
+                .rigid_bodies
+                .iter()
+                .map(|b| RigidBodyFile {
+                    name: b.name.clone(),
+                    markers: b.markers.iter().map(|&m| r(m)).collect(),
+                })
+                .collect(),
+            non_rigid: self
+                .non_rigid
+                .iter()
+                .map(|n| NonRigidFile {
+                    marker: r(n.marker),
+                    neighbours: n.neighbours.iter().map(|&m| r(m)).collect(),
+                    bodies: body_names(&n.bodies),
+                    posture_bodies: (n.posture_bodies != n.bodies)
+                        .then(|| body_names(&n.posture_bodies)),
+                })
+                .collect(),
+            mirrors: self
+                .mirrors
+                .iter()
+                .map(|m| MirrorFile {
+                    name: m.name.clone(),
+                    frame_body: self.rigid_bodies[m.frame_body].name.clone(),
+                    origin: [r(m.origin.0), r(m.origin.1)],
+                    target: [r(m.target.0), r(m.target.1)],
+                    inputs: m.inputs.iter().map(|&(a, b)| [r(a), r(b)]).collect(),
+                })
+                .collect(),
+            params: self.params.clone(),
+        };
+        // Serialising plain structs of strings and numbers cannot fail.
+        toml::to_string_pretty(&file).unwrap_or_default()
+    }
+
+    /// The label of a model marker: the model's own, else its 1-based number.
+    pub fn label(&self, m: MarkerIndex) -> String {
+        match &self.labels {
+            Some(l) => l[m.0].clone(),
+            None => m.one_based().to_string(),
+        }
+    }
+
+    /// The rigid body a marker belongs to, if any.
+    pub fn body_of(&self, m: MarkerIndex) -> Option<usize> {
+        self.rigid_bodies
+            .iter()
+            .position(|b| b.markers.contains(&m))
+    }
+
+    /// Maps the model's markers onto a recording's columns: by label where the model has
+    /// labels and the recording carries any of them, otherwise by position.
+    pub fn bind(&self, rec: &Recording) -> Result<Binding, ModelError> {
+        if let Some(labels) = &self.labels {
+            let found: Vec<Option<MarkerIndex>> =
+                labels.iter().map(|l| rec.find_label(l)).collect();
+            if found.iter().any(Option::is_some) {
+                let missing: Vec<&str> = labels
+                    .iter()
+                    .zip(&found)
+                    .filter(|(_, f)| f.is_none())
+                    .map(|(l, _)| l.as_str())
+                    .collect();
+                if !missing.is_empty() {
+                    return Err(ModelError::LabelsNotInRecording {
+                        missing: list_some(&missing),
+                        file_labels: list_some(
+                            &rec.labels()
+                                .iter()
+                                .map(|l| strip_subject_prefix(l))
+                                .collect::<Vec<_>>(),
+                        ),
+                    });
+                }
+                return Ok(Binding {
+                    columns: found.into_iter().flatten().collect(),
+                    by_label: true,
+                });
+            }
+        }
+        if rec.markers() < self.marker_count {
+            return Err(ModelError::TooFewRecordingMarkers {
+                model: self.marker_count,
+                recording: rec.markers(),
+            });
+        }
+        Ok(Binding {
+            columns: (0..self.marker_count).map(MarkerIndex).collect(),
+            by_label: false,
+        })
+    }
+
+    /// Detects the recording's up axis from the model's top and bottom bodies. The recording
+    /// must already be in model order (see [`Binding`]).
+    pub fn detect_up(&self, rec_in_model_order: &Recording) -> Option<UpAxisEstimate> {
+        let u = self.up.as_ref()?;
+        detect_up_from_bodies(rec_in_model_order, &u.top, &u.bottom)
+    }
+}
+
+fn list_some(items: &[&str]) -> String {
+    const MAX: usize = 6;
+    let mut s = items
+        .iter()
+        .take(MAX)
+        .map(|x| format!("\"{x}\""))
+        .collect::<Vec<_>>()
+        .join(", ");
+    if items.len() > MAX {
+        s.push_str(&format!(" and {} more", items.len() - MAX));
+    }
+    if s.is_empty() {
+        s.push_str("no labels");
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_load() {
+        let m = MarkerModel::audiomaze32();
+        assert_eq!(m.marker_count, 32);
+        let names: Vec<&str> = m.rigid_bodies.iter().map(|b| b.name.as_str()).collect();
+        assert_eq!(names, ["Head", "Torso", "Hand", "FootR", "FootL"]);
+        let one_based = |b: &RigidBody| b.markers.iter().map(|m| m.one_based()).collect::<Vec<_>>();
+        assert_eq!(one_based(&m.rigid_bodies[0]), [1, 2, 3, 4, 5, 6, 7]);
+        assert_eq!(one_based(&m.rigid_bodies[1]), [8, 9, 10, 11, 21, 27]);
+        assert_eq!(one_based(&m.rigid_bodies[2]), [16, 17, 18, 19, 20]);
+        assert_eq!(one_based(&m.rigid_bodies[3]), [23, 24, 25, 26]);
+        assert_eq!(one_based(&m.rigid_bodies[4]), [29, 30, 31, 32]);
+        let nr: Vec<usize> = m.non_rigid.iter().map(|n| n.marker.one_based()).collect();
+        assert_eq!(nr, [12, 13, 14, 15, 22, 28]);
+        let knee = m
+            .non_rigid
+            .iter()
+            .find(|n| n.marker.one_based() == 22)
+            .unwrap();
+        assert_eq!(knee.neighbours[0].one_based(), 21);
+        assert_eq!(m.mirrors.len(), 1);
+        let mir = &m.mirrors[0];
+        assert_eq!(
+            (mir.origin.0.one_based(), mir.origin.1.one_based()),
+            (27, 21)
+        );
+        assert_eq!(
+            (mir.target.0.one_based(), mir.target.1.one_based()),
+            (28, 22)
+        );
+        assert_eq!(m.params, Params::default());
+
+        let c = MarkerModel::preset("cmu41").unwrap();
+        assert_eq!(c.marker_count, 41);
+        assert!(c.rigid_bodies.iter().all(|b| b.markers.len() >= 3));
+        assert!(!c.mirrors.is_empty());
+    }
+
+    #[test]
+    fn reference_defaults() {
+        let p = Params::default();
+        assert_eq!(p.rigid.template_min_markers, 3);
+        assert_eq!(p.distance.outlier_factor, 1.5);
+        assert_eq!(p.posture.z_bad, 1.5);
+        assert_eq!(p.posture.good_percentile, 90.0);
+        assert_eq!(p.posture.neighbour_percentile, 1.0);
+    }
+
+    #[test]
+    fn every_marker_is_in_at_most_one_entry() {
+        for (name, _) in PRESETS {
+            let m = MarkerModel::preset(name).unwrap();
+            let mut all: Vec<MarkerIndex> = m
+                .rigid_bodies
+                .iter()
+                .flat_map(|b| b.markers.clone())
+                .collect();
+            all.extend(m.non_rigid.iter().map(|n| n.marker));
+            let n = all.len();
+            all.sort();
+            all.dedup();
+            assert_eq!(all.len(), n, "{name}");
+        }
+    }
+
+    #[test]
+    fn to_toml_round_trips() {
+        for (name, _) in PRESETS {
+            let m = MarkerModel::preset(name).unwrap();
+            let back = MarkerModel::from_toml(&m.to_toml()).unwrap();
+            assert_eq!(back, m, "{name}");
+        }
+    }
+
+    fn err(text: &str) -> String {
+        MarkerModel::from_toml(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn errors_name_the_entry() {
+        let e = err("name='x'\nmarkers=10\n[[rigid_body]]\nname='A'\nmarkers=[1,2,2]\n");
+        assert_eq!(e, "rigid body \"A\": names marker 2 twice");
+        let e = err("name='x'\nmarkers=10\n[[rigid_body]]\nname='A'\nmarkers=[1,2,11]\n");
+        assert_eq!(e, "rigid body \"A\": marker 11 is out of range 1..=10");
+        let e = err("name='x'\nmarkers=10\n[[rigid_body]]\nname='A'\nmarkers=[1,2]\n");
+        assert_eq!(
+            e,
+            "rigid body \"A\" has 2 markers; a rigid body needs at least 3"
+        );
+        let e = err(
+            "name='x'\nmarkers=10\n[[rigid_body]]\nname='A'\nmarkers=['1-3']\n[[rigid_body]]\nname='B'\nmarkers=[3,4,5]\n",
+        );
+        assert_eq!(
+            e,
+            "marker 3 is in both rigid body \"A\" and rigid body \"B\""
+        );
+        let e = err(
+            "name='x'\nlabels=['a','b','c']\n[[rigid_body]]\nname='A'\nmarkers=['a','b','d']\n",
+        );
+        assert_eq!(e, "rigid body \"A\": no marker is labelled \"d\"");
+        let e = err(
+            "name='x'\nmarkers=5\n[[rigid_body]]\nname='A'\nmarkers=[1,2,3]\n[[non_rigid]]\nmarker=4\nneighbours=[3,5]\nbodies=['B']\n",
+        );
+        assert_eq!(e, "non-rigid marker 4: no rigid body is named \"B\"");
+        let e = err(
+            "name='x'\nmarkers=5\n[[rigid_body]]\nname='A'\nmarkers=[1,2,3]\n[[non_rigid]]\nmarker=3\nneighbours=[4,5]\nbodies=['A']\n",
+        );
+        assert_eq!(
+            e,
+            "marker 3 is in both rigid body \"A\" and non-rigid marker 3"
+        );
+        let e = err("name='x'\nmarkers=5\n[params.distance]\noutlier_factor=-1\n");
+        assert!(
+            e.starts_with("params.distance.outlier_factor: must be a positive"),
+            "{e}"
+        );
+        let e = err("name='x'\nmarkers=5\n[params.rigid]\nbogus=1\n");
+        assert!(e.contains("bogus"), "{e}");
+        assert_eq!(err("name='x'\n"), ModelError::NoMarkers.to_string());
+    }
+
+    #[test]
+    fn ranges_and_labels_resolve() {
+        let m = MarkerModel::from_toml(
+            "name='x'\nlabels=['a','b','c','d']\n[[rigid_body]]\nname='A'\nmarkers=['2-3', 'a']\n",
+        )
+        .unwrap();
+        let got: Vec<usize> = m.rigid_bodies[0].markers.iter().map(|m| m.0).collect();
+        assert_eq!(got, [1, 2, 0]);
+    }
+}
