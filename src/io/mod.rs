@@ -16,29 +16,25 @@ use std::path::{Path, PathBuf};
 /// An I/O problem, always naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum IoError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {err}", path.display())]
     Os {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        // Not a `source`: the message already carries it, and error chains would repeat it.
+        err: std::io::Error,
     },
     #[error("{}: {problem}", path.display())]
     Format { path: PathBuf, problem: String },
-    #[error("{}: {source}", path.display())]
-    Model {
-        path: PathBuf,
-        #[source]
-        source: ModelError,
-    },
+    #[error("{}: {err}", path.display())]
+    Model { path: PathBuf, err: ModelError },
     #[error("{}: unknown file type (expected {expected})", path.display())]
     UnknownType { path: PathBuf, expected: String },
 }
 
 impl IoError {
-    pub fn os(path: &Path, source: std::io::Error) -> Self {
+    pub fn os(path: &Path, err: std::io::Error) -> Self {
         IoError::Os {
             path: path.to_owned(),
-            source,
+            err,
         }
     }
 
@@ -152,14 +148,14 @@ pub fn load_model(arg: &str) -> Result<MarkerModel, IoError> {
     let path = Path::new(arg);
     if path.exists() || arg.ends_with(".toml") {
         let text = std::fs::read_to_string(path).map_err(|e| IoError::os(path, e))?;
-        MarkerModel::from_toml(&text).map_err(|source| IoError::Model {
+        MarkerModel::from_toml(&text).map_err(|err| IoError::Model {
             path: path.to_owned(),
-            source,
+            err,
         })
     } else {
-        MarkerModel::preset(arg).map_err(|source| IoError::Model {
+        MarkerModel::preset(arg).map_err(|err| IoError::Model {
             path: path.to_owned(),
-            source,
+            err,
         })
     }
 }
@@ -187,9 +183,9 @@ pub fn open(
         Some(m) => (Some(m), false),
         None => (auto_model(&rec), true),
     };
-    let mut opened = bind(rec, model).map_err(|source| IoError::Model {
+    let mut opened = bind(rec, model).map_err(|err| IoError::Model {
         path: path.to_owned(),
-        source,
+        err,
     })?;
     opened.model_auto = auto && opened.model.is_some();
     Ok(opened)

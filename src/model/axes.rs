@@ -217,21 +217,26 @@ pub fn detect_up_from_cloud(rec: &Recording) -> Option<UpAxisEstimate> {
         }
     }
     let frac_positive = positive.map(|n| n as f64 / total.max(1) as f64);
-    let one_signed: Vec<usize> = (0..3)
-        .filter(|&k| frac_positive[k] >= 0.98 || frac_positive[k] <= 0.02)
-        .collect();
     let largest = |ks: &[usize]| {
         ks.iter()
             .copied()
             .max_by(|&a, &b| med[a].total_cmp(&med[b]))
     };
     let all = [0usize, 1, 2];
-    // One signed axis decides alone, if the body is not flat along it (a person lying down).
-    let k = match one_signed.as_slice() {
-        [k] if med[*k] >= 0.3 * med[largest(&all).unwrap_or(0)] => *k,
-        ks if ks.len() > 1 => largest(ks).unwrap_or(0),
-        _ => largest(&all).unwrap_or(0),
-    };
+    let widest = med[largest(&all).unwrap_or(0)];
+    // A one-signed axis counts only where the body is not flat along it: a person spans at
+    // least half as much vertically as along the widest axis (a sprinter's stride, an arm
+    // span), while horizontal axes of a room with its origin in a corner are one-signed too.
+    let one_signed: Vec<usize> = (0..3)
+        .filter(|&k| frac_positive[k] >= 0.98 || frac_positive[k] <= 0.02)
+        .filter(|&k| med[k] >= 0.5 * widest)
+        .collect();
+    let k = largest(if one_signed.is_empty() {
+        &all
+    } else {
+        &one_signed
+    })
+    .unwrap_or(0);
     if med[k] <= 0.0 {
         return None;
     }
