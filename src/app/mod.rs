@@ -434,8 +434,11 @@ mod tests {
         t.tick(0.5, 100.0, 1000);
         assert_eq!(t.frame, 50);
         t.speed = 2.0;
+        // 5 s at 2x is 1000 frames: a whole loop brings it back to frame 50.
         t.tick(5.0, 100.0, 1000);
-        assert_eq!(t.frame, 50 + 1000 % 1000);
+        assert_eq!(t.frame, 50);
+        t.tick(0.25, 100.0, 1000);
+        assert_eq!(t.frame, 100);
         t.step(-100, 1000);
         assert_eq!(t.frame, 0);
         t.step(5000, 1000);
