@@ -4,12 +4,10 @@ use assert_cmd::Command;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
+mod common;
+
 fn shared(name: &str) -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/mocap")
-        .join(name);
-    assert!(p.exists(), "test data missing: {}", p.display());
-    p
+    common::mocap(name)
 }
 
 fn mocapfix() -> Command {

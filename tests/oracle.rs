@@ -8,6 +8,8 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+
 fn ezc3d(path: &Path) -> Value {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/oracle/ezc3d_read.py");
     let out = Command::new("python3")
@@ -75,7 +77,7 @@ fn ezc3d_reads_what_mocapfix_writes() {
 #[test]
 #[ignore = "needs python3 with ezc3d; .ci/run runs it"]
 fn ezc3d_and_mocapfix_agree_on_the_shared_files() {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/mocap");
+    let dir = common::shared_data("mocap");
     // The PhaseSpace sample has no parameter section: ezc3d reads 0 frames there (README).
     for name in [
         "cmu_85_02.c3d",

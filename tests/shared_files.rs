@@ -6,16 +6,10 @@ use mocapfix::model::stats::{dead_markers, missing_fraction};
 use mocapfix::model::{LengthUnit, MarkerIndex, Recording, SignedAxis};
 use std::path::PathBuf;
 
+mod common;
+
 fn shared(name: &str) -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/mocap")
-        .join(name);
-    assert!(
-        p.exists(),
-        "test data missing: {} (the shared data folder must sit beside the project)",
-        p.display()
-    );
-    p
+    common::mocap(name)
 }
 
 fn load(name: &str) -> Recording {

@@ -49,6 +49,29 @@ impl Processor {
         self.i16(b) as u16
     }
 
+    fn put_i16(self, v: i16) -> [u8; 2] {
+        match self {
+            Processor::Mips => v.to_be_bytes(),
+            _ => v.to_le_bytes(),
+        }
+    }
+
+    fn put_f32(self, v: f32) -> [u8; 4] {
+        match self {
+            Processor::Intel => v.to_le_bytes(),
+            Processor::Mips => v.to_be_bytes(),
+            Processor::Dec => ieee_to_dec(v),
+        }
+    }
+
+    fn code(self) -> u8 {
+        match self {
+            Processor::Intel => 84,
+            Processor::Dec => 85,
+            Processor::Mips => 86,
+        }
+    }
+
     fn f32(self, b: &[u8]) -> f32 {
         let a = [b[0], b[1], b[2], b[3]];
         match self {
@@ -68,6 +91,17 @@ fn dec_f32(b: [u8; 4]) -> f32 {
         return 0.0;
     }
     f32::from_bits((hi << 16) | lo) / 4.0
+}
+
+/// IEEE to DEC (VAX F-floating), the inverse of [`dec_f32`].
+fn ieee_to_dec(v: f32) -> [u8; 4] {
+    if v == 0.0 || !v.is_finite() {
+        return [0; 4];
+    }
+    let bits = (v * 4.0).to_bits();
+    let hi = ((bits >> 16) as u16).to_le_bytes();
+    let lo = ((bits & 0xffff) as u16).to_le_bytes();
+    [hi[0], hi[1], lo[0], lo[1]]
 }
 
 /// One parameter's raw contents.
@@ -437,6 +471,7 @@ pub fn parse(bytes: &[u8], opts: &LoadOptions) -> Result<Recording, String> {
 
 struct ParamWriter {
     buf: Vec<u8>,
+    p: Processor,
 }
 
 impl ParamWriter {
@@ -450,8 +485,9 @@ impl ParamWriter {
     }
 
     fn finish_item(&mut self, offset_at: usize) {
-        let offset = (self.buf.len() - offset_at) as u16;
-        self.buf[offset_at..offset_at + 2].copy_from_slice(&offset.to_le_bytes());
+        let offset = (self.buf.len() - offset_at) as u16 as i16;
+        let bytes = self.p.put_i16(offset);
+        self.buf[offset_at..offset_at + 2].copy_from_slice(&bytes);
     }
 
     fn group(&mut self, name: &str, id: i8) {
@@ -473,7 +509,7 @@ impl ParamWriter {
     }
 
     fn i16s(&mut self, group: i8, name: &str, values: &[i16]) {
-        let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let data: Vec<u8> = values.iter().flat_map(|&v| self.p.put_i16(v)).collect();
         let dims = if values.len() == 1 {
             vec![]
         } else {
@@ -483,7 +519,7 @@ impl ParamWriter {
     }
 
     fn f32s(&mut self, group: i8, name: &str, values: &[f32]) {
-        let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let data: Vec<u8> = values.iter().flat_map(|&v| self.p.put_f32(v)).collect();
         let dims = if values.len() == 1 {
             vec![]
         } else {
@@ -513,11 +549,26 @@ pub fn write(rec: &Recording, path: &Path, opts: &SaveOptions) -> Result<(), IoE
     write_atomic(path, opts.backup, |w: &mut dyn Write| w.write_all(&bytes))
 }
 
+/// How a written file stores its numbers. mocapfix writes Intel floats; the others exist so
+/// that the reader's DEC, MIPS and integer paths are tested against the writer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Storage {
+    IntelFloat,
+    DecFloat,
+    MipsFloat,
+    /// Scaled 16-bit integers, Intel byte order.
+    IntelInteger,
+}
+
 /// Encodes a recording as C3D bytes (Intel floats; coordinates in `units`).
 ///
 /// Residual words: measured samples 1, filled or replaced samples 0 (C3D's "interpolated"),
 /// missing samples -1 with zero coordinates.
 pub fn encode(rec: &Recording, units: LengthUnit) -> Result<Vec<u8>, String> {
+    encode_as(rec, units, Storage::IntelFloat)
+}
+
+pub fn encode_as(rec: &Recording, units: LengthUnit, storage: Storage) -> Result<Vec<u8>, String> {
     let points = rec.markers();
     if points > 255 * 6 || points > i16::MAX as usize {
         return Err(format!(
@@ -530,11 +581,34 @@ pub fn encode(rec: &Recording, units: LengthUnit) -> Result<Vec<u8>, String> {
             "{frames} frames are more than a C3D file can count"
         ));
     }
+    let p = match storage {
+        Storage::IntelFloat | Storage::IntelInteger => Processor::Intel,
+        Storage::DecFloat => Processor::Dec,
+        Storage::MipsFloat => Processor::Mips,
+    };
+    let per_unit = 1.0 / units.mm_per_unit();
     let rate = rec.rate_hz() as f32;
-    let scale: f32 = -1.0;
+    // Float files carry a negative scale (its size scales the residual); integer files scale
+    // the coordinates so that the largest fits into 16 bits.
+    let scale: f32 = match storage {
+        Storage::IntelInteger => {
+            let max = rec
+                .positions_mm()
+                .iter()
+                .flat_map(|p| p.iter())
+                .filter(|v| v.is_finite())
+                .fold(0.0f64, |m, &v| m.max((v as f64 * per_unit).abs()));
+            if max > 0.0 {
+                (max / 32000.0) as f32
+            } else {
+                1.0
+            }
+        }
+        _ => -1.0,
+    };
 
     let build = |data_start_block: u16| {
-        let mut w = ParamWriter { buf: Vec::new() };
+        let mut w = ParamWriter { buf: Vec::new(), p };
         w.group("POINT", 1);
         w.i16s(1, "USED", &[points as u16 as i16]);
         w.f32s(1, "SCALE", &[scale]);
@@ -594,12 +668,17 @@ pub fn encode(rec: &Recording, units: LengthUnit) -> Result<Vec<u8>, String> {
     let data_start_block = 2 + param_blocks as u16;
     let params = build(data_start_block);
 
+    let point_bytes = if storage == Storage::IntelInteger {
+        8
+    } else {
+        16
+    };
     let mut out =
-        Vec::with_capacity((data_start_block as usize - 1) * BLOCK + frames * points * 16);
+        Vec::with_capacity((data_start_block as usize - 1) * BLOCK + frames * points * point_bytes);
     // Header block.
     let mut header = [0u8; BLOCK];
     let put16 = |h: &mut [u8; BLOCK], word: usize, v: u16| {
-        h[2 * (word - 1)..2 * word].copy_from_slice(&v.to_le_bytes());
+        h[2 * (word - 1)..2 * word].copy_from_slice(&p.put_i16(v as i16));
     };
     header[0] = 2;
     header[1] = 0x50;
@@ -608,32 +687,39 @@ pub fn encode(rec: &Recording, units: LengthUnit) -> Result<Vec<u8>, String> {
     put16(&mut header, 4, 1);
     put16(&mut header, 5, frames.min(65535) as u16);
     put16(&mut header, 6, 0);
-    header[12..16].copy_from_slice(&scale.to_le_bytes());
+    header[12..16].copy_from_slice(&p.put_f32(scale));
     put16(&mut header, 9, data_start_block);
     put16(&mut header, 10, 1);
-    header[20..24].copy_from_slice(&rate.to_le_bytes());
+    header[20..24].copy_from_slice(&p.put_f32(rate));
     out.extend_from_slice(&header);
     // Parameter section.
-    let mut section = vec![0x01, 0x50, param_blocks as u8, 84];
+    let mut section = vec![0x01, 0x50, param_blocks as u8, p.code()];
     section.extend_from_slice(&params);
     section.resize(param_blocks * BLOCK, 0);
     out.extend_from_slice(&section);
     // Data.
-    let per_mm = 1.0 / units.mm_per_unit();
     for f in 0..frames {
         let pos = rec.frame_mm(f);
         let prov = rec.frame_provenance(f);
-        for (p, pr) in pos.iter().zip(prov) {
+        for (xyz, pr) in pos.iter().zip(prov) {
             let (xyz, residual) = if pr.has_value() {
-                let r = if pr.is_measured() { 1.0f32 } else { 0.0 };
-                (p.map(|v| (v as f64 * per_mm) as f32), r)
+                let r = if pr.is_measured() { 1i16 } else { 0 };
+                (xyz.map(|v| v as f64 * per_unit), r)
             } else {
-                ([0.0f32; 3], -1.0f32)
+                ([0.0f64; 3], -1i16)
             };
-            for v in xyz {
-                out.extend_from_slice(&v.to_le_bytes());
+            if storage == Storage::IntelInteger {
+                for v in xyz {
+                    let q = (v / scale as f64).round().clamp(-32767.0, 32767.0) as i16;
+                    out.extend_from_slice(&p.put_i16(q));
+                }
+                out.extend_from_slice(&p.put_i16(residual));
+            } else {
+                for v in xyz {
+                    out.extend_from_slice(&p.put_f32(v as f32));
+                }
+                out.extend_from_slice(&p.put_f32(residual as f32));
             }
-            out.extend_from_slice(&residual.to_le_bytes());
         }
     }
     let pad = out.len().div_ceil(BLOCK) * BLOCK - out.len();
@@ -672,32 +758,59 @@ mod tests {
     }
 
     #[test]
-    fn round_trip_in_millimetres_and_metres() {
+    fn round_trip_every_storage_and_unit() {
         let r = sample();
-        for units in [LengthUnit::Millimetres, LengthUnit::Metres] {
-            let bytes = encode(&r, units).unwrap();
-            let back = parse(&bytes, &LoadOptions::default()).unwrap();
-            assert_eq!(back.source.units, units);
-            assert_eq!(back.frames(), 5);
-            assert_eq!(back.labels(), r.labels());
-            assert_eq!(back.rate_hz(), 480.0);
-            for f in 0..5 {
-                for m in 0..3 {
-                    let (a, b) = (
-                        r.position_mm(f, MarkerIndex(m)),
-                        back.position_mm(f, MarkerIndex(m)),
-                    );
-                    match (a, b) {
-                        (Some(a), Some(b)) => {
-                            for k in 0..3 {
-                                assert!((a[k] - b[k]).abs() < 1e-3, "{a:?} {b:?}");
+        let storages = [
+            Storage::IntelFloat,
+            Storage::DecFloat,
+            Storage::MipsFloat,
+            Storage::IntelInteger,
+        ];
+        for storage in storages {
+            for units in [LengthUnit::Millimetres, LengthUnit::Metres] {
+                let bytes = encode_as(&r, units, storage).unwrap();
+                let back = parse(&bytes, &LoadOptions::default()).unwrap();
+                let what = format!("{storage:?} in {units}");
+                assert!(
+                    back.source.warnings.is_empty(),
+                    "{what}: {:?}",
+                    back.source.warnings
+                );
+                assert_eq!(back.source.units, units, "{what}");
+                assert_eq!(back.frames(), 5, "{what}");
+                assert_eq!(back.labels(), r.labels(), "{what}");
+                assert_eq!(back.rate_hz(), 480.0, "{what}");
+                // Integers resolve 1/32000 of the largest coordinate (1000.5 mm here).
+                let tolerance = if storage == Storage::IntelInteger {
+                    0.02
+                } else {
+                    1e-3
+                };
+                for f in 0..5 {
+                    for m in 0..3 {
+                        let (a, b) = (
+                            r.position_mm(f, MarkerIndex(m)),
+                            back.position_mm(f, MarkerIndex(m)),
+                        );
+                        match (a, b) {
+                            (Some(a), Some(b)) => {
+                                for k in 0..3 {
+                                    assert!((a[k] - b[k]).abs() < tolerance, "{what}: {a:?} {b:?}");
+                                }
                             }
+                            (None, None) => {}
+                            _ => panic!("{what}: validity differs at {f},{m}"),
                         }
-                        (None, None) => {}
-                        _ => panic!("validity differs at {f},{m}"),
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn dec_round_trip() {
+        for v in [1.0f32, -1.0, 0.5, 1234.5678, -0.001, 3.0e5] {
+            assert_eq!(dec_f32(ieee_to_dec(v)), v);
         }
     }
 

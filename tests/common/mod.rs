@@ -1,0 +1,24 @@
+//! Helpers shared by the integration tests.
+
+use std::path::PathBuf;
+
+/// The shared real-data folder: `$MOCAPFIX_SHARED_DATA`, else `../shared/data` beside the
+/// project (where CI puts it). A missing file fails the test: nothing is skipped silently.
+pub fn shared_data(rel: &str) -> PathBuf {
+    let root = std::env::var_os("MOCAPFIX_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    let p = root.join(rel);
+    assert!(
+        p.exists(),
+        "test data missing: {} (the shared data folder must sit beside the project, or set MOCAPFIX_SHARED_DATA)",
+        p.display()
+    );
+    p
+}
+
+/// A file of `../shared/data/mocap`.
+#[allow(dead_code)]
+pub fn mocap(name: &str) -> PathBuf {
+    shared_data(&format!("mocap/{name}"))
+}
