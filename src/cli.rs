@@ -58,6 +58,13 @@ pub enum Command {
     },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
+    /// Print the variable tree of a MAT file (name, class, dims, struct fields): for files that do not load
+    MatTree {
+        file: PathBuf,
+        /// Print JSON instead of an indented tree
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Args, Debug, Clone)]
@@ -110,6 +117,7 @@ pub fn run(cli: Cli) -> Result<()> {
             seconds,
             seed,
         }) => demo(&output, seconds, seed),
+        Some(Command::MatTree { file, json }) => mat_tree(&file, json),
     }
 }
 
@@ -311,5 +319,35 @@ fn demo(output: &Path, seconds: f64, seed: u64) -> Result<()> {
     for p in written {
         eprintln!("  {}", p.display());
     }
+    Ok(())
+}
+
+fn mat_tree(path: &Path, json: bool) -> Result<()> {
+    let bytes = std::fs::read(path).with_context(|| path.display().to_string())?;
+    let file = mocapfix::io::mat::MatFile::parse(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let vars: Vec<(String, mocapfix::io::mat::TreeNode)> = file
+        .vars
+        .iter()
+        .map(|v| (v.name().to_owned(), mocapfix::io::mat::tree(&v.array)))
+        .collect();
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "vars": vars }))?
+        );
+        return Ok(());
+    }
+    let mut out = format!(
+        "{} ({:?}, {:?} endian, {} variables)\n",
+        path.display(),
+        file.version,
+        file.endian,
+        vars.len()
+    );
+    for (name, node) in &vars {
+        mocapfix::io::mat::render_tree(name, node, 2, &mut out);
+    }
+    print!("{out}");
     Ok(())
 }

@@ -7,6 +7,7 @@
 pub mod atomic;
 pub mod c3d;
 pub mod csv;
+pub mod mat;
 pub mod trc;
 
 use crate::model::axes::detect_up_from_cloud;

@@ -1,0 +1,262 @@
+//! ../shared/data/mat is the conformance suite of the MAT codec.
+
+use mocapfix::io::mat::{Compression, MatError, MatFile, tree};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+mod common;
+
+fn mat_root() -> PathBuf {
+    common::shared_data("mat")
+}
+
+fn fixture() -> serde_json::Map<String, Value> {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/mat_trees.json");
+    serde_json::from_slice::<Value>(&std::fs::read(p).unwrap())
+        .unwrap()
+        .as_object()
+        .unwrap()
+        .clone()
+}
+
+fn parse(rel: &str) -> Result<MatFile, MatError> {
+    MatFile::parse(&std::fs::read(mat_root().join(rel)).unwrap())
+}
+
+/// The trees of the named variables. MATLAB stores function workspaces as a variable without
+/// a name, which scipy calls `__function_workspace__` and the fixture leaves out.
+fn trees(f: &MatFile) -> Value {
+    let vars: Vec<(String, _)> = f
+        .vars
+        .iter()
+        .filter(|v| !v.name().is_empty())
+        .map(|v| (v.name().to_owned(), tree(&v.array)))
+        .collect();
+    serde_json::to_value(vars).unwrap()
+}
+
+/// mocapfix keeps duplicate field names as the file has them; scipy renames the k-th repeat
+/// of NAME to `_k_NAME`. Applies scipy's renaming to a tree so the two compare.
+fn scipy_field_names(mut v: Value) -> Value {
+    fn walk(v: &mut Value) {
+        match v {
+            Value::Array(items) => items.iter_mut().for_each(walk),
+            Value::Object(map) => {
+                if let Some(Value::Array(fields)) = map.get_mut("fields") {
+                    let mut seen = std::collections::HashMap::new();
+                    for f in fields.iter_mut() {
+                        let name = f[0].as_str().unwrap_or("").to_owned();
+                        let k = seen.entry(name.clone()).or_insert(0);
+                        if *k > 0 {
+                            f[0] = Value::String(format!("_{k}_{name}"));
+                        }
+                        *k += 1;
+                    }
+                }
+                map.values_mut().for_each(walk);
+            }
+            _ => {}
+        }
+    }
+    walk(&mut v);
+    v
+}
+
+/// scipy cannot name opaque (MCOS) objects: it returns them under the key `None`, one entry
+/// for all of them. Such a fixture says only that the file's variables are opaque.
+fn scipy_lost_opaque_names(vars: &Value) -> bool {
+    vars.as_array().is_some_and(|v| {
+        v.iter()
+            .all(|x| x[0] == "None" && x[1]["class"] == "opaque")
+    })
+}
+
+/// Files the issue names as deliberately corrupt: each must give an error.
+const CORRUPT: [&str; 7] = [
+    "scipy/bad_miuint32.mat",
+    "scipy/bad_miutf8_array_name.mat",
+    "scipy/corrupted_zlib_checksum.mat",
+    "scipy/corrupted_zlib_data.mat",
+    "scipy/malformed1.mat",
+    "scipy/broken_utf8.mat",
+    "scipy/debigged_m4.mat",
+];
+
+fn is_v73(rel: &str) -> bool {
+    let b = std::fs::read(mat_root().join(rel)).unwrap();
+    mocapfix::io::mat::detect_version(&b) == Some(mocapfix::io::mat::Version::V73)
+}
+
+#[test]
+fn every_file_scipy_reads_gives_the_same_tree() {
+    let mut checked = 0;
+    let mut failures = Vec::new();
+    for (rel, expected) in fixture() {
+        let Some(vars) = expected.get("vars") else {
+            continue;
+        };
+        if CORRUPT.contains(&rel.as_str()) {
+            continue; // scipy replaces broken UTF-8; the issue asks for an error (tested below)
+        }
+        match parse(&rel) {
+            Ok(f) if &scipy_field_names(trees(&f)) == vars => {}
+            Ok(f) if scipy_lost_opaque_names(vars) => {
+                let t = trees(&f);
+                let all_opaque = t
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .all(|x| x[1]["class"] == "opaque");
+                if !all_opaque || t.as_array().unwrap().is_empty() {
+                    failures.push(format!("{rel}: expected only opaque variables, got {t}"));
+                }
+            }
+            Ok(f) => failures.push(format!(
+                "{rel}:\n  mocapfix {}\n  scipy    {vars}",
+                trees(&f)
+            )),
+            Err(e) => failures.push(format!("{rel}: {e}")),
+        }
+        checked += 1;
+    }
+    assert!(
+        failures.is_empty(),
+        "{} of {checked} files differ:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+    assert!(checked >= 130, "only {checked} files compared");
+}
+
+#[test]
+fn corrupt_files_are_errors() {
+    for rel in CORRUPT {
+        let e = parse(rel).expect_err(rel);
+        assert!(!e.to_string().is_empty(), "{rel}");
+    }
+}
+
+#[test]
+fn v73_files_are_recognised() {
+    for (rel, expected) in fixture() {
+        if expected
+            .get("scipy_error")
+            .is_some_and(|e| e.as_str().unwrap_or("").contains("HDF"))
+        {
+            assert!(is_v73(&rel), "{rel}");
+            assert_eq!(parse(&rel).unwrap_err(), MatError::Hdf5, "{rel}");
+        }
+    }
+}
+
+fn all_files() -> Vec<String> {
+    let mut out = Vec::new();
+    fn walk(dir: &Path, root: &Path, out: &mut Vec<String>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(&p, root, out);
+            } else if p.extension().is_some_and(|x| x == "mat" || x == "set") {
+                out.push(p.strip_prefix(root).unwrap().to_string_lossy().into_owned());
+            }
+        }
+    }
+    let root = mat_root();
+    walk(&root, &root, &mut out);
+    out.sort();
+    out
+}
+
+#[test]
+fn read_write_read_is_identical_for_every_level5_file() {
+    let mut byte_identical = 0;
+    let mut total = 0;
+    for rel in all_files() {
+        let Ok(f) = parse(&rel) else { continue };
+        if f.version == mocapfix::io::mat::Version::V4 {
+            continue;
+        }
+        let original = std::fs::read(mat_root().join(&rel)).unwrap();
+        // Unchanged: the bytes come back exactly.
+        assert_eq!(
+            f.to_bytes(Compression::LikeFile).unwrap(),
+            original,
+            "{rel}"
+        );
+        // Every variable encoded anew, compressed as before, and in the other way.
+        let mut fresh = f.clone();
+        fresh.mark_all_changed();
+        for compression in [Compression::LikeFile, Compression::None, Compression::Zlib] {
+            let bytes = fresh.to_bytes(compression).unwrap();
+            let back =
+                MatFile::parse(&bytes).unwrap_or_else(|e| panic!("{rel} {compression:?}: {e}"));
+            assert_eq!(back.vars.len(), f.vars.len(), "{rel}");
+            for (a, b) in f.vars.iter().zip(&back.vars) {
+                assert_eq!(
+                    a.array,
+                    b.array,
+                    "{rel} {compression:?}: variable {}",
+                    a.name()
+                );
+            }
+            if compression == Compression::LikeFile && !f.any_compressed() {
+                total += 1;
+                if bytes == original {
+                    byte_identical += 1;
+                }
+            }
+        }
+    }
+    eprintln!("{byte_identical} of {total} uncompressed files re-encode byte for byte");
+    assert!(total >= 40, "{total}");
+}
+
+#[test]
+fn truncated_and_damaged_files_never_panic() {
+    for rel in all_files() {
+        let b = std::fs::read(mat_root().join(&rel)).unwrap();
+        if b.len() > 100_000 {
+            continue;
+        }
+        let step = (b.len() / 97).max(1);
+        for n in (0..b.len()).step_by(step) {
+            let _ = MatFile::parse(&b[..n]);
+        }
+        let mut x: u32 = 0x9e3779b9;
+        for _ in 0..20 {
+            let mut d = b.clone();
+            for _ in 0..8 {
+                x = x.wrapping_mul(1664525).wrapping_add(1013904223);
+                let i = (x as usize >> 4) % d.len();
+                d[i] ^= (x >> 24) as u8 | 1;
+            }
+            let _ = MatFile::parse(&d);
+        }
+    }
+}
+
+#[test]
+#[ignore = "diagnostic: lists the uncompressed files whose re-encoding differs in bytes"]
+fn list_reencoding_differences() {
+    for rel in all_files() {
+        let Ok(mut f) = parse(&rel) else { continue };
+        if f.version != mocapfix::io::mat::Version::V6 {
+            continue;
+        }
+        let original = std::fs::read(mat_root().join(&rel)).unwrap();
+        f.mark_all_changed();
+        let bytes = f.to_bytes(Compression::LikeFile).unwrap();
+        if bytes != original {
+            let at = bytes
+                .iter()
+                .zip(&original)
+                .position(|(a, b)| a != b)
+                .unwrap_or(bytes.len().min(original.len()));
+            eprintln!(
+                "{rel}: {} vs {} bytes, first difference at {at}",
+                bytes.len(),
+                original.len()
+            );
+        }
+    }
+}
