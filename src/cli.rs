@@ -55,6 +55,9 @@ pub enum Command {
         /// Random seed: the same seed gives the same recording
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// For .set output: every EEG field a variable (struct, EEGLAB's default) or one EEG variable (eeg)
+        #[arg(long, default_value = "struct", value_parser = ["struct", "eeg"])]
+        set_layout: String,
     },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
@@ -78,6 +81,15 @@ pub struct LoadArgs {
     /// The file's sample rate, where it does not say or says wrong
     #[arg(long)]
     rate_hz: Option<f64>,
+    /// How EEGLAB phaseSpaceData is oriented, where its dims allow several readings:
+    /// t-3-m, t-m-3, m-3-t (3-D), c-t (channels x time) or t-c (time x channels)
+    #[arg(long, value_parser = parse_orientation)]
+    mocap_layout: Option<mocapfix::io::eeglab::Orientation>,
+}
+
+fn parse_orientation(s: &str) -> Result<mocapfix::io::eeglab::Orientation, String> {
+    mocapfix::io::eeglab::Orientation::parse(s)
+        .ok_or_else(|| format!("unknown layout \"{s}\" (t-3-m, t-m-3, m-3-t, c-t, t-c)"))
 }
 
 fn parse_units(s: &str) -> Result<LengthUnit, String> {
@@ -89,6 +101,8 @@ impl LoadArgs {
         let opts = LoadOptions {
             units: self.units,
             rate_hz: self.rate_hz,
+            markers: None,
+            mocap_layout: self.mocap_layout,
         };
         if let Some(r) = self.rate_hz
             && !(r.is_finite() && r > 0.0)
@@ -116,7 +130,8 @@ pub fn run(cli: Cli) -> Result<()> {
             output,
             seconds,
             seed,
-        }) => demo(&output, seconds, seed),
+            set_layout,
+        }) => demo(&output, seconds, seed, &set_layout),
         Some(Command::MatTree { file, json }) => mat_tree(&file, json),
     }
 }
@@ -295,7 +310,12 @@ fn convert(
     Ok(())
 }
 
-fn demo(output: &Path, seconds: f64, seed: u64) -> Result<()> {
+fn demo(output: &Path, seconds: f64, seed: u64, set_layout: &str) -> Result<()> {
+    let set_layout = if set_layout == "eeg" {
+        mocapfix::io::eeglab::SetLayout::EegVariable
+    } else {
+        mocapfix::io::eeglab::SetLayout::FieldsAsVariables
+    };
     if !(seconds.is_finite() && seconds > 0.0 && seconds <= 24.0 * 3600.0) {
         bail!("--seconds must be between 0 and 86400, got {seconds}");
     }
@@ -306,7 +326,7 @@ fn demo(output: &Path, seconds: f64, seed: u64) -> Result<()> {
     };
     let t0 = std::time::Instant::now();
     let demo = mocapfix::demo::generate(&cfg);
-    let written = mocapfix::demo::write(&demo, output)
+    let written = mocapfix::demo::write(&demo, output, set_layout)
         .with_context(|| format!("writing the demo to {}", output.display()))?;
     eprintln!(
         "wrote {} frames x {} markers ({:.0} s at {} Hz) in {:.1} s:",

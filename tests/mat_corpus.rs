@@ -234,29 +234,3 @@ fn truncated_and_damaged_files_never_panic() {
         }
     }
 }
-
-#[test]
-#[ignore = "diagnostic: lists the uncompressed files whose re-encoding differs in bytes"]
-fn list_reencoding_differences() {
-    for rel in all_files() {
-        let Ok(mut f) = parse(&rel) else { continue };
-        if f.version != mocapfix::io::mat::Version::V6 {
-            continue;
-        }
-        let original = std::fs::read(mat_root().join(&rel)).unwrap();
-        f.mark_all_changed();
-        let bytes = f.to_bytes(Compression::LikeFile).unwrap();
-        if bytes != original {
-            let at = bytes
-                .iter()
-                .zip(&original)
-                .position(|(a, b)| a != b)
-                .unwrap_or(bytes.len().min(original.len()));
-            eprintln!(
-                "{rel}: {} vs {} bytes, first difference at {at}",
-                bytes.len(),
-                original.len()
-            );
-        }
-    }
-}

@@ -13,6 +13,8 @@
 //! follow the gait phase, the pelvis height keeps the stance foot on the floor, and the hip
 //! swing amplitude is matched to the walking speed so the stance foot barely slides.
 
+use crate::io::eeglab::{self, SetLayout};
+use crate::io::mat::Array;
 use crate::io::{self, IoError, SaveOptions};
 use crate::model::{
     LengthUnit, MarkerIndex, Provenance, Recording, SignedAxis, SourceInfo, axes::Axis,
@@ -84,6 +86,8 @@ pub struct DemoEvents {
     pub dead_markers: Vec<usize>,
     pub gaps: Vec<GapEvent>,
     pub jumps: Vec<JumpEvent>,
+    /// What the person did: `("stop" | "reach", 0-based frame)`.
+    pub behaviour: Vec<(String, usize)>,
 }
 
 pub struct Demo {
@@ -435,8 +439,16 @@ pub fn generate(cfg: &DemoConfig) -> Demo {
     let mut truth_pos = Vec::with_capacity(frames * 32);
     let mut obs_pos = Vec::with_capacity(frames * 32);
     let mut markers = [Vector3::zeros(); 32];
-    for _ in 0..frames {
+    let mut behaviour = Vec::new();
+    for frame in 0..frames {
+        let (was_stopped, was_reaching) = (walker.stop_left_s > 0.0, walker.reach > 0.0);
         walker.step(dt, &mut rng);
+        if walker.stop_left_s > 0.0 && !was_stopped {
+            behaviour.push(("stop".to_owned(), frame));
+        }
+        if walker.reach > 0.0 && !was_reaching {
+            behaviour.push(("reach".to_owned(), frame));
+        }
         let wv = [
             wander[0].step(&mut rng),
             wander[1].step(&mut rng),
@@ -469,6 +481,7 @@ pub fn generate(cfg: &DemoConfig) -> Demo {
         rate_hz: rate,
         up: cfg.up.to_string(),
         dead_markers: cfg.dead_markers.iter().map(|m| m.one_based()).collect(),
+        behaviour,
         ..Default::default()
     };
     let gap_len = LogNormal::new((0.08 * rate).ln(), 1.3).unwrap_or_else(|_| unreachable!());
@@ -615,19 +628,105 @@ pub fn truth_paths(path: &Path) -> (PathBuf, PathBuf) {
     )
 }
 
-/// Writes the demo (in metres, as PhaseSpace records) and its truth sidecars.
-pub fn write(demo: &Demo, path: &Path) -> Result<Vec<PathBuf>, IoError> {
+/// Writes the demo (in metres, as PhaseSpace records) and its truth sidecars. A `.set` is a
+/// whole EEGLAB dataset in the given layout, with the PhaseSpace stream at
+/// `EEG.etc.audiomaze.phaseSpaceData`.
+pub fn write(demo: &Demo, path: &Path, set_layout: SetLayout) -> Result<Vec<PathBuf>, IoError> {
     let opts = SaveOptions {
         units: LengthUnit::Metres,
         backup: true,
     };
     let (truth_data, truth_json) = truth_paths(path);
-    io::save(&demo.recording, path, &opts)?;
-    io::save(&demo.truth, &truth_data, &opts)?;
+    if io::Format::from_path(path) == Some(io::Format::EeglabSet) {
+        write_set(demo, &demo.recording, path, set_layout)?;
+        write_set(demo, &demo.truth, &truth_data, set_layout)?;
+    } else {
+        io::save(&demo.recording, path, &opts)?;
+        io::save(&demo.truth, &truth_data, &opts)?;
+    }
     let json = serde_json::to_vec_pretty(&demo.events)
         .map_err(|e| IoError::format(&truth_json, e.to_string()))?;
     io::atomic::write_atomic(&truth_json, true, |w| w.write_all(&json))?;
     Ok(vec![path.to_owned(), truth_data, truth_json])
+}
+
+/// The PhaseSpace LSL stream's layout: float32 channels x time, per marker X, Y, Z in metres
+/// and Conf (1 seen, -1 not seen), then a trigger channel. Like the real suit, samples that
+/// were not seen still carry plausible coordinates (the true ones here); only Conf tells.
+pub fn phasespace_stream(demo: &Demo, rec: &Recording) -> Array {
+    let (t_n, m_n) = (rec.frames(), rec.markers());
+    let channels = 4 * m_n + 1;
+    let mut v = vec![0.0f32; channels * t_n];
+    let dead: Vec<usize> = demo.events.dead_markers.iter().map(|m| m - 1).collect();
+    let triggers: std::collections::HashSet<usize> =
+        demo.events.behaviour.iter().map(|b| b.1).collect();
+    for t in 0..t_n {
+        let col = &mut v[t * channels..(t + 1) * channels];
+        for m in 0..m_n {
+            let seen = rec.position_mm(t, MarkerIndex(m));
+            let xyz = match seen {
+                Some(p) => p,
+                None if dead.contains(&m) => [0.0; 3],
+                None => demo
+                    .truth
+                    .position_mm(t, MarkerIndex(m))
+                    .unwrap_or([0.0; 3]),
+            };
+            for k in 0..3 {
+                col[4 * m + k] = xyz[k] / 1000.0;
+            }
+            col[4 * m + 3] = if seen.is_some() { 1.0 } else { -1.0 };
+        }
+        col[4 * m_n] = if triggers.contains(&t) { 1.0 } else { 0.0 };
+    }
+    Array::single("", vec![channels, t_n], &v)
+}
+
+/// Four EEG-like channels (10 Hz alpha and slower waves over noise, microvolts).
+fn synthetic_eeg(frames: usize, rate_hz: f64, seed: u64) -> (Vec<f32>, Vec<String>) {
+    let labels: Vec<String> = ["Fz", "Cz", "Pz", "Oz"].map(String::from).to_vec();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xEE6);
+    let mut out = Vec::with_capacity(frames * labels.len());
+    let mut drift = [0.0f64; 4];
+    for t in 0..frames {
+        let s = t as f64 / rate_hz;
+        for (c, d) in drift.iter_mut().enumerate() {
+            let n: f64 = rng.sample(rand_distr::StandardNormal);
+            *d = 0.995 * *d + 0.5 * n;
+            let alpha = (8.0 + 4.0 * c as f64) * (TAU * 10.0 * s + c as f64).sin();
+            out.push((alpha + 6.0 * (TAU * 1.3 * s).sin() + *d + 2.0 * n) as f32);
+        }
+    }
+    (out, labels)
+}
+
+fn write_set(demo: &Demo, rec: &Recording, path: &Path, layout: SetLayout) -> Result<(), IoError> {
+    let (eeg, labels) = synthetic_eeg(rec.frames(), rec.rate_hz(), demo.events.seed);
+    let events: Vec<(String, f64)> = demo
+        .events
+        .behaviour
+        .iter()
+        .map(|(k, f)| (k.clone(), (*f + 1) as f64))
+        .collect();
+    let name = path
+        .file_name()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .into_owned();
+    let mat = eeglab::new_dataset(&eeglab::NewDataset {
+        setname: "mocapfix demo",
+        filename: &name,
+        srate_hz: rec.rate_hz(),
+        eeg_uv: &eeg,
+        channel_labels: &labels,
+        events: &events,
+        mocap: phasespace_stream(demo, rec),
+        layout,
+    });
+    let bytes = mat
+        .to_bytes(crate::io::mat::Compression::None)
+        .map_err(|e| IoError::format(path, e.to_string()))?;
+    io::atomic::write_atomic(path, true, |w| w.write_all(&bytes))
 }
 
 #[cfg(test)]

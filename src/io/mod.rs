@@ -7,6 +7,7 @@
 pub mod atomic;
 pub mod c3d;
 pub mod csv;
+pub mod eeglab;
 pub mod mat;
 pub mod trc;
 
@@ -54,6 +55,10 @@ pub struct LoadOptions {
     pub units: Option<LengthUnit>,
     /// Override the sample rate.
     pub rate_hz: Option<f64>,
+    /// The marker count, where the file's layout needs it (EEGLAB phaseSpaceData).
+    pub markers: Option<usize>,
+    /// How EEGLAB phaseSpaceData is oriented, where its dims allow several readings.
+    pub mocap_layout: Option<eeglab::Orientation>,
 }
 
 /// Options for writers.
@@ -83,7 +88,7 @@ pub enum Format {
     EeglabSet,
 }
 
-pub const READ_FORMATS: &str = ".c3d, .trc, .csv, .tsv";
+pub const READ_FORMATS: &str = ".set, .c3d, .trc, .csv, .tsv";
 pub const WRITE_FORMATS: &str = ".c3d, .trc, .csv, .tsv";
 
 impl Format {
@@ -105,12 +110,7 @@ pub fn load(path: &Path, opts: &LoadOptions) -> Result<Recording, IoError> {
         Some(Format::C3d) => c3d::read(path, opts)?,
         Some(Format::Trc) => trc::read(path, opts)?,
         Some(Format::Csv) => csv::read(path, opts)?,
-        Some(Format::EeglabSet) => {
-            return Err(IoError::format(
-                path,
-                "EEGLAB .set files are not supported yet (they arrive with the MAT codec); convert to C3D or CSV first",
-            ));
-        }
+        Some(Format::EeglabSet) => eeglab::SetFile::read(path)?.mocap(opts)?.recording,
         None => {
             return Err(IoError::UnknownType {
                 path: path.to_owned(),
@@ -179,9 +179,19 @@ pub fn open(
     opts: &LoadOptions,
     model: Option<MarkerModel>,
 ) -> Result<Opened, IoError> {
-    let rec = load(path, opts)?;
+    let is_set = Format::from_path(path) == Some(Format::EeglabSet);
+    // EEGLAB files carry AudioMaze data: without a model, the audiomaze32 suit.
+    let model = match model {
+        None if is_set => Some((MarkerModel::audiomaze32(), true)),
+        m => m.map(|m| (m, false)),
+    };
+    let mut opts = opts.clone();
+    if opts.markers.is_none() {
+        opts.markers = model.as_ref().map(|(m, _)| m.marker_count);
+    }
+    let rec = load(path, &opts)?;
     let (model, auto) = match model {
-        Some(m) => (Some(m), false),
+        Some((m, auto)) => (Some(m), auto),
         None => (auto_model(&rec), true),
     };
     let mut opened = bind(rec, model).map_err(|err| IoError::Model {
@@ -208,11 +218,23 @@ pub fn bind(rec: Recording, model: Option<MarkerModel>) -> Result<Opened, ModelE
             let binding = m.bind(&rec)?;
             let identity = binding.columns.len() == rec.markers()
                 && binding.columns.iter().enumerate().all(|(i, c)| c.0 == i);
-            if identity {
+            let mut rec = if identity {
                 rec
             } else {
                 rec.select_markers(&binding.columns)
+            };
+            // Files without marker names (numbered 1..M) take the model's labels.
+            if !binding.by_label
+                && let Some(labels) = &m.labels
+                && rec
+                    .labels()
+                    .iter()
+                    .enumerate()
+                    .all(|(i, l)| l.trim() == (i + 1).to_string())
+            {
+                rec.set_labels(labels.clone());
             }
+            rec
         }
         None => rec,
     };

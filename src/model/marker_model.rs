@@ -181,6 +181,11 @@ pub struct Params {
 }
 
 impl Params {
+    /// The parameters as TOML (the `[params]` tables of a model file, without the prefix).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
     fn validate(&self) -> Result<(), ModelError> {
         let bad = |entry: &str, problem: String| {
             Err(ModelError::Invalid {

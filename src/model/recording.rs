@@ -163,6 +163,13 @@ impl Recording {
         &self.labels
     }
 
+    /// Renames the markers; the count must stay the same (ignored otherwise).
+    pub fn set_labels(&mut self, labels: Vec<String>) {
+        if labels.len() == self.labels.len() {
+            self.labels = labels;
+        }
+    }
+
     pub fn label(&self, marker: MarkerIndex) -> &str {
         &self.labels[marker.0]
     }

@@ -433,6 +433,36 @@ impl Array {
         )
     }
 
+    /// A cell array (column-major cells).
+    pub fn cell(name: &str, dims: Vec<usize>, mut cells: Vec<Array>) -> Array {
+        for c in cells.iter_mut() {
+            c.name.clear();
+        }
+        Self::with(name, Class::Cell, dims, Kind::Cell(cells))
+    }
+
+    /// A struct array: `values` element-major (element 0's fields, then element 1's, ...).
+    pub fn struct_array(
+        name: &str,
+        dims: Vec<usize>,
+        fields: Vec<String>,
+        mut values: Vec<Array>,
+    ) -> Array {
+        for v in values.iter_mut() {
+            v.name.clear();
+        }
+        Self::with(
+            name,
+            Class::Struct,
+            dims,
+            Kind::Struct {
+                field_name_len: 0,
+                fields,
+                values,
+            },
+        )
+    }
+
     /// A 0 x 0 double (`[]`).
     pub fn empty(name: &str) -> Array {
         Self::double(name, vec![0, 0], &[])

@@ -121,6 +121,11 @@ impl Variable {
         self.raw.is_some()
     }
 
+    /// The variable's original bytes in the file, while it is unchanged.
+    pub fn raw_bytes(&self) -> Option<&[u8]> {
+        self.raw.as_ref().map(|r| r.bytes.as_slice())
+    }
+
     pub fn was_compressed(&self) -> bool {
         self.raw.as_ref().is_some_and(|r| r.compressed)
     }

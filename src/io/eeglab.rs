@@ -1,0 +1,897 @@
+//! EEGLAB datasets (.set, with data inside or in a .fdt beside it) and the motion-capture
+//! data they carry at `EEG.etc.audiomaze.phaseSpaceData`.
+//!
+//! Both layouts are read and written: one variable `EEG` (EEGLAB before 2021) or every field
+//! of EEG as its own top-level variable (`save -struct`, the default since 2021). Storing a
+//! correction adds `etc.audiomaze.phaseSpaceCorrected` (same layout and class as the input) and
+//! `etc.audiomaze.phaseSpaceCorrectionInfo`, and leaves every other variable byte for byte as
+//! it was (the MAT codec copies unchanged variables).
+//!
+//! The motion-capture array may be numeric `[T x 3 x M]` (MoBILAB), `[T x M x 3]`,
+//! `[M x 3 x T]`, or 2-D `[C x T]` / `[T x C]` with C = 3M (x, y, z per marker), 4M (x, y, z,
+//! Conf, as the PhaseSpace LSL stream) or 4M + 1 (a trailing trigger channel); or a struct
+//! holding such an array with optional `srate` and `labels` fields. The orientation follows
+//! from the marker count and the longest axis being time; where that leaves more than one
+//! reading, loading fails and lists them, and `--mocap-layout` picks one.
+
+use super::mat::{Array, Class, Data, Kind, MatFile};
+use super::{IoError, LoadOptions};
+use crate::model::stats::median_frame_extent;
+use crate::model::{LengthUnit, MarkerIndex, ProvenanceKind, Recording, SourceInfo};
+use std::path::{Path, PathBuf};
+
+/// How EEG's fields are stored in the file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SetLayout {
+    /// One variable `EEG` (EEGLAB before 2021).
+    EegVariable,
+    /// Each field of EEG a top-level variable (`save -struct`, EEGLAB's default since 2021).
+    FieldsAsVariables,
+}
+
+/// How the motion-capture array is oriented.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Orientation {
+    /// `[T x 3 x M]` (MoBILAB).
+    TimeXyzMarker,
+    /// `[T x M x 3]`.
+    TimeMarkerXyz,
+    /// `[M x 3 x T]`.
+    MarkerXyzTime,
+    /// `[C x T]`, channels x time.
+    ChannelsTime,
+    /// `[T x C]`, time x channels.
+    TimeChannels,
+}
+
+impl Orientation {
+    pub const ALL: [Orientation; 5] = [
+        Orientation::TimeXyzMarker,
+        Orientation::TimeMarkerXyz,
+        Orientation::MarkerXyzTime,
+        Orientation::ChannelsTime,
+        Orientation::TimeChannels,
+    ];
+
+    /// The name used by `--mocap-layout`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Orientation::TimeXyzMarker => "t-3-m",
+            Orientation::TimeMarkerXyz => "t-m-3",
+            Orientation::MarkerXyzTime => "m-3-t",
+            Orientation::ChannelsTime => "c-t",
+            Orientation::TimeChannels => "t-c",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Orientation> {
+        Orientation::ALL
+            .into_iter()
+            .find(|o| o.name().eq_ignore_ascii_case(s.trim()))
+    }
+}
+
+/// A reading of the motion-capture array: orientation, sizes and channel kinds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MocapLayout {
+    pub orientation: Orientation,
+    pub frames: usize,
+    pub markers: usize,
+    /// Channels per marker in 2-D layouts: 3 (x, y, z) or 4 (x, y, z, Conf).
+    pub per_marker: usize,
+    /// A trailing trigger channel (2-D layouts).
+    pub trigger: bool,
+}
+
+impl MocapLayout {
+    fn describe(&self, dims: &[usize]) -> String {
+        let dims = dims
+            .iter()
+            .map(|d| d.to_string())
+            .collect::<Vec<_>>()
+            .join("x");
+        let what = match self.orientation {
+            Orientation::TimeXyzMarker => "time x xyz x marker".to_owned(),
+            Orientation::TimeMarkerXyz => "time x marker x xyz".to_owned(),
+            Orientation::MarkerXyzTime => "marker x xyz x time".to_owned(),
+            Orientation::ChannelsTime | Orientation::TimeChannels => {
+                let ch = match (self.per_marker, self.trigger) {
+                    (3, _) => "x, y, z per marker",
+                    (_, false) => "x, y, z, Conf per marker",
+                    (_, true) => "x, y, z, Conf per marker and a trigger",
+                };
+                let o = if self.orientation == Orientation::ChannelsTime {
+                    "channels x time"
+                } else {
+                    "time x channels"
+                };
+                format!("{o} ({ch})")
+            }
+        };
+        format!(
+            "{} = {what}: {} frames of {} markers (dims {dims})",
+            self.orientation.name(),
+            self.frames,
+            self.markers
+        )
+    }
+
+    /// Index of (frame, marker, axis 0..3) in the column-major array; axis 3 is Conf.
+    fn index(&self, t: usize, m: usize, axis: usize) -> usize {
+        let (tn, mn) = (self.frames, self.markers);
+        match self.orientation {
+            Orientation::TimeXyzMarker => t + tn * (axis + 3 * m),
+            Orientation::TimeMarkerXyz => t + tn * (m + mn * axis),
+            Orientation::MarkerXyzTime => m + mn * (axis + 3 * t),
+            Orientation::ChannelsTime => m * self.per_marker + axis + self.channels() * t,
+            Orientation::TimeChannels => t + tn * (m * self.per_marker + axis),
+        }
+    }
+
+    fn channels(&self) -> usize {
+        self.markers * self.per_marker + self.trigger as usize
+    }
+}
+
+/// Every reading of an array of these dims, given the marker count if known, with time the
+/// longest axis.
+pub fn candidate_layouts(dims: &[usize], markers: Option<usize>) -> Vec<MocapLayout> {
+    let mut out = Vec::new();
+    let dims: Vec<usize> = {
+        // Trailing singleton dims carry nothing.
+        let mut d = dims.to_vec();
+        while d.len() > 2 && d.last() == Some(&1) {
+            d.pop();
+        }
+        d
+    };
+    let m_ok = |m: usize| m > 0 && markers.is_none_or(|k| k == m);
+    match *dims.as_slice() {
+        [a, b, c] => {
+            if b == 3 && m_ok(c) {
+                out.push((Orientation::TimeXyzMarker, a, c));
+            }
+            if c == 3 && m_ok(b) {
+                out.push((Orientation::TimeMarkerXyz, a, b));
+            }
+            if b == 3 && m_ok(a) {
+                out.push((Orientation::MarkerXyzTime, c, a));
+            }
+            out.into_iter()
+                .map(|(orientation, frames, m)| MocapLayout {
+                    orientation,
+                    frames,
+                    markers: m,
+                    per_marker: 3,
+                    trigger: false,
+                })
+                .filter(|l| l.frames >= a.max(b).max(c))
+                .collect()
+        }
+        [r, c] => {
+            let mut v = Vec::new();
+            for (orientation, channels, frames) in [
+                (Orientation::ChannelsTime, r, c),
+                (Orientation::TimeChannels, c, r),
+            ] {
+                if frames < channels {
+                    continue;
+                }
+                for (per, trig) in [(3usize, false), (4, false), (4, true)] {
+                    let rest = channels - trig as usize;
+                    if rest > 0 && rest.is_multiple_of(per) && m_ok(rest / per) {
+                        v.push(MocapLayout {
+                            orientation,
+                            frames,
+                            markers: rest / per,
+                            per_marker: per,
+                            trigger: trig,
+                        });
+                    }
+                }
+            }
+            v
+        }
+        _ => Vec::new(),
+    }
+}
+
+/// Decoded motion-capture data with what is needed to write a correction back alike.
+#[derive(Clone, Debug)]
+pub struct Mocap {
+    pub recording: Recording,
+    pub layout: MocapLayout,
+    /// The numeric array as found (for the class, dims and the Conf and trigger channels).
+    pub original: Array,
+    /// Where the numeric array sat: directly at phaseSpaceData, or in its field of that name.
+    pub data_field: Option<String>,
+}
+
+/// A parsed .set file.
+#[derive(Clone, Debug)]
+pub struct SetFile {
+    pub path: PathBuf,
+    pub mat: MatFile,
+    pub layout: SetLayout,
+}
+
+const AUDIOMAZE: &str = "audiomaze";
+const DATA_NAME: &str = "phaseSpaceData";
+const CORRECTED_NAME: &str = "phaseSpaceCorrected";
+const INFO_NAME: &str = "phaseSpaceCorrectionInfo";
+
+impl SetFile {
+    pub fn read(path: &Path) -> Result<SetFile, IoError> {
+        let bytes = super::read_bytes(path)?;
+        let mat = MatFile::parse(&bytes).map_err(|e| match e {
+            super::mat::MatError::Hdf5 => IoError::format(
+                path,
+                "a MAT v7.3 (HDF5) .set: reading these is not supported yet; save it from EEGLAB with option_saveversion6 = 1",
+            ),
+            e => IoError::format(path, e.to_string()),
+        })?;
+        let layout = if mat
+            .get("EEG")
+            .is_some_and(|a| a.class() == Some(Class::Struct))
+        {
+            SetLayout::EegVariable
+        } else if mat.get("srate").is_some()
+            || mat.get("etc").is_some()
+            || mat.get("data").is_some()
+        {
+            SetLayout::FieldsAsVariables
+        } else {
+            return Err(IoError::format(
+                path,
+                "not an EEGLAB dataset: no EEG variable and no srate/data/etc variables",
+            ));
+        };
+        Ok(SetFile {
+            path: path.to_owned(),
+            mat,
+            layout,
+        })
+    }
+
+    /// A field of EEG, in either layout.
+    pub fn field(&self, name: &str) -> Option<&Array> {
+        match self.layout {
+            SetLayout::EegVariable => self.mat.get("EEG")?.field(name),
+            SetLayout::FieldsAsVariables => self.mat.get(name),
+        }
+    }
+
+    fn scalar(&self, name: &str) -> Option<f64> {
+        self.field(name)?.to_f64()?.first().copied()
+    }
+
+    /// `EEG.etc.audiomaze.<name>`.
+    pub fn audiomaze(&self, name: &str) -> Option<&Array> {
+        self.field("etc")?.field(AUDIOMAZE)?.field(name)
+    }
+
+    /// The raw phaseSpaceData array (or struct).
+    pub fn mocap_array(&self) -> Option<&Array> {
+        self.audiomaze(DATA_NAME)
+    }
+
+    /// Decodes `etc.audiomaze.phaseSpaceData` into a recording in millimetres.
+    pub fn mocap(&self, opts: &LoadOptions) -> Result<Mocap, IoError> {
+        let err = |p: String| IoError::format(&self.path, p);
+        let found = self.mocap_array().ok_or_else(|| {
+            err("no motion-capture data: EEG.etc.audiomaze.phaseSpaceData is missing".into())
+        })?;
+        let (numeric, data_field, srate_field, labels) = if found.class() == Some(Class::Struct) {
+            let field = ["data", "positions", "pos", "xyz", "mocap"]
+                .into_iter()
+                .find(|f| {
+                    found
+                        .field(f)
+                        .is_some_and(|a| matches!(a.kind, Kind::Numeric { .. }))
+                })
+                .or_else(|| {
+                    found
+                        .fields()
+                        .iter()
+                        .filter(|f| {
+                            found
+                                .field(f)
+                                .is_some_and(|a| matches!(a.kind, Kind::Numeric { .. }))
+                        })
+                        .max_by_key(|f| found.field(f).map_or(0, |a| a.numel()))
+                        .map(String::as_str)
+                })
+                .ok_or_else(|| err("phaseSpaceData is a struct without a numeric array".into()))?;
+            let srate = ["srate", "rate", "sampleRate", "srate_hz"]
+                .into_iter()
+                .find_map(|f| found.field(f)?.to_f64()?.first().copied());
+            let labels = found.field("labels").and_then(labels_of);
+            (
+                found.field(field).unwrap_or(found),
+                Some(field.to_owned()),
+                srate,
+                labels,
+            )
+        } else {
+            (found, None, None, None)
+        };
+        let Kind::Numeric { real, .. } = &numeric.kind else {
+            return Err(err(format!(
+                "phaseSpaceData is a {} array, not numeric",
+                numeric.class_name()
+            )));
+        };
+        let markers_hint = opts.markers.or(labels.as_ref().map(Vec::len));
+        let mut candidates = candidate_layouts(&numeric.dims, markers_hint);
+        if let Some(o) = opts.mocap_layout {
+            candidates.retain(|c| c.orientation == o);
+        }
+        let layout = match candidates.as_slice() {
+            [one] => *one,
+            [] => {
+                return Err(err(format!(
+                    "phaseSpaceData has dims {} which fit no layout{}",
+                    numeric
+                        .dims
+                        .iter()
+                        .map(|d| d.to_string())
+                        .collect::<Vec<_>>()
+                        .join("x"),
+                    markers_hint.map_or(String::new(), |m| format!(" of {m} markers")),
+                )));
+            }
+            many => {
+                let list: Vec<String> = many.iter().map(|c| c.describe(&numeric.dims)).collect();
+                return Err(err(format!(
+                    "phaseSpaceData can be read in {} ways; pick one with --mocap-layout: {}",
+                    many.len(),
+                    list.join("; ")
+                )));
+            }
+        };
+        let values = real.to_f64();
+        let (t_n, m_n) = (layout.frames, layout.markers);
+        let mut raw = Vec::with_capacity(t_n * m_n);
+        for t in 0..t_n {
+            for m in 0..m_n {
+                let p = [0, 1, 2].map(|k| values[layout.index(t, m, k)]);
+                let conf_bad = layout.per_marker == 4 && values[layout.index(t, m, 3)] <= 0.0;
+                if conf_bad || p == [0.0; 3] || p.iter().any(|v| !v.is_finite()) {
+                    raw.push([f32::NAN; 3]);
+                } else {
+                    raw.push(p.map(|v| v as f32));
+                }
+            }
+        }
+        let mut warnings = Vec::new();
+        let units = match opts.units {
+            Some(u) => u,
+            None => {
+                let u = LengthUnit::guess_from_extent(median_frame_extent(&raw, m_n))
+                    .unwrap_or(LengthUnit::Metres);
+                warnings.push(format!(
+                    "units guessed as {u} from the body's size (override with --units)"
+                ));
+                u
+            }
+        };
+        let to_mm = units.mm_per_unit() as f32;
+        for p in raw.iter_mut() {
+            for v in p.iter_mut() {
+                *v *= to_mm;
+            }
+        }
+        let rate_hz = match opts.rate_hz.or(srate_field) {
+            Some(r) => r,
+            None => {
+                let pnts =
+                    self.scalar("pnts").unwrap_or(0.0) * self.scalar("trials").unwrap_or(1.0);
+                match self.scalar("srate") {
+                    Some(r) if pnts as usize == t_n => r,
+                    Some(r) => {
+                        return Err(err(format!(
+                            "no sample rate for phaseSpaceData: it has {t_n} frames but EEG has {pnts} points at {r} Hz; give --rate-hz"
+                        )));
+                    }
+                    None => {
+                        return Err(err(
+                            "no sample rate for phaseSpaceData; give --rate-hz".into()
+                        ));
+                    }
+                }
+            }
+        };
+        let labels = labels
+            .filter(|l| l.len() == m_n)
+            .unwrap_or_else(|| (1..=m_n).map(|i| i.to_string()).collect());
+        let mut source = SourceInfo::new("set", units);
+        source.units_guessed = opts.units.is_none();
+        source.warnings = warnings;
+        let recording = Recording::from_positions_mm(rate_hz, labels, raw, source)
+            .map_err(|e| err(e.to_string()))?;
+        Ok(Mocap {
+            recording,
+            layout,
+            original: numeric.clone(),
+            data_field,
+        })
+    }
+
+    /// Stores a corrected recording and its provenance as `etc.audiomaze.phaseSpaceCorrected`
+    /// (same layout, class and units as the input) and `etc.audiomaze.phaseSpaceCorrectionInfo`.
+    pub fn store_corrected(
+        &mut self,
+        mocap: &Mocap,
+        corrected: &Recording,
+        info: &CorrectionInfo,
+    ) -> Result<(), IoError> {
+        let path = self.path.clone();
+        let err = |p: String| IoError::format(&path, p);
+        let layout = mocap.layout;
+        if corrected.frames() != layout.frames || corrected.markers() != layout.markers {
+            return Err(err(format!(
+                "the corrected recording has {} frames of {} markers, phaseSpaceData {} of {}",
+                corrected.frames(),
+                corrected.markers(),
+                layout.frames,
+                layout.markers
+            )));
+        }
+        let Kind::Numeric { real, .. } = &mocap.original.kind else {
+            return Err(err("phaseSpaceData is not numeric".into()));
+        };
+        let mut values = real.to_f64();
+        let per_unit = 1.0 / mocap.recording.source.units.mm_per_unit();
+        for t in 0..layout.frames {
+            for m in 0..layout.markers {
+                let pr = corrected.provenance(t, MarkerIndex(m));
+                let p = corrected.position_mm(t, MarkerIndex(m));
+                for k in 0..3 {
+                    values[layout.index(t, m, k)] = p.map_or(f64::NAN, |p| p[k] as f64 * per_unit);
+                }
+                if layout.per_marker == 4 {
+                    let i = layout.index(t, m, 3);
+                    // Conf: measured samples keep theirs; filled ones say 1, missing ones -1.
+                    values[i] = match pr.kind() {
+                        ProvenanceKind::Measured => values[i],
+                        _ if pr.has_value() => 1.0,
+                        _ => -1.0,
+                    };
+                }
+            }
+        }
+        let data = match mocap.original.class() {
+            Some(Class::Double) => Data::from_f64(&values),
+            Some(Class::Single) => {
+                Data::from_f32(&values.iter().map(|&v| v as f32).collect::<Vec<_>>())
+            }
+            other => {
+                return Err(err(format!(
+                    "phaseSpaceData is {}; only single and double arrays can be stored",
+                    other.map_or("unknown", |c| c.name())
+                )));
+            }
+        };
+        let mut out = mocap.original.clone();
+        out.name.clear();
+        out.zero_byte_empty = false;
+        out.kind = Kind::Numeric {
+            real: data,
+            imag: None,
+        };
+        out.flags &= !0x0800;
+        // If the input was a struct holding the array, the output is a struct alike.
+        let stored = match (&mocap.data_field, self.mocap_array()) {
+            (Some(field), Some(orig)) if orig.class() == Some(Class::Struct) => {
+                let mut s = orig.clone();
+                s.set_field(field, out).map_err(|e| err(e.to_string()))?;
+                s
+            }
+            _ => out,
+        };
+        let info_array = info.to_array(corrected);
+        self.set_audiomaze(CORRECTED_NAME, stored)?;
+        self.set_audiomaze(INFO_NAME, info_array)
+    }
+
+    /// Sets `EEG.etc.audiomaze.<name>`, making `etc` and `audiomaze` structs where they are
+    /// missing or `[]`. The variable holding them counts as changed; nothing else does.
+    pub fn set_audiomaze(&mut self, name: &str, value: Array) -> Result<(), IoError> {
+        let path = self.path.clone();
+        let err = |p: &str| IoError::format(&path, p.to_owned());
+        let is_empty_placeholder = |a: &Array| a.class() != Some(Class::Struct) && a.numel() == 0;
+        let etc: &mut Array = match self.layout {
+            SetLayout::EegVariable => {
+                let eeg = self
+                    .mat
+                    .get_mut("EEG")
+                    .ok_or_else(|| err("no EEG variable"))?;
+                if eeg.field("etc").is_none_or(is_empty_placeholder) {
+                    eeg.set_field("etc", Array::struct_1x1("", vec![]))
+                        .map_err(|e| err(&e.to_string()))?;
+                }
+                eeg.field_mut("etc").ok_or_else(|| err("no EEG.etc"))?
+            }
+            SetLayout::FieldsAsVariables => {
+                if self.mat.get("etc").is_none_or(is_empty_placeholder) {
+                    self.mat.set(Array::struct_1x1("etc", vec![]));
+                }
+                self.mat
+                    .get_mut("etc")
+                    .ok_or_else(|| err("no etc variable"))?
+            }
+        };
+        if etc.class() != Some(Class::Struct) || etc.numel() != 1 {
+            return Err(err("EEG.etc is neither a 1x1 struct nor []"));
+        }
+        if etc.field(AUDIOMAZE).is_none_or(is_empty_placeholder) {
+            etc.set_field(AUDIOMAZE, Array::struct_1x1("", vec![]))
+                .map_err(|e| err(&e.to_string()))?;
+        }
+        let am = etc
+            .field_mut(AUDIOMAZE)
+            .ok_or_else(|| err("no EEG.etc.audiomaze"))?;
+        if am.class() != Some(Class::Struct) || am.numel() != 1 {
+            return Err(err("EEG.etc.audiomaze is not a 1x1 struct"));
+        }
+        am.set_field(name, value).map_err(|e| err(&e.to_string()))
+    }
+
+    /// The .fdt file EEG.data names, if the data lives outside the .set.
+    pub fn fdt_name(&self) -> Option<String> {
+        let d = self.field("data")?;
+        if d.class() == Some(Class::Char) {
+            d.to_text().filter(|s| !s.trim().is_empty())
+        } else {
+            None
+        }
+    }
+
+    /// Writes the dataset to `path` atomically (keeping `path.bak` if it existed and `backup`),
+    /// with changed variables encoded and the others copied. When the data lives in a .fdt and
+    /// `path` is in another folder, the .fdt is copied beside it.
+    pub fn write(&self, path: &Path, backup: bool) -> Result<(), IoError> {
+        let bytes = self
+            .mat
+            .to_bytes(super::mat::Compression::LikeFile)
+            .map_err(|e| IoError::format(path, e.to_string()))?;
+        if let Some(fdt) = self.fdt_name() {
+            let from = self.path.with_file_name(&fdt);
+            let to = path.with_file_name(&fdt);
+            let same_dir = from.parent().and_then(|p| p.canonicalize().ok())
+                == to.parent().and_then(|p| p.canonicalize().ok());
+            if !same_dir {
+                if !from.exists() {
+                    return Err(IoError::format(
+                        &from,
+                        "the .fdt data file this dataset names is missing",
+                    ));
+                }
+                if to.exists() {
+                    let same = std::fs::metadata(&from).map(|m| m.len()).ok()
+                        == std::fs::metadata(&to).map(|m| m.len()).ok()
+                        && super::read_bytes(&from)? == super::read_bytes(&to)?;
+                    if !same {
+                        return Err(IoError::format(
+                            &to,
+                            "a different .fdt of this name is already there; not overwritten",
+                        ));
+                    }
+                } else {
+                    let data = super::read_bytes(&from)?;
+                    super::atomic::write_atomic(&to, false, |w| w.write_all(&data))?;
+                }
+            }
+        }
+        super::atomic::write_atomic(path, backup, |w| w.write_all(&bytes))
+    }
+}
+
+fn labels_of(a: &Array) -> Option<Vec<String>> {
+    match &a.kind {
+        Kind::Cell(cells) => cells.iter().map(Array::to_text).collect(),
+        Kind::Char { .. } => a
+            .to_text()
+            .map(|t| t.lines().map(|l| l.trim().to_owned()).collect()),
+        _ => None,
+    }
+}
+
+/// What a correction did, stored beside it for MATLAB users.
+#[derive(Clone, Debug)]
+pub struct CorrectionInfo {
+    /// The marker model, as TOML.
+    pub model_toml: String,
+    /// The stage parameters, as TOML.
+    pub params_toml: String,
+    /// Stages run, in order.
+    pub stages: Vec<String>,
+}
+
+impl CorrectionInfo {
+    fn to_array(&self, rec: &Recording) -> Array {
+        let (t, m) = (rec.frames(), rec.markers());
+        // uint8 [T x M], column-major: marker by marker.
+        let mut codes = vec![0u8; t * m];
+        let mut counts = [0usize; 5];
+        for f in 0..t {
+            for (k, p) in rec.frame_provenance(f).iter().enumerate() {
+                codes[f + t * k] = p.code();
+                counts[match p.kind() {
+                    ProvenanceKind::Measured => 0,
+                    ProvenanceKind::Missing => 1,
+                    ProvenanceKind::Filled(_) => 2,
+                    ProvenanceKind::Replaced(_) => 3,
+                    ProvenanceKind::Removed(_) => 4,
+                }] += 1;
+            }
+        }
+        let count = |n: usize| Array::double("", vec![1, 1], &[n as f64]);
+        let summary = Array::struct_1x1(
+            "",
+            vec![
+                ("measured".into(), count(counts[0])),
+                ("missing".into(), count(counts[1])),
+                ("filled".into(), count(counts[2])),
+                ("replaced".into(), count(counts[3])),
+                ("removed".into(), count(counts[4])),
+            ],
+        );
+        let legend = "0 missing, 1 measured, 16+s filled by stage s, 32+s replaced by stage s, 48+s removed by stage s; stages: 1 rigid within block, 2 rigid between blocks, 3 rigid across subjects, 4 spline, 5 pose interpolation, 6 distance outlier, 7 same posture, 8 pca, 9 learned";
+        Array::struct_1x1(
+            "",
+            vec![
+                (
+                    "mocapfixVersion".into(),
+                    Array::text("", env!("CARGO_PKG_VERSION")),
+                ),
+                ("date".into(), Array::text("", &utc_now_iso8601())),
+                ("stages".into(), Array::text("", &self.stages.join(","))),
+                ("model".into(), Array::text("", &self.model_toml)),
+                ("parameters".into(), Array::text("", &self.params_toml)),
+                ("provenance".into(), Array::uint8("", vec![t, m], &codes)),
+                ("provenanceLegend".into(), Array::text("", legend)),
+                ("counts".into(), summary),
+            ],
+        )
+    }
+}
+
+/// The current time as `YYYY-MM-DDTHH:MM:SSZ`. (A date string is all that is needed here,
+/// not worth a date-time crate: days to civil date after Howard Hinnant's algorithm.)
+pub fn utc_now_iso8601() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs() as i64);
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + (month <= 2) as i64;
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60
+    )
+}
+
+/// What a new dataset holds (the demo writes these).
+pub struct NewDataset<'a> {
+    pub setname: &'a str,
+    pub filename: &'a str,
+    pub srate_hz: f64,
+    /// EEG samples, `nbchan x pnts` column-major (channel fastest), in microvolts.
+    pub eeg_uv: &'a [f32],
+    pub channel_labels: &'a [String],
+    /// `(type, latency in samples, 1-based)`.
+    pub events: &'a [(String, f64)],
+    /// Stored as `etc.audiomaze.phaseSpaceData`.
+    pub mocap: Array,
+    pub layout: SetLayout,
+}
+
+/// Builds an EEGLAB dataset with data inside the .set (one-file mode), the fields in the
+/// order `pop_saveset` writes them.
+pub fn new_dataset(d: &NewDataset) -> MatFile {
+    let nbchan = d.channel_labels.len().max(1);
+    let pnts = d.eeg_uv.len() / nbchan;
+    let num = |v: f64| Array::double("", vec![1, 1], &[v]);
+    let empty = || Array::empty("");
+    let text = |t: &str| Array::text("", t);
+    let times: Vec<f64> = (0..pnts).map(|i| i as f64 * 1000.0 / d.srate_hz).collect();
+    let chan_fields: Vec<String> = [
+        "labels", "type", "theta", "radius", "X", "Y", "Z", "urchan", "ref",
+    ]
+    .map(String::from)
+    .to_vec();
+    let mut chan_values = Vec::new();
+    for (i, l) in d.channel_labels.iter().enumerate() {
+        chan_values.extend([
+            text(l),
+            text("EEG"),
+            empty(),
+            empty(),
+            empty(),
+            empty(),
+            empty(),
+            num((i + 1) as f64),
+            text(""),
+        ]);
+    }
+    let event_fields: Vec<String> = ["type", "latency", "urevent"].map(String::from).to_vec();
+    let mut event_values = Vec::new();
+    let mut urevent_values = Vec::new();
+    for (i, (t, lat)) in d.events.iter().enumerate() {
+        event_values.extend([text(t), num(*lat), num((i + 1) as f64)]);
+        urevent_values.extend([text(t), num(*lat)]);
+    }
+    let n_ev = d.events.len();
+    let etc = Array::struct_1x1(
+        "",
+        vec![
+            ("eeglabvers".into(), text("2024.2")),
+            (
+                AUDIOMAZE.into(),
+                Array::struct_1x1("", vec![(DATA_NAME.into(), d.mocap.clone())]),
+            ),
+        ],
+    );
+    let fields: Vec<(&str, Array)> = vec![
+        ("setname", text(d.setname)),
+        ("filename", text(d.filename)),
+        ("filepath", text("")),
+        ("subject", text("")),
+        ("group", text("")),
+        ("condition", text("")),
+        ("session", empty()),
+        (
+            "comments",
+            text("Synthetic AudioMaze-like recording written by mocapfix demo"),
+        ),
+        ("nbchan", num(nbchan as f64)),
+        ("trials", num(1.0)),
+        ("pnts", num(pnts as f64)),
+        ("srate", num(d.srate_hz)),
+        ("xmin", num(0.0)),
+        ("xmax", num((pnts.max(1) - 1) as f64 / d.srate_hz)),
+        ("times", Array::double("", vec![1, pnts], &times)),
+        ("data", Array::single("", vec![nbchan, pnts], d.eeg_uv)),
+        ("icaact", empty()),
+        ("icawinv", empty()),
+        ("icasphere", empty()),
+        ("icaweights", empty()),
+        ("icachansind", empty()),
+        (
+            "chanlocs",
+            Array::struct_array(
+                "",
+                vec![1, d.channel_labels.len()],
+                chan_fields,
+                chan_values,
+            ),
+        ),
+        ("urchanlocs", empty()),
+        (
+            "chaninfo",
+            Array::struct_1x1(
+                "",
+                vec![("plotrad".into(), empty()), ("nosedir".into(), text("+X"))],
+            ),
+        ),
+        ("ref", text("common")),
+        (
+            "event",
+            Array::struct_array("", vec![1, n_ev], event_fields, event_values),
+        ),
+        (
+            "urevent",
+            Array::struct_array(
+                "",
+                vec![1, n_ev],
+                ["type", "latency"].map(String::from).to_vec(),
+                urevent_values,
+            ),
+        ),
+        ("eventdescription", Array::cell("", vec![0, 0], vec![])),
+        ("epoch", empty()),
+        ("epochdescription", Array::cell("", vec![0, 0], vec![])),
+        (
+            "reject",
+            Array::struct_1x1("", vec![("rejmanual".into(), empty())]),
+        ),
+        ("stats", Array::struct_1x1("", vec![("jp".into(), empty())])),
+        ("specdata", empty()),
+        ("specicaact", empty()),
+        ("splinefile", text("")),
+        ("icasplinefile", text("")),
+        ("dipfit", empty()),
+        ("history", text("")),
+        ("saved", text("yes")),
+        ("etc", etc),
+        ("datfile", text("")),
+    ];
+    let mut mat = MatFile::new_v5(super::mat::Endian::Little);
+    match d.layout {
+        SetLayout::EegVariable => {
+            let eeg = Array::struct_1x1(
+                "EEG",
+                fields.into_iter().map(|(n, a)| (n.to_owned(), a)).collect(),
+            );
+            mat.set(eeg);
+        }
+        SetLayout::FieldsAsVariables => {
+            for (n, mut a) in fields {
+                a.name = n.to_owned();
+                mat.set(a);
+            }
+        }
+    }
+    mat
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layouts_from_dims_and_marker_count() {
+        let c = candidate_layouts(&[129, 4800], Some(32));
+        assert_eq!(c.len(), 1);
+        assert_eq!(
+            (c[0].orientation, c[0].per_marker, c[0].trigger),
+            (Orientation::ChannelsTime, 4, true)
+        );
+        // Without a marker count 129 channels read as 43 x 3 or 32 x 4 + trigger.
+        assert_eq!(candidate_layouts(&[129, 4800], None).len(), 2);
+        let c = candidate_layouts(&[4800, 3, 32], Some(32));
+        assert_eq!(c.len(), 1);
+        assert_eq!(c[0].orientation, Orientation::TimeXyzMarker);
+        let c = candidate_layouts(&[32, 3, 4800], Some(32));
+        assert_eq!(c[0].orientation, Orientation::MarkerXyzTime);
+        let c = candidate_layouts(&[4800, 32, 3], None);
+        assert_eq!(c.len(), 1);
+        assert_eq!(c[0].orientation, Orientation::TimeMarkerXyz);
+        let c = candidate_layouts(&[4800, 96], Some(32));
+        assert_eq!(
+            (c[0].orientation, c[0].per_marker),
+            (Orientation::TimeChannels, 3)
+        );
+        // Time is the longest axis: a 3 x 3 x 3 block is nothing.
+        assert!(candidate_layouts(&[96, 10], Some(32)).is_empty());
+    }
+
+    #[test]
+    fn index_matches_column_major_layouts() {
+        let l = MocapLayout {
+            orientation: Orientation::ChannelsTime,
+            frames: 10,
+            markers: 2,
+            per_marker: 4,
+            trigger: true,
+        };
+        assert_eq!(l.index(0, 0, 0), 0);
+        assert_eq!(l.index(0, 1, 3), 7);
+        assert_eq!(l.index(1, 0, 0), 9);
+        let l = MocapLayout {
+            orientation: Orientation::TimeXyzMarker,
+            frames: 10,
+            markers: 2,
+            per_marker: 3,
+            trigger: false,
+        };
+        assert_eq!(l.index(3, 1, 2), 3 + 10 * (2 + 3));
+    }
+
+    #[test]
+    fn date_format() {
+        let d = utc_now_iso8601();
+        assert_eq!(d.len(), 20, "{d}");
+        assert!(d.starts_with("20") && d.ends_with('Z'));
+    }
+}

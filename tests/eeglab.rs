@@ -1,0 +1,411 @@
+//! EEGLAB datasets: the demo's .set in both layouts, real EEGLAB files, storing a correction
+//! without touching anything else, and (with Octave, from .ci/run) a real MATLAB-compatible
+//! client reading the result.
+
+use mocapfix::demo::{Demo, DemoConfig, generate};
+use mocapfix::io::eeglab::{CorrectionInfo, SetFile, SetLayout};
+use mocapfix::io::mat::{Class, MatFile};
+use mocapfix::io::{self, LoadOptions};
+use mocapfix::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+mod common;
+
+fn demo(seconds: f64) -> Demo {
+    generate(&DemoConfig {
+        seconds,
+        ..Default::default()
+    })
+}
+
+fn write_demo(dir: &Path, name: &str, layout: SetLayout, d: &Demo) -> PathBuf {
+    let p = dir.join(name);
+    mocapfix::demo::write(d, &p, layout).unwrap();
+    p
+}
+
+fn opts() -> LoadOptions {
+    LoadOptions {
+        markers: Some(32),
+        ..Default::default()
+    }
+}
+
+/// A correction to store: some missing samples filled with the truth, as a stage would.
+fn corrected(d: &Demo, rec: &Recording) -> (Recording, usize) {
+    let mut c = rec.clone();
+    let mut filled = 0;
+    for f in (0..rec.frames()).step_by(7) {
+        for m in [0usize, 15, 24] {
+            if !c.is_valid(f, MarkerIndex(m)) {
+                let p = d.truth.position_mm(f, MarkerIndex(m)).unwrap();
+                c.set(f, MarkerIndex(m), p, Provenance::filled(Stage::Spline));
+                filled += 1;
+            }
+        }
+    }
+    (c, filled)
+}
+
+fn info() -> CorrectionInfo {
+    let model = MarkerModel::audiomaze32();
+    CorrectionInfo {
+        model_toml: model.to_toml(),
+        params_toml: model.params.to_toml(),
+        stages: vec!["spline".into()],
+    }
+}
+
+#[test]
+fn demo_set_reads_back_as_the_demo_in_both_layouts() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = demo(8.0);
+    for (layout, name) in [
+        (SetLayout::FieldsAsVariables, "s.set"),
+        (SetLayout::EegVariable, "e.set"),
+    ] {
+        let path = write_demo(dir.path(), name, layout, &d);
+        let set = SetFile::read(&path).unwrap();
+        assert_eq!(set.layout, layout);
+        let mocap = set.mocap(&opts()).unwrap();
+        let rec = &mocap.recording;
+        assert_eq!(
+            (rec.frames(), rec.markers(), rec.rate_hz()),
+            (8 * 480, 32, 480.0),
+            "{name}"
+        );
+        for f in 0..rec.frames() {
+            for m in 0..32 {
+                let (a, b) = (
+                    d.recording.position_mm(f, MarkerIndex(m)),
+                    rec.position_mm(f, MarkerIndex(m)),
+                );
+                assert_eq!(
+                    a.is_some(),
+                    b.is_some(),
+                    "{name}: validity at {f},{m} (Conf decides)"
+                );
+                if let (Some(a), Some(b)) = (a, b) {
+                    for k in 0..3 {
+                        assert!((a[k] - b[k]).abs() < 1e-3, "{name}: {a:?} {b:?}");
+                    }
+                }
+            }
+        }
+        // io::open applies the audiomaze32 model to .set files by default.
+        let opened = io::open(&path, &LoadOptions::default(), None).unwrap();
+        assert_eq!(opened.model.unwrap().name, "audiomaze32");
+        assert_eq!(opened.recording.labels()[21], "RKnee");
+    }
+}
+
+#[test]
+fn ambiguous_layout_is_an_error_listing_the_readings() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_demo(
+        dir.path(),
+        "a.set",
+        SetLayout::FieldsAsVariables,
+        &demo(2.0),
+    );
+    let set = SetFile::read(&path).unwrap();
+    let e = set.mocap(&LoadOptions::default()).unwrap_err().to_string();
+    assert!(
+        e.contains("a.set") && e.contains("--mocap-layout") && e.contains("c-t"),
+        "{e}"
+    );
+    assert!(e.contains("43 markers") && e.contains("32 markers"), "{e}");
+}
+
+#[test]
+fn storing_changes_only_the_audiomaze_struct() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = demo(6.0);
+    for (layout, name) in [
+        (SetLayout::FieldsAsVariables, "s.set"),
+        (SetLayout::EegVariable, "e.set"),
+    ] {
+        let path = write_demo(dir.path(), name, layout, &d);
+        let original = MatFile::parse(&std::fs::read(&path).unwrap()).unwrap();
+        let mut set = SetFile::read(&path).unwrap();
+        let mocap = set.mocap(&opts()).unwrap();
+        let (c, filled) = corrected(&d, &mocap.recording);
+        assert!(filled > 10);
+        set.store_corrected(&mocap, &c, &info()).unwrap();
+        let out = dir.path().join(format!("out_{name}"));
+        set.write(&out, true).unwrap();
+
+        let back = MatFile::parse(&std::fs::read(&out).unwrap()).unwrap();
+        match layout {
+            SetLayout::FieldsAsVariables => {
+                assert_eq!(back.vars.len(), original.vars.len());
+                for (a, b) in original.vars.iter().zip(&back.vars) {
+                    assert_eq!(a.name(), b.name());
+                    if a.name() != "etc" {
+                        assert_eq!(
+                            a.raw_bytes(),
+                            b.raw_bytes(),
+                            "{name}: {} must be byte-identical",
+                            a.name()
+                        );
+                    }
+                }
+            }
+            SetLayout::EegVariable => {
+                let (a, b) = (original.get("EEG").unwrap(), back.get("EEG").unwrap());
+                assert_eq!(a.fields(), b.fields());
+                for f in a.fields() {
+                    if f != "etc" {
+                        assert_eq!(a.field(f), b.field(f), "{name}: EEG.{f}");
+                    }
+                }
+            }
+        }
+        let set2 = SetFile::read(&out).unwrap();
+        let data = set2.audiomaze("phaseSpaceData").unwrap();
+        let corr = set2.audiomaze("phaseSpaceCorrected").unwrap();
+        assert_eq!(
+            (corr.class(), &corr.dims),
+            (Some(Class::Single), &data.dims),
+            "{name}"
+        );
+        assert_eq!(
+            data,
+            set.mocap_array().unwrap(),
+            "{name}: phaseSpaceData untouched"
+        );
+        // The corrected values: filled samples carry the truth and Conf 1.
+        let v = corr.to_f64().unwrap();
+        let channels = corr.dims[0];
+        let mut checked = 0;
+        for f in (0..c.frames()).step_by(7) {
+            for m in [0usize, 15, 24] {
+                if c.provenance(f, MarkerIndex(m)) == Provenance::filled(Stage::Spline) {
+                    let p = d.truth.position_mm(f, MarkerIndex(m)).unwrap();
+                    for k in 0..3 {
+                        assert!((v[f * channels + 4 * m + k] * 1000.0 - p[k] as f64).abs() < 1e-2);
+                    }
+                    assert_eq!(v[f * channels + 4 * m + 3], 1.0);
+                    checked += 1;
+                }
+            }
+        }
+        assert_eq!(checked, filled);
+        // The dead knee stays missing: NaN with Conf -1.
+        assert!(v[4 * 21].is_nan() && v[4 * 21 + 3] == -1.0);
+        let info = set2.audiomaze("phaseSpaceCorrectionInfo").unwrap();
+        let prov = info.field("provenance").unwrap();
+        assert_eq!(
+            (prov.class(), prov.dims.clone()),
+            (Some(Class::UInt8), vec![c.frames(), 32])
+        );
+        let codes = prov.to_f64().unwrap();
+        assert_eq!(
+            codes.iter().filter(|&&x| x == 20.0).count(),
+            filled,
+            "code 16 + spline(4)"
+        );
+        let counts = info.field("counts").unwrap();
+        assert_eq!(
+            counts.field("filled").unwrap().to_f64().unwrap(),
+            vec![filled as f64]
+        );
+        assert!(
+            info.field("model")
+                .unwrap()
+                .to_text()
+                .unwrap()
+                .contains("audiomaze32")
+        );
+        // Reading the stored file as a recording gives the original data, not the correction.
+        let again = set2.mocap(&opts()).unwrap();
+        assert_eq!(
+            again.recording.positions_mm().len(),
+            mocap.recording.positions_mm().len()
+        );
+    }
+}
+
+#[test]
+fn in_place_keeps_a_backup_of_the_original() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = demo(3.0);
+    let path = write_demo(dir.path(), "p.set", SetLayout::FieldsAsVariables, &d);
+    let before = std::fs::read(&path).unwrap();
+    let mut set = SetFile::read(&path).unwrap();
+    let mocap = set.mocap(&opts()).unwrap();
+    let (c, _) = corrected(&d, &mocap.recording);
+    set.store_corrected(&mocap, &c, &info()).unwrap();
+    set.write(&path, true).unwrap();
+    assert_eq!(std::fs::read(dir.path().join("p.set.bak")).unwrap(), before);
+    assert!(
+        SetFile::read(&path)
+            .unwrap()
+            .audiomaze("phaseSpaceCorrected")
+            .is_some()
+    );
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(!names.iter().any(|n| n.ends_with(".tmp")), "{names:?}");
+}
+
+/// Real EEGLAB files get motion-capture data added, then a correction stored: everything the
+/// file had before survives, and a .fdt is copied when the output goes elsewhere.
+fn real_file_round(rel: &str, dir: &Path) -> (PathBuf, PathBuf, usize) {
+    let src = common::shared_data(rel);
+    let set0 = SetFile::read(&src).unwrap();
+    let pnts = set0.field("pnts").unwrap().to_f64().unwrap()[0] as usize
+        * set0.field("trials").unwrap().to_f64().unwrap()[0] as usize;
+    let srate = set0.field("srate").unwrap().to_f64().unwrap()[0];
+    let d = generate(&DemoConfig {
+        seconds: pnts as f64 / 480.0,
+        ..Default::default()
+    });
+    let stream = mocapfix::demo::phasespace_stream(&d, &d.recording);
+    assert_eq!(stream.dims[1], pnts, "{rel}");
+    let mut with_mocap = set0.clone();
+    with_mocap.set_audiomaze("phaseSpaceData", stream).unwrap();
+    let stem = Path::new(rel)
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .into_owned();
+    let orig = dir.join(format!("orig_{stem}"));
+    with_mocap.write(&orig, false).unwrap();
+
+    let mut set = SetFile::read(&orig).unwrap();
+    let mocap = set.mocap(&opts()).unwrap();
+    assert_eq!(
+        mocap.recording.rate_hz(),
+        srate,
+        "{rel}: the rate comes from EEG.srate"
+    );
+    let (c, _) = corrected(&d, &mocap.recording);
+    set.store_corrected(&mocap, &c, &info()).unwrap();
+    let sub = dir.join("out");
+    std::fs::create_dir_all(&sub).unwrap();
+    let out = sub.join(&stem);
+    set.write(&out, true).unwrap();
+    if let Some(fdt) = set.fdt_name() {
+        assert_eq!(
+            std::fs::read(src.with_file_name(&fdt)).unwrap(),
+            std::fs::read(sub.join(&fdt)).unwrap(),
+            "{rel}: the .fdt is copied beside the output"
+        );
+    }
+    (orig, out, pnts)
+}
+
+const REAL_SETS: [&str; 3] = [
+    "mat/eeglab/eeglab_data.set",
+    "mat/eeglab/eeglab_data_numerical_events.set",
+    "mat/eeglab/sub-S1_ses-01_task-Experiment_run-01_eeg.set",
+];
+
+#[test]
+fn real_eeglab_files_keep_every_field() {
+    let dir = tempfile::tempdir().unwrap();
+    for rel in REAL_SETS {
+        let src = MatFile::parse(&std::fs::read(common::shared_data(rel)).unwrap()).unwrap();
+        let (orig, out, _) = real_file_round(rel, dir.path());
+        let back = MatFile::parse(&std::fs::read(&out).unwrap()).unwrap();
+        let o = MatFile::parse(&std::fs::read(&orig).unwrap()).unwrap();
+        // Every variable but the one holding etc is byte-identical to the original file's.
+        for v in &src.vars {
+            let b = back.vars.iter().find(|x| x.name() == v.name()).unwrap();
+            if v.name() != "etc" && v.name() != "EEG" {
+                assert_eq!(v.raw_bytes(), b.raw_bytes(), "{rel}: {}", v.name());
+            }
+        }
+        if let (Some(a), Some(b)) = (src.get("EEG"), back.get("EEG")) {
+            for f in a.fields() {
+                if f != "etc" {
+                    assert_eq!(a.field(f), b.field(f), "{rel}: EEG.{f}");
+                }
+            }
+        }
+        assert_eq!(o.vars.len(), back.vars.len(), "{rel}");
+    }
+}
+
+#[test]
+#[ignore = "needs GNU Octave (octave-cli); .ci/run installs it and runs this"]
+fn octave_loads_what_mocapfix_stores() {
+    let dir = tempfile::tempdir().unwrap();
+    let script_dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/oracle");
+    let check = |orig: &Path, out: &Path, t: usize| {
+        let cmd = format!(
+            "addpath('{}'); octave_check_set('{}', '{}', {t}, 32)",
+            script_dir.display(),
+            orig.display(),
+            out.display()
+        );
+        let o = Command::new("octave-cli")
+            .args(["--no-gui", "--quiet", "--eval", &cmd])
+            .output()
+            .expect("octave-cli must be installed for this test");
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(
+            o.status.success() && text.contains("OK"),
+            "{}: {text}",
+            out.display()
+        );
+    };
+    // The demo, both layouts, written to a new file and in place.
+    let d = demo(4.0);
+    for (layout, name) in [
+        (SetLayout::FieldsAsVariables, "s.set"),
+        (SetLayout::EegVariable, "e.set"),
+    ] {
+        let path = write_demo(dir.path(), name, layout, &d);
+        let pristine = dir.path().join(format!("pristine_{name}"));
+        std::fs::copy(&path, &pristine).unwrap();
+        let mut set = SetFile::read(&path).unwrap();
+        let mocap = set.mocap(&opts()).unwrap();
+        let (c, _) = corrected(&d, &mocap.recording);
+        set.store_corrected(&mocap, &c, &info()).unwrap();
+        let out = dir.path().join(format!("out_{name}"));
+        set.write(&out, true).unwrap();
+        check(&pristine, &out, c.frames());
+        set.write(&path, true).unwrap();
+        check(&pristine, &path, c.frames());
+    }
+    // Real EEGLAB files with motion capture added.
+    for rel in REAL_SETS {
+        let (orig, out, t) = real_file_round(rel, dir.path());
+        check(&orig, &out, t);
+    }
+}
+
+#[test]
+fn info_on_a_set_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_demo(
+        dir.path(),
+        "i.set",
+        SetLayout::FieldsAsVariables,
+        &demo(2.0),
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_mocapfix"))
+        .arg("info")
+        .arg(&path)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frames"], 960);
+    assert_eq!(v["dead_markers"], serde_json::json!([22]));
+    assert_eq!(v["format"], "set");
+}
