@@ -723,10 +723,10 @@ fn write_set(demo: &Demo, rec: &Recording, path: &Path, layout: SetLayout) -> Re
         mocap: phasespace_stream(demo, rec),
         layout,
     });
-    let bytes = mat
-        .to_bytes(crate::io::mat::Compression::None)
-        .map_err(|e| IoError::format(path, e.to_string()))?;
-    io::atomic::write_atomic(path, true, |w| w.write_all(&bytes))
+    io::atomic::write_atomic(path, true, |w| {
+        mat.write_to(crate::io::mat::Compression::None, w)
+            .map_err(std::io::Error::other)
+    })
 }
 
 #[cfg(test)]

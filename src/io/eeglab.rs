@@ -17,7 +17,7 @@
 use super::mat::{Array, Class, Data, Kind, MatFile};
 use super::{IoError, LoadOptions};
 use crate::model::stats::median_frame_extent;
-use crate::model::{LengthUnit, MarkerIndex, ProvenanceKind, Recording, SourceInfo};
+use crate::model::{LengthUnit, ProvenanceKind, Recording, SourceInfo};
 use std::path::{Path, PathBuf};
 
 /// How EEG's fields are stored in the file.
@@ -223,7 +223,7 @@ const INFO_NAME: &str = "phaseSpaceCorrectionInfo";
 impl SetFile {
     pub fn read(path: &Path) -> Result<SetFile, IoError> {
         let bytes = super::read_bytes(path)?;
-        let mat = MatFile::parse(&bytes).map_err(|e| match e {
+        let mat = MatFile::parse_owned(bytes).map_err(|e| match e {
             super::mat::MatError::Hdf5 => IoError::format(
                 path,
                 "a MAT v7.3 (HDF5) .set: reading these is not supported yet; save it from EEGLAB with option_saveversion6 = 1",
@@ -349,7 +349,7 @@ impl SetFile {
                 )));
             }
         };
-        let values = real.to_f64();
+        let values = real.to_f32();
         let (t_n, m_n) = (layout.frames, layout.markers);
         let mut raw = Vec::with_capacity(t_n * m_n);
         for t in 0..t_n {
@@ -359,7 +359,7 @@ impl SetFile {
                 if conf_bad || p == [0.0; 3] || p.iter().any(|v| !v.is_finite()) {
                     raw.push([f32::NAN; 3]);
                 } else {
-                    raw.push(p.map(|v| v as f32));
+                    raw.push(p);
                 }
             }
         }
@@ -440,30 +440,47 @@ impl SetFile {
         let Kind::Numeric { real, .. } = &mocap.original.kind else {
             return Err(err("phaseSpaceData is not numeric".into()));
         };
-        let mut values = real.to_f64();
-        let per_unit = 1.0 / mocap.recording.source.units.mm_per_unit();
-        for t in 0..layout.frames {
-            for m in 0..layout.markers {
-                let pr = corrected.provenance(t, MarkerIndex(m));
-                let p = corrected.position_mm(t, MarkerIndex(m));
-                for k in 0..3 {
-                    values[layout.index(t, m, k)] = p.map_or(f64::NAN, |p| p[k] as f64 * per_unit);
-                }
-                if layout.per_marker == 4 {
-                    let i = layout.index(t, m, 3);
-                    // Conf: measured samples keep theirs; filled ones say 1, missing ones -1.
-                    values[i] = match pr.kind() {
-                        ProvenanceKind::Measured => values[i],
-                        _ if pr.has_value() => 1.0,
-                        _ => -1.0,
-                    };
+        fn fill<T: Copy>(
+            values: &mut [T],
+            layout: &MocapLayout,
+            corrected: &Recording,
+            per_unit: f64,
+            from_f64: impl Fn(f64) -> T,
+        ) {
+            for t in 0..layout.frames {
+                let pos = corrected.frame_mm(t);
+                let prov = corrected.frame_provenance(t);
+                for m in 0..layout.markers {
+                    let pr = prov[m];
+                    for k in 0..3 {
+                        values[layout.index(t, m, k)] = from_f64(if pr.has_value() {
+                            pos[m][k] as f64 * per_unit
+                        } else {
+                            f64::NAN
+                        });
+                    }
+                    if layout.per_marker == 4 {
+                        // Conf: measured samples keep theirs; filled ones say 1, missing ones -1.
+                        match pr.kind() {
+                            ProvenanceKind::Measured => {}
+                            _ if pr.has_value() => values[layout.index(t, m, 3)] = from_f64(1.0),
+                            _ => values[layout.index(t, m, 3)] = from_f64(-1.0),
+                        }
+                    }
                 }
             }
         }
+        let per_unit = 1.0 / mocap.recording.source.units.mm_per_unit();
         let data = match mocap.original.class() {
-            Some(Class::Double) => Data::from_f64(&values),
+            Some(Class::Double) => {
+                let mut v = real.to_f64();
+                fill(&mut v, &layout, corrected, per_unit, |x| x);
+                Data::from_f64(&v)
+            }
             Some(Class::Single) => {
-                Data::from_f32(&values.iter().map(|&v| v as f32).collect::<Vec<_>>())
+                let mut v = real.to_f32();
+                fill(&mut v, &layout, corrected, per_unit, |x| x as f32);
+                Data::from_f32(&v)
             }
             other => {
                 return Err(err(format!(
@@ -551,10 +568,6 @@ impl SetFile {
     /// with changed variables encoded and the others copied. When the data lives in a .fdt and
     /// `path` is in another folder, the .fdt is copied beside it.
     pub fn write(&self, path: &Path, backup: bool) -> Result<(), IoError> {
-        let bytes = self
-            .mat
-            .to_bytes(super::mat::Compression::LikeFile)
-            .map_err(|e| IoError::format(path, e.to_string()))?;
         if let Some(fdt) = self.fdt_name() {
             let from = self.path.with_file_name(&fdt);
             let to = path.with_file_name(&fdt);
@@ -583,7 +596,11 @@ impl SetFile {
                 }
             }
         }
-        super::atomic::write_atomic(path, backup, |w| w.write_all(&bytes))
+        super::atomic::write_atomic(path, backup, |w| {
+            self.mat
+                .write_to(super::mat::Compression::LikeFile, w)
+                .map_err(std::io::Error::other)
+        })
     }
 }
 

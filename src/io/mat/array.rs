@@ -1,6 +1,7 @@
 //! MAT level 5 arrays, keeping how they were stored.
 
 use super::MatError;
+use bytes::Bytes;
 
 /// MATLAB array classes (the class byte of the array flags).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -176,7 +177,8 @@ impl MiType {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Data {
     pub mi: MiType,
-    pub le_bytes: Vec<u8>,
+    /// Shared with the file's buffer where the file is little-endian (no copy on reading).
+    pub le_bytes: Bytes,
 }
 
 macro_rules! from_vec {
@@ -184,7 +186,12 @@ macro_rules! from_vec {
         pub fn $name(values: &[$t]) -> Data {
             Data {
                 mi: $mi,
-                le_bytes: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                le_bytes: Bytes::from(
+                    values
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect::<Vec<u8>>(),
+                ),
             }
         }
     };
@@ -200,7 +207,7 @@ impl Data {
     pub fn from_u8(values: &[u8]) -> Data {
         Data {
             mi: MiType::UInt8,
-            le_bytes: values.to_vec(),
+            le_bytes: Bytes::copy_from_slice(values),
         }
     }
 
@@ -235,6 +242,18 @@ impl Data {
             Int64 => conv!(i64, 8),
             UInt64 => conv!(u64, 8),
             Matrix | Compressed => Vec::new(),
+        }
+    }
+
+    /// Every element as f32 (single data without conversion; other types through f64).
+    pub fn to_f32(&self) -> Vec<f32> {
+        match self.mi {
+            MiType::Single => self
+                .le_bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            _ => self.to_f64().into_iter().map(|v| v as f32).collect(),
         }
     }
 
@@ -297,7 +316,7 @@ pub enum Kind {
     /// Function handles and opaque objects: the element's contents after the array flags,
     /// kept byte for byte in the file's byte order.
     Raw {
-        contents: Vec<u8>,
+        contents: Bytes,
         big_endian: bool,
     },
 }

@@ -33,6 +33,8 @@ pub enum MatError {
     Corrupt { context: String, problem: String },
     #[error("{0}")]
     Unsupported(String),
+    #[error("writing: {0}")]
+    Io(String),
 }
 
 impl MatError {
@@ -103,7 +105,7 @@ pub struct Variable {
 
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct RawVar {
-    pub bytes: Vec<u8>,
+    pub bytes: bytes::Bytes,
     pub compressed: bool,
 }
 
@@ -123,7 +125,7 @@ impl Variable {
 
     /// The variable's original bytes in the file, while it is unchanged.
     pub fn raw_bytes(&self) -> Option<&[u8]> {
-        self.raw.as_ref().map(|r| r.bytes.as_slice())
+        self.raw.as_ref().map(|r| &r.bytes[..])
     }
 
     pub fn was_compressed(&self) -> bool {
@@ -136,12 +138,22 @@ impl MatFile {
     pub fn parse(bytes: &[u8]) -> Result<MatFile, MatError> {
         match detect_version(bytes) {
             Some(Version::V73) => Err(MatError::Hdf5),
-            Some(Version::V6) | Some(Version::V7) => v5::parse(bytes),
+            Some(Version::V6) | Some(Version::V7) => {
+                v5::parse(bytes::Bytes::copy_from_slice(bytes))
+            }
             Some(Version::V4) => v4::parse(bytes),
             None => Err(MatError::NotMat(format!(
                 "{} bytes, neither a level 5 header nor a level 4 matrix",
                 bytes.len()
             ))),
+        }
+    }
+
+    /// Parses a MAT file from an owned buffer; level 5 arrays then share it (no copy).
+    pub fn parse_owned(bytes: Vec<u8>) -> Result<MatFile, MatError> {
+        match detect_version(&bytes) {
+            Some(Version::V6) | Some(Version::V7) => v5::parse(bytes::Bytes::from(bytes)),
+            _ => Self::parse(&bytes),
         }
     }
 
@@ -158,7 +170,19 @@ impl MatFile {
     /// Encodes the file. Unchanged variables are copied as their original bytes; changed ones
     /// are encoded in the file's byte order, compressed as `compression` says.
     pub fn to_bytes(&self, compression: Compression) -> Result<Vec<u8>, MatError> {
-        v5::encode(self, compression)
+        let mut out = Vec::new();
+        v5::write_file(self, compression, &mut out)?;
+        Ok(out)
+    }
+
+    /// Writes the file to `w` as [`MatFile::to_bytes`] encodes it, without building it in
+    /// memory first.
+    pub fn write_to(
+        &self,
+        compression: Compression,
+        w: &mut dyn std::io::Write,
+    ) -> Result<(), MatError> {
+        v5::write_file(self, compression, w)
     }
 
     pub fn get(&self, name: &str) -> Option<&Array> {

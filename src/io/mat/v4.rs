@@ -124,7 +124,10 @@ pub(crate) fn parse(b: &[u8]) -> Result<MatFile, MatError> {
                     c.reverse();
                 }
             }
-            Data { mi, le_bytes: le }
+            Data {
+                mi,
+                le_bytes: le.into(),
+            }
         };
         let real = read(data_start);
         let imag = h.imag.then(|| read(data_start + part));

@@ -8,6 +8,7 @@
 
 use super::array::{Array, Class, Data, Kind, MiType, decode_chars, dims_text};
 use super::{MatError, MatFile, RawVar, Variable, Version};
+use bytes::Bytes;
 use std::io::{Read, Write};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -120,7 +121,7 @@ fn to_le(data: &[u8], size: usize, e: Endian) -> Vec<u8> {
     }
 }
 
-fn data_of(el: &Element, e: Endian, ctx: &str) -> Result<Data, MatError> {
+fn data_of(buf: &Bytes, el: &Element, e: Endian, ctx: &str) -> Result<Data, MatError> {
     let mi = MiType::from_u32(el.mi)
         .filter(|m| !matches!(m, MiType::Matrix | MiType::Compressed))
         .ok_or_else(|| MatError::corrupt(ctx, format!("unknown data type {}", el.mi)))?;
@@ -134,10 +135,11 @@ fn data_of(el: &Element, e: Endian, ctx: &str) -> Result<Data, MatError> {
             ),
         ));
     }
-    Ok(Data {
-        mi,
-        le_bytes: to_le(el.data, mi.size(), e),
-    })
+    let le_bytes = match e {
+        Endian::Little => buf.slice_ref(el.data),
+        Endian::Big => Bytes::from(to_le(el.data, mi.size(), e)),
+    };
+    Ok(Data { mi, le_bytes })
 }
 
 pub(crate) fn new_header(endian: Endian) -> [u8; 128] {
@@ -163,7 +165,8 @@ pub(crate) fn new_header(endian: Endian) -> [u8; 128] {
     h
 }
 
-pub(crate) fn parse(bytes: &[u8]) -> Result<MatFile, MatError> {
+pub(crate) fn parse(file: Bytes) -> Result<MatFile, MatError> {
+    let bytes: &[u8] = &file;
     if bytes.len() < 128 {
         return Err(MatError::NotMat("shorter than the 128-byte header".into()));
     }
@@ -189,7 +192,7 @@ pub(crate) fn parse(bytes: &[u8]) -> Result<MatFile, MatError> {
         let el = read_element(bytes, pos, bytes.len(), endian, &ctx)?;
         let (array, compressed) = match MiType::from_u32(el.mi) {
             Some(MiType::Compressed) => {
-                let inner = inflate(el.data, &ctx)?;
+                let inner = Bytes::from(inflate(el.data, &ctx)?);
                 let iel = read_element(&inner, 0, inner.len(), endian, &ctx)?;
                 if iel.mi != MiType::Matrix as u32 {
                     return Err(MatError::corrupt(
@@ -203,9 +206,9 @@ pub(crate) fn parse(bytes: &[u8]) -> Result<MatFile, MatError> {
                         "data after the matrix in a compressed element",
                     ));
                 }
-                (parse_array(iel.data, endian, &ctx, 0)?, true)
+                (parse_array(&inner, iel.data, endian, &ctx, 0)?, true)
             }
-            Some(MiType::Matrix) => (parse_array(el.data, endian, &ctx, 0)?, false),
+            Some(MiType::Matrix) => (parse_array(&file, el.data, endian, &ctx, 0)?, false),
             _ => {
                 return Err(MatError::corrupt(
                     &ctx,
@@ -219,7 +222,7 @@ pub(crate) fn parse(bytes: &[u8]) -> Result<MatFile, MatError> {
         vars.push(Variable {
             array,
             raw: Some(RawVar {
-                bytes: bytes[pos..el.next].to_vec(),
+                bytes: file.slice(pos..el.next),
                 compressed,
             }),
         });
@@ -309,7 +312,14 @@ fn name_of(el: &Element, e: Endian, ctx: &str) -> Result<String, MatError> {
     }
 }
 
-fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, MatError> {
+/// Parses the contents `c` of a miMATRIX; `c` lies inside `buf`, which the arrays share.
+fn parse_array(
+    buf: &Bytes,
+    c: &[u8],
+    e: Endian,
+    ctx: &str,
+    depth: usize,
+) -> Result<Array, MatError> {
     if depth > MAX_DEPTH {
         return Err(MatError::corrupt(ctx, "arrays nested too deeply"));
     }
@@ -333,7 +343,7 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
         .ok_or_else(|| MatError::corrupt(ctx, format!("unknown array class {}", flags & 0xff)))?;
 
     if matches!(class, Class::Opaque | Class::Function) {
-        let contents = c[s.pos..].to_vec();
+        let contents = buf.slice_ref(&c[s.pos..]);
         // Opaque objects have no dims: name first. Function handles: dims, then name.
         let (name, dims) = if class == Class::Opaque {
             (name_of(&s.next(ctx, "name")?, e, ctx)?, vec![1, 1])
@@ -380,7 +390,7 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
         | Class::UInt32
         | Class::Int64
         | Class::UInt64 => {
-            let real = data_of(&s.next(ctx, "real part")?, e, ctx)?;
+            let real = data_of(buf, &s.next(ctx, "real part")?, e, ctx)?;
             if real.len() != numel {
                 return Err(MatError::corrupt(
                     ctx,
@@ -388,7 +398,7 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
                 ));
             }
             let imag = if complex {
-                let im = data_of(&s.next(ctx, "imaginary part")?, e, ctx)?;
+                let im = data_of(buf, &s.next(ctx, "imaginary part")?, e, ctx)?;
                 if im.len() != numel {
                     return Err(MatError::corrupt(
                         ctx,
@@ -405,10 +415,10 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
             let data = if s.at_end() && numel == 0 {
                 Data {
                     mi: MiType::UInt16,
-                    le_bytes: Vec::new(),
+                    le_bytes: Bytes::new(),
                 }
             } else {
-                data_of(&s.next(ctx, "text")?, e, ctx)?
+                data_of(buf, &s.next(ctx, "text")?, e, ctx)?
             };
             // Text must decode (broken UTF-8 is damage). Its length is not checked against
             // the dims: MATLAB writes 1x1 chars with no data, which read as a blank.
@@ -426,6 +436,7 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
                     ));
                 }
                 cells.push(parse_array(
+                    buf,
                     el.data,
                     e,
                     &format!("{ctx}{{{}}}", i + 1),
@@ -441,7 +452,7 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
                 String::new()
             };
             let len_el = s.next(ctx, "field name length")?;
-            let len_data = data_of(&len_el, e, ctx)?;
+            let len_data = data_of(buf, &len_el, e, ctx)?;
             let field_name_len = *len_data
                 .to_i64()
                 .first()
@@ -484,7 +495,7 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
                 } else {
                     format!("{ctx}({}).{fname}", i / fields.len() + 1)
                 };
-                values.push(parse_array(el.data, e, &sub, depth + 1)?);
+                values.push(parse_array(buf, el.data, e, &sub, depth + 1)?);
             }
             if class == Class::Object {
                 Kind::Object {
@@ -502,17 +513,20 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
             }
         }
         Class::Sparse => {
-            let ir = data_of(&s.next(ctx, "row indices")?, e, ctx)?;
-            let jc = data_of(&s.next(ctx, "column starts")?, e, ctx)?;
+            let ir = data_of(buf, &s.next(ctx, "row indices")?, e, ctx)?;
+            let jc = data_of(buf, &s.next(ctx, "column starts")?, e, ctx)?;
             let values = s.next(ctx, "values")?;
             // MATLAB writes logical sparse values as one byte each under a miDOUBLE tag.
             let real = if flags & 0x0200 != 0 && values.data.len() % 8 != 0 {
-                Data::from_u8(values.data)
+                Data {
+                    mi: MiType::UInt8,
+                    le_bytes: buf.slice_ref(values.data),
+                }
             } else {
-                data_of(&values, e, ctx)?
+                data_of(buf, &values, e, ctx)?
             };
             let imag = if complex {
-                Some(data_of(&s.next(ctx, "imaginary values")?, e, ctx)?)
+                Some(data_of(buf, &s.next(ctx, "imaginary values")?, e, ctx)?)
             } else {
                 None
             };
@@ -544,18 +558,23 @@ fn parse_array(c: &[u8], e: Endian, ctx: &str, depth: usize) -> Result<Array, Ma
 }
 
 fn dims_of(el: &Element, e: Endian, ctx: &str) -> Result<Vec<usize>, MatError> {
-    let d = data_of(el, e, ctx)?;
-    if !matches!(d.mi, MiType::Int32 | MiType::UInt32) {
+    if !matches!(
+        MiType::from_u32(el.mi),
+        Some(MiType::Int32) | Some(MiType::UInt32)
+    ) {
         return Err(MatError::corrupt(
             ctx,
-            format!("dims stored as {}", d.mi.name()),
+            format!("dims stored as data type {}", el.mi),
         ));
     }
+    if !el.data.len().is_multiple_of(4) {
+        return Err(MatError::corrupt(ctx, "dims are not whole 32-bit numbers"));
+    }
     // miUINT32 dims are tolerated (some writers use them) unless they read as negative.
-    let v: Vec<i64> = d
-        .le_bytes
+    let v: Vec<i64> = el
+        .data
         .chunks_exact(4)
-        .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64)
+        .map(|c| u32_of(c, e) as i32 as i64)
         .collect();
     if v.len() < 2 {
         return Err(MatError::corrupt(ctx, "fewer than 2 dims"));
@@ -567,149 +586,237 @@ fn dims_of(el: &Element, e: Endian, ctx: &str) -> Result<Vec<usize>, MatError> {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Encoding
+// Encoding. Lengths are computed first so that arrays stream straight to the writer, however
+// large and deeply nested, without building each level in memory.
 
-fn push_element(out: &mut Vec<u8>, mi: MiType, le_bytes: &[u8], e: Endian) {
+fn io_err(e: std::io::Error) -> MatError {
+    MatError::Io(e.to_string())
+}
+
+/// Bytes a data element of `n` bytes takes, tag and padding included.
+fn element_len(n: usize) -> usize {
+    if (1..=4).contains(&n) { 8 } else { 8 + pad8(n) }
+}
+
+fn write_element(
+    w: &mut dyn Write,
+    mi: MiType,
+    le_bytes: &[u8],
+    e: Endian,
+) -> Result<(), MatError> {
+    let converted;
     let bytes = match e {
-        Endian::Little => std::borrow::Cow::Borrowed(le_bytes),
-        Endian::Big => std::borrow::Cow::Owned(to_le(le_bytes, mi.size(), Endian::Big)),
+        Endian::Little => le_bytes,
+        Endian::Big => {
+            converted = to_le(le_bytes, mi.size(), Endian::Big);
+            &converted
+        }
     };
     let n = bytes.len();
+    let zeros = [0u8; 8];
     if (1..=4).contains(&n) {
-        out.extend_from_slice(&put_u32(((n as u32) << 16) | mi as u32, e));
-        out.extend_from_slice(&bytes);
-        out.resize(out.len() + 4 - n, 0);
+        w.write_all(&put_u32(((n as u32) << 16) | mi as u32, e))
+            .map_err(io_err)?;
+        w.write_all(bytes).map_err(io_err)?;
+        w.write_all(&zeros[..4 - n]).map_err(io_err)
     } else {
-        out.extend_from_slice(&put_u32(mi as u32, e));
-        out.extend_from_slice(&put_u32(n as u32, e));
-        out.extend_from_slice(&bytes);
-        out.resize(out.len() + pad8(n) - n, 0);
+        w.write_all(&put_u32(mi as u32, e)).map_err(io_err)?;
+        w.write_all(&put_u32(n as u32, e)).map_err(io_err)?;
+        w.write_all(bytes).map_err(io_err)?;
+        w.write_all(&zeros[..pad8(n) - n]).map_err(io_err)
     }
 }
 
-fn push_data(out: &mut Vec<u8>, d: &Data, e: Endian) {
-    push_element(out, d.mi, &d.le_bytes, e);
-}
-
-fn push_name(out: &mut Vec<u8>, name: &str, e: Endian) {
-    let mi = if name.is_ascii() {
+fn name_type(name: &str) -> MiType {
+    if name.is_ascii() {
         MiType::Int8
     } else {
         MiType::Utf8
-    };
-    push_element(out, mi, name.as_bytes(), e);
-}
-
-/// Encodes one array as a complete miMATRIX element (tag included).
-pub(crate) fn encode_matrix(a: &Array, e: Endian) -> Result<Vec<u8>, MatError> {
-    let mut c = Vec::new();
-    let empty_double = a.class() == Some(Class::Double)
-        && a.dims.iter().all(|&d| d == 0)
-        && matches!(&a.kind, Kind::Numeric { real, imag: None } if real.is_empty());
-    if !(a.zero_byte_empty && empty_double) {
-        let mut flags = Vec::with_capacity(8);
-        flags.extend_from_slice(&a.flags.to_le_bytes());
-        flags.extend_from_slice(&a.nzmax.to_le_bytes());
-        push_element(&mut c, MiType::UInt32, &flags, e);
-        if let Kind::Raw {
-            contents,
-            big_endian,
-        } = &a.kind
-        {
-            if *big_endian != (e == Endian::Big) {
-                return Err(MatError::Unsupported(format!(
-                    "{}: a function handle or opaque object cannot change byte order",
-                    a.name
-                )));
-            }
-            c.extend_from_slice(contents);
-        } else {
-            let dims: Vec<u8> = a
-                .dims
-                .iter()
-                .flat_map(|&d| (d.min(i32::MAX as usize) as i32).to_le_bytes())
-                .collect();
-            push_element(&mut c, MiType::Int32, &dims, e);
-            push_name(&mut c, &a.name, e);
-            encode_kind(&mut c, a, e)?;
-        }
     }
-    let mut out = Vec::with_capacity(c.len() + 8);
-    out.extend_from_slice(&put_u32(MiType::Matrix as u32, e));
-    out.extend_from_slice(&put_u32(c.len() as u32, e));
-    out.extend_from_slice(&c);
-    Ok(out)
 }
 
-fn encode_kind(c: &mut Vec<u8>, a: &Array, e: Endian) -> Result<(), MatError> {
+fn is_zero_byte_empty(a: &Array) -> bool {
+    a.zero_byte_empty
+        && a.class() == Some(Class::Double)
+        && a.dims.iter().all(|&d| d == 0)
+        && matches!(&a.kind, Kind::Numeric { real, imag: None } if real.is_empty())
+}
+
+/// The field name length a struct is written with: as read when it still fits, else
+/// MATLAB's 32 (or longer for longer names).
+fn field_name_len(stored: u32, fields: &[String]) -> u32 {
+    let longest = fields.iter().map(|f| f.len()).max().unwrap_or(0) as u32;
+    if stored > longest {
+        stored
+    } else {
+        (longest + 1).max(32)
+    }
+}
+
+/// Bytes of a whole miMATRIX element for `a`, tag included.
+fn matrix_len(a: &Array) -> usize {
+    if is_zero_byte_empty(a) {
+        return 8;
+    }
+    let mut n = 16; // array flags
+    if let Kind::Raw { contents, .. } = &a.kind {
+        return 8 + n + contents.len();
+    }
+    n += element_len(4 * a.dims.len()) + element_len(a.name.len());
+    let fields_len = |stored: u32, fields: &[String], values: &[Array]| {
+        let len = field_name_len(stored, fields) as usize;
+        element_len(4)
+            + element_len(len * fields.len())
+            + values.iter().map(matrix_len).sum::<usize>()
+    };
+    n += match &a.kind {
+        Kind::Numeric { real, imag } => {
+            element_len(real.le_bytes.len())
+                + imag.as_ref().map_or(0, |d| element_len(d.le_bytes.len()))
+        }
+        Kind::Char { data } => element_len(data.le_bytes.len()),
+        Kind::Cell(cells) => cells.iter().map(matrix_len).sum(),
+        Kind::Struct {
+            field_name_len,
+            fields,
+            values,
+        } => fields_len(*field_name_len, fields, values),
+        Kind::Object {
+            class_name,
+            field_name_len,
+            fields,
+            values,
+        } => element_len(class_name.len()) + fields_len(*field_name_len, fields, values),
+        Kind::Sparse { ir, jc, real, imag } => {
+            element_len(ir.le_bytes.len())
+                + element_len(jc.le_bytes.len())
+                + element_len(real.le_bytes.len())
+                + imag.as_ref().map_or(0, |d| element_len(d.le_bytes.len()))
+        }
+        Kind::Raw { .. } => 0,
+    };
+    8 + n
+}
+
+/// Writes one array as a complete miMATRIX element (tag included).
+pub(crate) fn write_matrix(w: &mut dyn Write, a: &Array, e: Endian) -> Result<(), MatError> {
+    let total = matrix_len(a);
+    if total - 8 > u32::MAX as usize {
+        return Err(MatError::Unsupported(format!(
+            "{} is over 4 GB, more than a level 5 MAT file can hold (MATLAB saves such data as -v7.3)",
+            if a.name.is_empty() {
+                "an array"
+            } else {
+                &a.name
+            }
+        )));
+    }
+    w.write_all(&put_u32(MiType::Matrix as u32, e))
+        .map_err(io_err)?;
+    w.write_all(&put_u32((total - 8) as u32, e))
+        .map_err(io_err)?;
+    if is_zero_byte_empty(a) {
+        return Ok(());
+    }
+    let mut flags = [0u8; 8];
+    flags[..4].copy_from_slice(&a.flags.to_le_bytes());
+    flags[4..].copy_from_slice(&a.nzmax.to_le_bytes());
+    write_element(w, MiType::UInt32, &flags, e)?;
+    if let Kind::Raw {
+        contents,
+        big_endian,
+    } = &a.kind
+    {
+        if *big_endian != (e == Endian::Big) {
+            return Err(MatError::Unsupported(format!(
+                "{}: a function handle or opaque object cannot change byte order",
+                a.name
+            )));
+        }
+        return w.write_all(contents).map_err(io_err);
+    }
+    let dims: Vec<u8> = a
+        .dims
+        .iter()
+        .flat_map(|&d| (d.min(i32::MAX as usize) as i32).to_le_bytes())
+        .collect();
+    write_element(w, MiType::Int32, &dims, e)?;
+    write_element(w, name_type(&a.name), a.name.as_bytes(), e)?;
     match &a.kind {
         Kind::Numeric { real, imag } => {
-            push_data(c, real, e);
+            write_element(w, real.mi, &real.le_bytes, e)?;
             if let Some(im) = imag {
-                push_data(c, im, e);
+                write_element(w, im.mi, &im.le_bytes, e)?;
             }
         }
-        Kind::Char { data } => push_data(c, data, e),
+        Kind::Char { data } => write_element(w, data.mi, &data.le_bytes, e)?,
         Kind::Cell(cells) => {
             for cell in cells {
-                c.extend(encode_matrix(cell, e)?);
+                write_matrix(w, cell, e)?;
             }
         }
         Kind::Struct {
             field_name_len,
             fields,
             values,
-        } => encode_fields(c, *field_name_len, fields, values, e)?,
+        } => write_fields(w, *field_name_len, fields, values, e)?,
         Kind::Object {
             class_name,
             field_name_len,
             fields,
             values,
         } => {
-            push_name(c, class_name, e);
-            encode_fields(c, *field_name_len, fields, values, e)?;
+            write_element(w, name_type(class_name), class_name.as_bytes(), e)?;
+            write_fields(w, *field_name_len, fields, values, e)?;
         }
         Kind::Sparse { ir, jc, real, imag } => {
-            push_data(c, ir, e);
-            push_data(c, jc, e);
-            push_data(c, real, e);
-            if let Some(im) = imag {
-                push_data(c, im, e);
+            for d in [Some(ir), Some(jc), Some(real), imag.as_ref()]
+                .into_iter()
+                .flatten()
+            {
+                write_element(w, d.mi, &d.le_bytes, e)?;
             }
         }
-        Kind::Raw { .. } => unreachable!("written by encode_matrix"),
+        Kind::Raw { .. } => unreachable!("written above"),
     }
     Ok(())
 }
 
-fn encode_fields(
-    c: &mut Vec<u8>,
+fn write_fields(
+    w: &mut dyn Write,
     stored_len: u32,
     fields: &[String],
     values: &[Array],
     e: Endian,
 ) -> Result<(), MatError> {
-    let longest = fields.iter().map(|f| f.len()).max().unwrap_or(0) as u32;
-    let len = if stored_len > longest {
-        stored_len
-    } else {
-        (longest + 1).max(32)
-    };
-    push_element(c, MiType::Int32, &(len as i32).to_le_bytes(), e);
+    let len = field_name_len(stored_len, fields);
+    write_element(w, MiType::Int32, &(len as i32).to_le_bytes(), e)?;
     let mut names = Vec::with_capacity(len as usize * fields.len());
     for f in fields {
         let mut b = f.as_bytes().to_vec();
         b.resize(len as usize, 0);
         names.extend(b);
     }
-    push_element(c, MiType::Int8, &names, e);
+    write_element(w, MiType::Int8, &names, e)?;
     for v in values {
-        c.extend(encode_matrix(v, e)?);
+        write_matrix(w, v, e)?;
     }
     Ok(())
 }
 
-pub(crate) fn encode(file: &MatFile, compression: Compression) -> Result<Vec<u8>, MatError> {
+/// Encodes one array as a complete miMATRIX element (tag included).
+pub(crate) fn encode_matrix(a: &Array, e: Endian) -> Result<Vec<u8>, MatError> {
+    let mut out = Vec::with_capacity(matrix_len(a));
+    write_matrix(&mut out, a, e)?;
+    debug_assert_eq!(out.len(), matrix_len(a));
+    Ok(out)
+}
+
+pub(crate) fn write_file(
+    file: &MatFile,
+    compression: Compression,
+    w: &mut dyn Write,
+) -> Result<(), MatError> {
     if file.version == Version::V4 {
         return Err(MatError::Unsupported(
             "level 4 MAT files are read only; write a level 5 file instead".into(),
@@ -720,32 +827,29 @@ pub(crate) fn encode(file: &MatFile, compression: Compression) -> Result<Vec<u8>
         Compression::None => false,
         Compression::Zlib => true,
     };
-    let mut out = Vec::new();
-    out.extend_from_slice(&file.header);
+    w.write_all(&file.header).map_err(io_err)?;
     for v in &file.vars {
         // Unchanged variables are copied as they were, unless a compression was asked for
         // that they do not have.
         if let Some(raw) = &v.raw
             && (compression == Compression::LikeFile || raw.compressed == compress)
         {
-            out.extend_from_slice(&raw.bytes);
+            w.write_all(&raw.bytes).map_err(io_err)?;
             continue;
         }
-        let m = encode_matrix(&v.array, file.endian)?;
         if compress {
+            let m = encode_matrix(&v.array, file.endian)?;
             let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
-            z.write_all(&m).and_then(|_| z.flush()).map_err(|err| {
-                MatError::Unsupported(format!("compressing {}: {err}", v.array.name))
-            })?;
-            let zbytes = z.finish().map_err(|err| {
-                MatError::Unsupported(format!("compressing {}: {err}", v.array.name))
-            })?;
-            out.extend_from_slice(&put_u32(MiType::Compressed as u32, file.endian));
-            out.extend_from_slice(&put_u32(zbytes.len() as u32, file.endian));
-            out.extend_from_slice(&zbytes);
+            z.write_all(&m).map_err(io_err)?;
+            let zbytes = z.finish().map_err(io_err)?;
+            w.write_all(&put_u32(MiType::Compressed as u32, file.endian))
+                .map_err(io_err)?;
+            w.write_all(&put_u32(zbytes.len() as u32, file.endian))
+                .map_err(io_err)?;
+            w.write_all(&zbytes).map_err(io_err)?;
         } else {
-            out.extend_from_slice(&m);
+            write_matrix(w, &v.array, file.endian)?;
         }
     }
-    Ok(out)
+    Ok(())
 }
