@@ -217,10 +217,10 @@ fn info(path: &Path, load: &LoadArgs, json: bool) -> Result<()> {
         Some(m) => println!(
             "model       {}{}",
             m.name,
-            if opened.model_auto {
-                " (matched by labels)"
-            } else {
-                ""
+            match (opened.model_auto, rec.source.format.as_str()) {
+                (true, "set") => " (the default for EEGLAB files)",
+                (true, _) => " (matched by labels)",
+                _ => "",
             }
         ),
         None => println!("model       none (give --model to use one)"),

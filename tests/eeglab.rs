@@ -409,3 +409,57 @@ fn info_on_a_set_file() {
     assert_eq!(v["dead_markers"], serde_json::json!([22]));
     assert_eq!(v["format"], "set");
 }
+
+#[test]
+fn v73_set_is_read_and_a_correction_goes_to_a_v7_file_beside_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = common::shared_data("mat/pymatreader/test_raw_h5.set");
+    let fdt = common::shared_data("mat/pymatreader/test_raw.fdt");
+    let path = dir.path().join("h5.set");
+    std::fs::copy(&src, &path).unwrap();
+    std::fs::copy(&fdt, dir.path().join("test_raw.fdt")).unwrap();
+    let before = std::fs::read(&path).unwrap();
+    let mut set = SetFile::read(&path).unwrap();
+    assert!(set.is_v73());
+    assert_eq!(set.layout, SetLayout::EegVariable);
+    assert_eq!(set.fdt_name().as_deref(), Some("test_raw.fdt"));
+    let pnts = set.field("pnts").unwrap().to_f64().unwrap()[0] as usize;
+    assert_eq!(set.field("nbchan").unwrap().to_f64().unwrap(), vec![32.0]);
+    let d = generate(&DemoConfig {
+        seconds: pnts as f64 / 480.0,
+        ..Default::default()
+    });
+    set.set_audiomaze(
+        "phaseSpaceData",
+        mocapfix::demo::phasespace_stream(&d, &d.recording),
+    )
+    .unwrap();
+    // As long as EEG's, the motion capture takes EEG.srate (128 Hz here).
+    let mocap = set.mocap(&opts()).unwrap();
+    assert_eq!(mocap.recording.rate_hz(), 128.0);
+    let (c, _) = corrected(&d, &mocap.recording);
+    set.store_corrected(&mocap, &c, &info()).unwrap();
+    // "In place" on a v7.3 file: the original stays, a v7 file goes beside it.
+    let written = set.write(&path, true).unwrap();
+    assert_eq!(written, dir.path().join("h5.v7.set"));
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        before,
+        "the v7.3 original is untouched"
+    );
+    let back = SetFile::read(&written).unwrap();
+    assert!(!back.is_v73());
+    assert_eq!(back.mat.version, mocapfix::io::mat::Version::V7);
+    let orig = MatFile::parse(&before).unwrap();
+    let (a, b) = (orig.get("EEG").unwrap(), back.mat.get("EEG").unwrap());
+    assert_eq!(a.fields(), b.fields());
+    for f in a.fields() {
+        if f != "etc" {
+            assert!(
+                a.field(f).unwrap().same_value(b.field(f).unwrap()),
+                "EEG.{f}"
+            );
+        }
+    }
+    assert!(back.audiomaze("phaseSpaceCorrected").is_some());
+}

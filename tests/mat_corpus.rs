@@ -1,6 +1,7 @@
 //! ../shared/data/mat is the conformance suite of the MAT codec.
 
 use mocapfix::io::mat::{Compression, MatError, MatFile, tree};
+
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -82,11 +83,6 @@ const CORRUPT: [&str; 7] = [
     "scipy/debigged_m4.mat",
 ];
 
-fn is_v73(rel: &str) -> bool {
-    let b = std::fs::read(mat_root().join(rel)).unwrap();
-    mocapfix::io::mat::detect_version(&b) == Some(mocapfix::io::mat::Version::V73)
-}
-
 #[test]
 fn every_file_scipy_reads_gives_the_same_tree() {
     let mut checked = 0;
@@ -136,17 +132,65 @@ fn corrupt_files_are_errors() {
     }
 }
 
+/// MATLAB saved the same variables as -v6 (or -v7) and -v7.3: both read to the same arrays.
+const V73_TWINS: [(&str, &str); 4] = [
+    ("pymatreader/v73.mat", "pymatreader/v6.mat"),
+    (
+        "pymatreader/cell_struct_v73.mat",
+        "pymatreader/cell_struct_v6.mat",
+    ),
+    ("matio/share/test_le_hdf5.mat", "matio/share/test_le_v6.mat"),
+    (
+        "matio/share/test_file_hdf5.mat",
+        "matio/share/test_file_v6.mat",
+    ),
+];
+
+/// MATLAB 7.4 (2007) wrote HDF5 data layout version 2, which hdf5-pure does not read: the
+/// reader must say so, not panic.
 #[test]
-fn v73_files_are_recognised() {
-    for (rel, expected) in fixture() {
-        if expected
-            .get("scipy_error")
-            .is_some_and(|e| e.as_str().unwrap_or("").contains("HDF"))
-        {
-            assert!(is_v73(&rel), "{rel}");
-            assert_eq!(parse(&rel).unwrap_err(), MatError::Hdf5, "{rel}");
+fn old_hdf5_layout_is_a_clear_error() {
+    let e = parse("scipy/testhdf5_7.4_GLNX86.mat")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("testdouble") && e.contains("layout version"),
+        "{e}"
+    );
+}
+
+#[test]
+fn v73_files_read_as_their_v6_twins() {
+    let mut problems = Vec::new();
+    for (v73, twin) in V73_TWINS {
+        let a = parse(v73).unwrap_or_else(|e| panic!("{v73}: {e}"));
+        assert_eq!(a.version, mocapfix::io::mat::Version::V73);
+        // Written out (as v7, mocapfix does not write v7.3) it reads back the same.
+        let written = MatFile::parse(&a.to_bytes(Compression::LikeFile).unwrap()).unwrap();
+        assert_eq!(written.version, mocapfix::io::mat::Version::V7, "{v73}");
+        for (x, y) in a.vars.iter().zip(&written.vars) {
+            if !x.array.same_value(&y.array) {
+                problems.push(format!("{v73} written: {} differs", x.name()));
+            }
+        }
+        let b = parse(twin).unwrap();
+        for v in &b.vars {
+            if v.name().is_empty() {
+                continue;
+            }
+            match a.get(v.name()) {
+                Some(x) if x.same_value(&v.array) => {}
+                Some(x) => problems.push(format!(
+                    "{v73}: {} differs: {:?} vs {:?}",
+                    v.name(),
+                    tree(x),
+                    tree(&v.array)
+                )),
+                None => problems.push(format!("{v73}: no variable {}", v.name())),
+            }
         }
     }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
 }
 
 fn all_files() -> Vec<String> {
@@ -173,8 +217,11 @@ fn read_write_read_is_identical_for_every_level5_file() {
     let mut total = 0;
     for rel in all_files() {
         let Ok(f) = parse(&rel) else { continue };
-        if f.version == mocapfix::io::mat::Version::V4 {
-            continue;
+        if matches!(
+            f.version,
+            mocapfix::io::mat::Version::V4 | mocapfix::io::mat::Version::V73
+        ) {
+            continue; // read only: written as level 5, tested with the v7.3 twins
         }
         let original = std::fs::read(mat_root().join(&rel)).unwrap();
         // Unchanged: the bytes come back exactly.

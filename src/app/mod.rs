@@ -176,7 +176,7 @@ impl MocapApp {
                 std::thread::spawn(move || {
                     let picked = pollster::block_on(
                         rfd::AsyncFileDialog::new()
-                            .add_filter("motion capture", &["c3d", "trc", "csv", "tsv"])
+                            .add_filter("motion capture", &["set", "c3d", "trc", "csv", "tsv"])
                             .pick_file(),
                     );
                     let _ = tx.send(
@@ -410,7 +410,7 @@ impl eframe::App for MocapApp {
             Some(o) => view::markers_ui(ui, &mut self.view, o, self.time.frame),
             None => {
                 ui.centered_and_justified(|ui| {
-                    ui.label("open a recording (C3D, TRC, CSV) or drop one here")
+                    ui.label("open a recording (EEGLAB .set, C3D, TRC, CSV) or drop one here")
                 });
             }
         });

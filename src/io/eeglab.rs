@@ -223,13 +223,7 @@ const INFO_NAME: &str = "phaseSpaceCorrectionInfo";
 impl SetFile {
     pub fn read(path: &Path) -> Result<SetFile, IoError> {
         let bytes = super::read_bytes(path)?;
-        let mat = MatFile::parse_owned(bytes).map_err(|e| match e {
-            super::mat::MatError::Hdf5 => IoError::format(
-                path,
-                "a MAT v7.3 (HDF5) .set: reading these is not supported yet; save it from EEGLAB with option_saveversion6 = 1",
-            ),
-            e => IoError::format(path, e.to_string()),
-        })?;
+        let mat = MatFile::parse_owned(bytes).map_err(|e| IoError::format(path, e.to_string()))?;
         let layout = if mat
             .get("EEG")
             .is_some_and(|a| a.class() == Some(Class::Struct))
@@ -564,10 +558,37 @@ impl SetFile {
         }
     }
 
-    /// Writes the dataset to `path` atomically (keeping `path.bak` if it existed and `backup`),
-    /// with changed variables encoded and the others copied. When the data lives in a .fdt and
-    /// `path` is in another folder, the .fdt is copied beside it.
-    pub fn write(&self, path: &Path, backup: bool) -> Result<(), IoError> {
+    /// Where [`SetFile::write`] puts a dataset asked to go to `path`: there, except that a v7.3
+    /// (HDF5) dataset, which mocapfix cannot write, is never overwritten: it is written as MAT
+    /// v7 to `NAME.v7.set` beside it.
+    pub fn output_path(&self, path: &Path) -> PathBuf {
+        let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+            (Ok(a), Ok(b)) => a == b,
+            _ => a == b,
+        };
+        if self.mat.version == super::mat::Version::V73 && same(path, &self.path) {
+            let stem = path
+                .file_stem()
+                .unwrap_or_default()
+                .to_string_lossy()
+                .into_owned();
+            path.with_file_name(format!("{stem}.v7.set"))
+        } else {
+            path.to_owned()
+        }
+    }
+
+    /// True when the file read was MAT v7.3, so that writing produces MAT v7 instead.
+    pub fn is_v73(&self) -> bool {
+        self.mat.version == super::mat::Version::V73
+    }
+
+    /// Writes the dataset atomically to [`SetFile::output_path`] of `path` (keeping a `.bak`
+    /// of a file it replaces if `backup`), with changed variables encoded and the others
+    /// copied, and returns where it went. When the data lives in a .fdt and the output is in
+    /// another folder, the .fdt is copied beside it.
+    pub fn write(&self, path: &Path, backup: bool) -> Result<PathBuf, IoError> {
+        let path = &self.output_path(path);
         if let Some(fdt) = self.fdt_name() {
             let from = self.path.with_file_name(&fdt);
             let to = path.with_file_name(&fdt);
@@ -600,7 +621,8 @@ impl SetFile {
             self.mat
                 .write_to(super::mat::Compression::LikeFile, w)
                 .map_err(std::io::Error::other)
-        })
+        })?;
+        Ok(path.clone())
     }
 }
 

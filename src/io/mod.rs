@@ -130,7 +130,7 @@ pub fn save(rec: &Recording, path: &Path, opts: &SaveOptions) -> Result<(), IoEr
         Some(Format::Csv) => csv::write(rec, path, opts),
         Some(Format::EeglabSet) => Err(IoError::format(
             path,
-            "writing EEGLAB .set files is not supported yet; write .c3d or .csv",
+            "a new .set cannot be made from another format; corrections are stored into the .set they came from",
         )),
         None => Err(IoError::UnknownType {
             path: path.to_owned(),

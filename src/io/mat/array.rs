@@ -548,6 +548,93 @@ impl Array {
         }
     }
 
+    /// Equal as MATLAB sees it (`isequaln`): class, dims, logical and complex flags, field
+    /// names and order, values (NaN equal to NaN), text; how things were stored (narrower
+    /// integer types, the char encoding, field name padding) does not matter.
+    pub fn same_value(&self, other: &Array) -> bool {
+        fn same_data(a: &Data, b: &Data) -> bool {
+            let (x, y) = (a.to_f64(), b.to_f64());
+            x.len() == y.len()
+                && x.iter()
+                    .zip(&y)
+                    .all(|(p, q)| p == q || p.is_nan() && q.is_nan())
+        }
+        fn same_opt(a: &Option<Data>, b: &Option<Data>) -> bool {
+            match (a, b) {
+                (Some(x), Some(y)) => same_data(x, y),
+                (None, None) => true,
+                _ => false,
+            }
+        }
+        if self.class() != other.class()
+            || self.dims != other.dims
+            || self.is_logical() != other.is_logical()
+            || self.is_complex() != other.is_complex()
+        {
+            return false;
+        }
+        match (&self.kind, &other.kind) {
+            (Kind::Numeric { real: a, imag: ai }, Kind::Numeric { real: b, imag: bi }) => {
+                same_data(a, b) && same_opt(ai, bi)
+            }
+            (Kind::Char { data: a }, Kind::Char { data: b }) => {
+                decode_chars(a).ok() == decode_chars(b).ok()
+            }
+            (Kind::Cell(a), Kind::Cell(b)) => {
+                a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.same_value(y))
+            }
+            (
+                Kind::Struct {
+                    fields: fa,
+                    values: va,
+                    ..
+                },
+                Kind::Struct {
+                    fields: fb,
+                    values: vb,
+                    ..
+                },
+            ) => {
+                fa == fb && va.len() == vb.len() && va.iter().zip(vb).all(|(x, y)| x.same_value(y))
+            }
+            (
+                Kind::Object {
+                    class_name: ca,
+                    fields: fa,
+                    values: va,
+                    ..
+                },
+                Kind::Object {
+                    class_name: cb,
+                    fields: fb,
+                    values: vb,
+                    ..
+                },
+            ) => {
+                ca == cb
+                    && fa == fb
+                    && va.len() == vb.len()
+                    && va.iter().zip(vb).all(|(x, y)| x.same_value(y))
+            }
+            (
+                Kind::Sparse {
+                    ir: a,
+                    jc: b,
+                    real: c,
+                    imag: d,
+                },
+                Kind::Sparse {
+                    ir: e,
+                    jc: f,
+                    real: g,
+                    imag: h,
+                },
+            ) => same_data(a, e) && same_data(b, f) && same_data(c, g) && same_opt(d, h),
+            (Kind::Raw { contents: a, .. }, Kind::Raw { contents: b, .. }) => a == b,
+            _ => false,
+        }
+    }
+
     /// Numeric values widened to f64 (real part), column-major.
     pub fn to_f64(&self) -> Option<Vec<f64>> {
         match &self.kind {

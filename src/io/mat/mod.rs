@@ -17,6 +17,7 @@ mod array;
 mod tree;
 mod v4;
 mod v5;
+mod v73;
 
 pub use array::{Array, Class, Data, Kind, MiType};
 pub use tree::{TreeNode, render as render_tree, tree};
@@ -27,8 +28,6 @@ pub use v5::{Compression, Endian};
 pub enum MatError {
     #[error("not a MAT file: {0}")]
     NotMat(String),
-    #[error("MAT v7.3 (HDF5) files are not supported by this reader")]
-    Hdf5,
     #[error("{context}: {problem}")]
     Corrupt { context: String, problem: String },
     #[error("{0}")]
@@ -134,10 +133,10 @@ impl Variable {
 }
 
 impl MatFile {
-    /// Parses a MAT file of any supported version (v7.3 is refused with [`MatError::Hdf5`]).
+    /// Parses a MAT file of any supported version (v7.3 read only).
     pub fn parse(bytes: &[u8]) -> Result<MatFile, MatError> {
         match detect_version(bytes) {
-            Some(Version::V73) => Err(MatError::Hdf5),
+            Some(Version::V73) => v73::parse(bytes.to_vec()),
             Some(Version::V6) | Some(Version::V7) => {
                 v5::parse(bytes::Bytes::copy_from_slice(bytes))
             }
@@ -153,6 +152,7 @@ impl MatFile {
     pub fn parse_owned(bytes: Vec<u8>) -> Result<MatFile, MatError> {
         match detect_version(&bytes) {
             Some(Version::V6) | Some(Version::V7) => v5::parse(bytes::Bytes::from(bytes)),
+            Some(Version::V73) => v73::parse(bytes),
             _ => Self::parse(&bytes),
         }
     }
@@ -168,7 +168,8 @@ impl MatFile {
     }
 
     /// Encodes the file. Unchanged variables are copied as their original bytes; changed ones
-    /// are encoded in the file's byte order, compressed as `compression` says.
+    /// are encoded in the file's byte order, compressed as `compression` says. A v7.3 file is
+    /// written as level 5 (v7, compressed, unless told otherwise): v7.3 is read only.
     pub fn to_bytes(&self, compression: Compression) -> Result<Vec<u8>, MatError> {
         let mut out = Vec::new();
         v5::write_file(self, compression, &mut out)?;

@@ -822,12 +822,18 @@ pub(crate) fn write_file(
             "level 4 MAT files are read only; write a level 5 file instead".into(),
         ));
     }
+    let v73 = file.version == Version::V73;
     let compress = match compression {
-        Compression::LikeFile => file.any_compressed(),
+        Compression::LikeFile => file.any_compressed() || v73,
         Compression::None => false,
         Compression::Zlib => true,
     };
-    w.write_all(&file.header).map_err(io_err)?;
+    let header = if v73 {
+        new_header(file.endian)
+    } else {
+        file.header
+    };
+    w.write_all(&header).map_err(io_err)?;
     for v in &file.vars {
         // Unchanged variables are copied as they were, unless a compression was asked for
         // that they do not have.
