@@ -1,5 +1,5 @@
 //! The MAT reader on arbitrary bytes: never panics, and whatever parses re-encodes into a
-//! file that parses to the same arrays.
+//! file that parses to the same arrays (by value: a v7.3 file is re-encoded as v7).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -16,7 +16,10 @@ fuzz_target!(|data: &[u8]| {
         let back = MatFile::parse(&bytes).expect("a re-encoded file parses");
         assert_eq!(back.vars.len(), file.vars.len());
         for (a, b) in file.vars.iter().zip(&back.vars) {
-            assert_eq!(a.array, b.array);
+            assert!(a.array.same_value(&b.array), "variable {} changed", a.name());
+            if file.version != Version::V73 {
+                assert_eq!(a.array, b.array);
+            }
         }
     }
 });

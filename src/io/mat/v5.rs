@@ -462,14 +462,19 @@ fn parse_array(
             let fields: Vec<String> = if field_name_len == 0 {
                 Vec::new()
             } else {
-                names_el
+                // Field names are MATLAB identifiers: ASCII.
+                let names: Option<Vec<String>> = names_el
                     .data
                     .chunks(field_name_len as usize)
                     .map(|c| {
                         let end = c.iter().position(|&b| b == 0).unwrap_or(c.len());
-                        String::from_utf8_lossy(&c[..end]).into_owned()
+                        std::str::from_utf8(&c[..end])
+                            .ok()
+                            .filter(|n| n.is_ascii())
+                            .map(str::to_owned)
                     })
-                    .collect()
+                    .collect();
+                names.ok_or_else(|| MatError::corrupt(ctx, "a field name that is not ASCII"))?
             };
             if field_name_len > 0 && names_el.data.len() % field_name_len as usize != 0 {
                 return Err(MatError::corrupt(
@@ -646,7 +651,8 @@ fn is_zero_byte_empty(a: &Array) -> bool {
 /// MATLAB's 32 (or longer for longer names).
 fn field_name_len(stored: u32, fields: &[String]) -> u32 {
     let longest = fields.iter().map(|f| f.len()).max().unwrap_or(0) as u32;
-    if stored > longest {
+    // A name may fill its slot without a terminating NUL.
+    if stored > 0 && stored >= longest {
         stored
     } else {
         (longest + 1).max(32)

@@ -217,6 +217,22 @@ fn from_dataset(ds: &Dataset, ctx: &str, depth: usize) -> Result<Array, MatError
             )));
         }
     };
+    let numel: usize = dims.iter().product();
+    let count = match &kind {
+        Kind::Numeric { real, .. } => real.len(),
+        Kind::Char { data } => data.len(),
+        Kind::Cell(c) => c.len(),
+        _ => numel,
+    };
+    if count != numel {
+        return Err(MatError::corrupt(
+            ctx,
+            format!(
+                "{count} values for a {} array",
+                super::array::dims_text(&dims)
+            ),
+        ));
+    }
     Ok(array(class, dims, kind, logical))
 }
 

@@ -1,0 +1,41 @@
+//! Inputs the fuzzer (fuzz/) found, replayed with the fuzz targets' properties: the reader
+//! never panics, and what parses re-encodes into a file that parses to the same arrays.
+
+use mocapfix::io::mat::{Compression, MatFile, Version};
+use std::path::PathBuf;
+
+#[test]
+fn fuzz_findings_stay_fixed() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let data = std::fs::read(&p).unwrap();
+        n += 1;
+        if p.extension().is_some_and(|x| x == "c3d") {
+            let _ = mocapfix::io::c3d::parse(&data, &Default::default());
+            continue;
+        }
+        let Ok(file) = MatFile::parse(&data) else {
+            continue;
+        };
+        if file.version == Version::V4 {
+            continue;
+        }
+        let mut fresh = file.clone();
+        fresh.mark_all_changed();
+        let back = MatFile::parse(&fresh.to_bytes(Compression::LikeFile).unwrap()).unwrap();
+        for (a, b) in file.vars.iter().zip(&back.vars) {
+            assert!(
+                a.array.same_value(&b.array),
+                "{}: {}",
+                p.display(),
+                a.name()
+            );
+            if file.version != Version::V73 {
+                assert_eq!(a.array, b.array, "{}", p.display());
+            }
+        }
+    }
+    assert!(n >= 1);
+}
