@@ -10,6 +10,9 @@ fn fuzz_findings_stay_fixed() {
     let mut n = 0;
     for e in std::fs::read_dir(&dir).unwrap() {
         let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "md") {
+            continue;
+        }
         let data = std::fs::read(&p).unwrap();
         n += 1;
         if p.extension().is_some_and(|x| x == "c3d") {

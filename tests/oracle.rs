@@ -3,6 +3,7 @@
 //! ezc3d and runs them with `cargo test --release -- --ignored`.
 
 use mocapfix::io::{self, LoadOptions, SaveOptions};
+use mocapfix::model::stats::missing_samples;
 use mocapfix::model::{LengthUnit, MarkerIndex};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -53,13 +54,7 @@ fn ezc3d_reads_what_mocapfix_writes() {
         assert_eq!(v["units"], units.symbol());
         let labels: Vec<String> = serde_json::from_value(v["labels"].clone()).unwrap();
         assert_eq!(labels, rec.labels());
-        let missing = (0..rec.frames())
-            .map(|f| {
-                (0..rec.markers())
-                    .filter(|&m| !rec.is_valid(f, MarkerIndex(m)))
-                    .count()
-            })
-            .sum::<usize>();
+        let missing = missing_samples(rec);
         assert_eq!(v["missing"], missing);
         if let Some(p) = rec.position_mm(0, MarkerIndex(0)) {
             let got: Vec<f64> = serde_json::from_value(v["first_valid_xyz"].clone()).unwrap();
@@ -90,13 +85,7 @@ fn ezc3d_and_mocapfix_agree_on_the_shared_files() {
         let rec = io::load(&path, &LoadOptions::default()).unwrap();
         assert_eq!(v["frames"], rec.frames(), "{name}");
         assert_eq!(v["markers"], rec.markers(), "{name}");
-        let missing = (0..rec.frames())
-            .map(|f| {
-                (0..rec.markers())
-                    .filter(|&m| !rec.is_valid(f, MarkerIndex(m)))
-                    .count()
-            })
-            .sum::<usize>();
+        let missing = missing_samples(&rec);
         // ezc3d turns residual < 0 into NaN; mocapfix also counts exact (0, 0, 0) as missing.
         let theirs = v["missing"].as_u64().unwrap() as usize;
         assert!(missing >= theirs, "{name}: {missing} < {theirs}");

@@ -2,7 +2,7 @@
 //! and missing data its README lists (measured there with ezc3d).
 
 use mocapfix::io::{self, LoadOptions};
-use mocapfix::model::stats::{dead_markers, missing_fraction};
+use mocapfix::model::stats::{dead_markers, missing_fraction, missing_samples};
 use mocapfix::model::{LengthUnit, MarkerIndex, Recording, SignedAxis};
 use std::path::PathBuf;
 
@@ -18,16 +18,6 @@ fn load(name: &str) -> Recording {
 
 fn all(rec: &Recording) -> Vec<MarkerIndex> {
     (0..rec.markers()).map(MarkerIndex).collect()
-}
-
-fn missing_samples(rec: &Recording) -> usize {
-    (0..rec.frames())
-        .map(|f| {
-            (0..rec.markers())
-                .filter(|&m| !rec.is_valid(f, MarkerIndex(m)))
-                .count()
-        })
-        .sum()
 }
 
 #[test]

@@ -62,6 +62,14 @@ pub fn missing_fraction(rec: &Recording, markers: &[MarkerIndex]) -> f64 {
     missing as f64 / total as f64
 }
 
+/// Number of samples without a value, over all markers and frames.
+pub fn missing_samples(rec: &Recording) -> usize {
+    rec.provenance_all()
+        .iter()
+        .filter(|p| !p.has_value())
+        .count()
+}
+
 /// Markers without a single valid sample.
 pub fn dead_markers(rec: &Recording) -> Vec<MarkerIndex> {
     (0..rec.markers())
