@@ -10,6 +10,14 @@ use mocapfix::model::{LengthUnit, MarkerIndex};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
+/// `writeln!` into a String (which cannot fail).
+macro_rules! outln {
+    ($buf:expr, $($arg:tt)*) => {{
+        use std::fmt::Write as _;
+        let _ = writeln!($buf, $($arg)*);
+    }};
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "mocapfix",
@@ -191,30 +199,37 @@ fn info(path: &Path, load: &LoadArgs, json: bool) -> Result<()> {
         dead_markers: dead_markers(rec).iter().map(|m| m.one_based()).collect(),
         warnings: rec.source.warnings.clone(),
     };
+    let mut text = String::new();
     if json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-        return Ok(());
+        return print_stdout(&format!("{}\n", serde_json::to_string_pretty(&out)?));
     }
-    println!("file        {} ({})", out.file, out.format);
-    println!(
+    outln!(text, "file        {} ({})", out.file, out.format);
+    outln!(
+        text,
         "frames      {} at {} Hz ({:.2} s)",
-        out.frames, out.rate_hz, out.duration_s
+        out.frames,
+        out.rate_hz,
+        out.duration_s
     );
     if out.file_markers == out.markers {
-        println!("markers     {}", out.markers);
+        outln!(text, "markers     {}", out.markers);
     } else {
-        println!(
+        outln!(
+            text,
             "markers     {} of the file's {} (those of the model)",
-            out.markers, out.file_markers
+            out.markers,
+            out.file_markers
         );
     }
-    println!(
+    outln!(
+        text,
         "units       {}{}",
         out.units,
         if out.units_guessed { " (guessed)" } else { "" }
     );
     match &opened.model {
-        Some(m) => println!(
+        Some(m) => outln!(
+            text,
             "model       {}{}",
             m.name,
             match (opened.model_auto, rec.source.format.as_str()) {
@@ -223,10 +238,11 @@ fn info(path: &Path, load: &LoadArgs, json: bool) -> Result<()> {
                 _ => "",
             }
         ),
-        None => println!("model       none (give --model to use one)"),
+        None => outln!(text, "model       none (give --model to use one)"),
     }
     match up {
-        Some(u) => println!(
+        Some(u) => outln!(
+            text,
             "up axis     {} (from {}, confidence {:.2})",
             u.up,
             match u.method {
@@ -236,29 +252,34 @@ fn info(path: &Path, load: &LoadArgs, json: bool) -> Result<()> {
             },
             u.confidence
         ),
-        None => println!("up axis     unknown"),
+        None => outln!(text, "up axis     unknown"),
     }
-    println!(
+    outln!(
+        text,
         "missing     {:.2} % of samples",
         100.0 * out.missing_fraction
     );
     if out.dead_markers.is_empty() {
-        println!("dead        none");
+        outln!(text, "dead        none");
     } else {
         let d: Vec<String> = out
             .dead_markers
             .iter()
             .map(|&n| format!("{n} {}", out.labels[n - 1]))
             .collect();
-        println!("dead        {}", d.join(", "));
+        outln!(text, "dead        {}", d.join(", "));
     }
     for w in &out.warnings {
-        println!("warning     {w}");
+        outln!(text, "warning     {w}");
     }
-    println!();
-    println!("  #  marker               missing   gaps   longest gap");
+    text.push('\n');
+    outln!(
+        text,
+        "  #  marker               missing   gaps   longest gap"
+    );
     for (i, s) in stats.iter().enumerate() {
-        println!(
+        outln!(
+            text,
             "{:>3}  {:<18} {:>8.2} % {:>6}   {:>7} frames ({:.3} s)",
             i + 1,
             truncate(&out.labels[i], 18),
@@ -268,7 +289,17 @@ fn info(path: &Path, load: &LoadArgs, json: bool) -> Result<()> {
             s.longest_gap_frames as f64 / out.rate_hz
         );
     }
-    Ok(())
+    print_stdout(&text)
+}
+
+/// Writes to stdout; a closed pipe (`mocapfix info X | head`) ends the output quietly.
+fn print_stdout(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|_| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => Ok(r?),
+    }
 }
 
 fn truncate(s: &str, n: usize) -> String {
@@ -368,6 +399,5 @@ fn mat_tree(path: &Path, json: bool) -> Result<()> {
     for (name, node) in &vars {
         mocapfix::io::mat::render_tree(name, node, 2, &mut out);
     }
-    print!("{out}");
-    Ok(())
+    print_stdout(&out)
 }

@@ -253,3 +253,24 @@ fn info_prints_a_readable_table() {
     assert!(text.contains("Foot_Marker1"), "{text}");
     assert!(text.contains("1007 frames (6.294 s)"), "{text}");
 }
+
+#[test]
+fn a_closed_pipe_ends_output_quietly() {
+    // `mocapfix info FILE | head -1`: the reader is gone before the output is written.
+    for args in [vec!["info"], vec!["info", "--json"]] {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_mocapfix"))
+            .args(&args)
+            .arg(shared("cmu_85_02.c3d"))
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+    }
+}
