@@ -27,13 +27,24 @@ fn fuzz_findings_stay_fixed() {
         }
         let mut fresh = file.clone();
         fresh.mark_all_changed();
-        let back = MatFile::parse(&fresh.to_bytes(Compression::LikeFile).unwrap()).unwrap();
+        let Ok(bytes) = fresh.to_bytes(Compression::LikeFile) else {
+            assert_eq!(
+                file.version,
+                Version::V73,
+                "{}: a parsed level 5 file re-encodes",
+                p.display()
+            );
+            continue;
+        };
+        let back = MatFile::parse(&bytes).unwrap();
         for (a, b) in file.vars.iter().zip(&back.vars) {
             assert!(
                 a.array.same_value(&b.array),
-                "{}: {}",
+                "{}: {}\nread    {:?}\nre-read {:?}",
                 p.display(),
-                a.name()
+                a.name(),
+                a.array,
+                b.array
             );
             if file.version != Version::V73 {
                 assert_eq!(a.array, b.array, "{}", p.display());

@@ -12,7 +12,11 @@ fuzz_target!(|data: &[u8]| {
         }
         let mut fresh = file.clone();
         fresh.mark_all_changed();
-        let bytes = fresh.to_bytes(Compression::LikeFile).expect("a parsed file re-encodes");
+        let Ok(bytes) = fresh.to_bytes(Compression::LikeFile) else {
+            // Only a v7.3 file may hold what a level 5 file cannot (dims beyond 2^31).
+            assert_eq!(file.version, Version::V73, "a parsed level 5 file re-encodes");
+            return;
+        };
         let back = MatFile::parse(&bytes).expect("a re-encoded file parses");
         assert_eq!(back.vars.len(), file.vars.len());
         for (a, b) in file.vars.iter().zip(&back.vars) {

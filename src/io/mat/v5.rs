@@ -741,10 +741,20 @@ pub(crate) fn write_matrix(w: &mut dyn Write, a: &Array, e: Endian) -> Result<()
         }
         return w.write_all(contents).map_err(io_err);
     }
+    if let Some(d) = a.dims.iter().find(|&&d| d > i32::MAX as usize) {
+        return Err(MatError::Unsupported(format!(
+            "{}: a dimension of {d} is more than a level 5 MAT file can hold",
+            if a.name.is_empty() {
+                "an array"
+            } else {
+                &a.name
+            }
+        )));
+    }
     let dims: Vec<u8> = a
         .dims
         .iter()
-        .flat_map(|&d| (d.min(i32::MAX as usize) as i32).to_le_bytes())
+        .flat_map(|&d| (d as i32).to_le_bytes())
         .collect();
     write_element(w, MiType::Int32, &dims, e)?;
     write_element(w, name_type(&a.name), a.name.as_bytes(), e)?;

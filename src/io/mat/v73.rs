@@ -264,6 +264,12 @@ fn from_group(g: &Group, ctx: &str, depth: usize) -> Result<Array, MatError> {
     let attrs = g.attrs().map_err(|e| h5(ctx, e))?;
     let class_name = text_attr(&attrs, "MATLAB_class").unwrap_or_else(|| "struct".into());
     if let Some(rows) = int_attr(&attrs, "MATLAB_sparse") {
+        if !(0..=i32::MAX as i64).contains(&rows) {
+            return Err(MatError::corrupt(
+                ctx,
+                format!("a sparse matrix of {rows} rows"),
+            ));
+        }
         return sparse(g, rows as usize, &class_name, ctx);
     }
     if class_name != "struct" {
