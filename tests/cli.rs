@@ -2,7 +2,7 @@
 
 use assert_cmd::Command;
 use serde_json::Value;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 mod common;
 
@@ -14,21 +14,7 @@ fn mocapfix() -> Command {
     Command::cargo_bin("mocapfix").unwrap()
 }
 
-fn info_json(path: &Path, extra: &[&str]) -> Value {
-    let out = mocapfix()
-        .arg("info")
-        .arg(path)
-        .arg("--json")
-        .args(extra)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
+use common::info_json;
 
 fn fail(args: &[&std::ffi::OsStr]) -> String {
     let out = mocapfix().args(args).output().unwrap();

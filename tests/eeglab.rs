@@ -393,18 +393,7 @@ fn info_on_a_set_file() {
         SetLayout::FieldsAsVariables,
         &demo(2.0),
     );
-    let out = Command::new(env!("CARGO_BIN_EXE_mocapfix"))
-        .arg("info")
-        .arg(&path)
-        .arg("--json")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = common::info_json(&path, &[]);
     assert_eq!(v["frames"], 960);
     assert_eq!(v["dead_markers"], serde_json::json!([22]));
     assert_eq!(v["format"], "set");

@@ -22,3 +22,21 @@ pub fn shared_data(rel: &str) -> PathBuf {
 pub fn mocap(name: &str) -> PathBuf {
     shared_data(&format!("mocap/{name}"))
 }
+
+/// `mocapfix info PATH --json EXTRA...`, which must succeed, parsed.
+#[allow(dead_code)]
+pub fn info_json(path: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_mocapfix"))
+        .arg("info")
+        .arg(path)
+        .arg("--json")
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}

@@ -317,16 +317,7 @@ fn from_group(g: &Group, ctx: &str, depth: usize) -> Result<Array, MatError> {
                 values.push(col.get(i).cloned().unwrap_or_else(|| Array::empty("")));
             }
         }
-        return Ok(array(
-            Class::Struct,
-            dims,
-            Kind::Struct {
-                field_name_len: 0,
-                fields,
-                values,
-            },
-            false,
-        ));
+        return Ok(Array::struct_array("", dims, fields, values));
     }
     let mut values = Vec::with_capacity(fields.len());
     for f in &fields {
@@ -343,16 +334,7 @@ fn from_group(g: &Group, ctx: &str, depth: usize) -> Result<Array, MatError> {
         };
         values.push(v);
     }
-    Ok(array(
-        Class::Struct,
-        vec![1, 1],
-        Kind::Struct {
-            field_name_len: 0,
-            fields,
-            values,
-        },
-        false,
-    ))
+    Ok(Array::struct_array("", vec![1, 1], fields, values))
 }
 
 fn sparse(g: &Group, rows: usize, class_name: &str, ctx: &str) -> Result<Array, MatError> {
