@@ -358,6 +358,18 @@ fn sparse(g: &Group, rows: usize, class_name: &str, ctx: &str) -> Result<Array, 
         ),
         _ => (Vec::new(), Vec::new()),
     };
+    let consistent = !jc.is_empty()
+        && jc[0] == 0
+        && jc.windows(2).all(|w| w[0] <= w[1])
+        && jc.last().is_some_and(|&n| n as usize == ir.len())
+        && ir.len() == real.len()
+        && ir.iter().all(|&r| r >= 0 && (r as usize) < rows);
+    if !consistent {
+        return Err(MatError::corrupt(
+            ctx,
+            "an inconsistent sparse matrix (data, ir and jc disagree)",
+        ));
+    }
     let logical = class_name == "logical";
     Ok(Array {
         name: String::new(),
