@@ -198,7 +198,10 @@ fn parse_params(bytes: &[u8], start: usize, p: Processor, warnings: &mut Vec<Str
         let offset = p.u16(&bytes[offset_at..offset_at + 2]) as usize;
         let mut q = offset_at + 2;
         if id < 0 {
-            groups.insert(-id, name);
+            // Group ids are 1..=127; -128 has no positive twin.
+            if let Some(gid) = id.checked_neg() {
+                groups.insert(gid, name);
+            }
         } else {
             let parsed = (|| {
                 let kind = *bytes.get(q)? as i8;
@@ -805,6 +808,14 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn group_id_minus_128_is_not_an_overflow() {
+        // Found by fuzzing: a group id of -128 has no positive twin.
+        let mut b = encode(&sample(), LengthUnit::Millimetres).unwrap();
+        b[512 + 4 + 1] = 0x80;
+        let _ = parse(&b, &LoadOptions::default());
     }
 
     #[test]

@@ -310,11 +310,17 @@ fn from_group(g: &Group, ctx: &str, depth: usize) -> Result<Array, MatError> {
             }
             columns.push(col);
         }
-        let n = columns.first().map_or(0, Vec::len);
+        let n: usize = dims.iter().product();
+        if columns.iter().any(|c| c.len() != n) {
+            return Err(MatError::corrupt(
+                ctx,
+                "struct array fields of different sizes",
+            ));
+        }
         let mut values = Vec::with_capacity(n * fields.len());
         for i in 0..n {
             for col in &columns {
-                values.push(col.get(i).cloned().unwrap_or_else(|| Array::empty("")));
+                values.push(col[i].clone());
             }
         }
         return Ok(Array::struct_array("", dims, fields, values));
