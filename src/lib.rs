@@ -3,10 +3,12 @@
 //! Layers, with dependencies pointing one way (app -> demo/io -> model):
 //! - [`model`]: recordings, marker models, provenance. No I/O, no UI.
 //! - [`io`]: file formats. No UI.
+//! - [`engine`]: the correction stages, plain functions over the model.
 //! - [`demo`]: the synthetic AudioMaze-like demo recording with its ground truth.
 //! - [`app`]: the egui desktop application.
 
 pub mod app;
 pub mod demo;
+pub mod engine;
 pub mod io;
 pub mod model;

@@ -1,0 +1,3 @@
+//! Correction stages as plain functions over the model, with parameters as data. No I/O, no UI.
+
+pub mod rigid;

@@ -1,0 +1,296 @@
+//! Rigid-body geometry: least-squares rigid transforms (Kabsch on nalgebra's SVD,
+//! reflection-safe) and body templates (iterative generalised-Procrustes alignment with a
+//! per-marker median in body coordinates, robust to outliers).
+//!
+//! Naming follows `world_from_body`: a transform that maps body coordinates into the world.
+
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+/// A fitted rigid transform and how well it fits.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RigidFit {
+    pub world_from_body: Isometry3<f64>,
+    /// Root mean square distance between the transformed body points and the world points.
+    pub rms_mm: f64,
+    /// The second principal spread of the body points used, in mm: near 0 for collinear
+    /// markers, whose rotation about their line is undetermined.
+    pub spread_mm: f64,
+}
+
+/// The least-squares rigid transform taking `body[i]` onto `world[i]` (Kabsch), or `None` for
+/// fewer than 3 pairs or mismatched lengths. The rotation is proper (no reflection).
+pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit> {
+    let n = body.len();
+    if n < 3 || world.len() != n {
+        return None;
+    }
+    let centroid =
+        |p: &[Point3<f64>]| p.iter().fold(Vector3::zeros(), |a, q| a + q.coords) / n as f64;
+    let (cb, cw) = (centroid(body), centroid(world));
+    let mut h = Matrix3::zeros();
+    let mut cov = Matrix3::zeros();
+    for (b, w) in body.iter().zip(world) {
+        let (db, dw) = (b.coords - cb, w.coords - cw);
+        h += db * dw.transpose();
+        cov += db * db.transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut d = Matrix3::identity();
+    if (v_t.transpose() * u.transpose()).determinant() < 0.0 {
+        d[(2, 2)] = -1.0;
+    }
+    let r = v_t.transpose() * d * u.transpose();
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let translation = cw - rotation * cb;
+    let world_from_body = Isometry3::from_parts(Translation3::from(translation), rotation);
+    let rms_mm = (body
+        .iter()
+        .zip(world)
+        .map(|(b, w)| (world_from_body * b - w).norm_squared())
+        .sum::<f64>()
+        / n as f64)
+        .sqrt();
+    let mut ev: Vec<f64> = cov
+        .symmetric_eigenvalues()
+        .iter()
+        .map(|&e| (e.max(0.0) / n as f64).sqrt())
+        .collect();
+    ev.sort_by(|a, b| b.total_cmp(a));
+    Some(RigidFit {
+        world_from_body,
+        rms_mm,
+        spread_mm: ev[1],
+    })
+}
+
+/// A rigid body's template: each marker's position in body coordinates (None for a marker
+/// never seen together with enough others), and its spread.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Template {
+    pub markers_in_body: Vec<Option<Point3<f64>>>,
+    /// Median distance, per marker, between the template and the aligned observations (mm):
+    /// about the soft-tissue jitter for a good body.
+    pub spread_mm: Vec<Option<f64>>,
+    /// Frames that had enough markers to be used.
+    pub frames_used: usize,
+}
+
+fn median(v: &mut [f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mid = v.len() / 2;
+    v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    Some(v[mid])
+}
+
+/// Builds a template from frames of one body's markers (`frames[f][k]`, None where missing):
+/// frames with at least `min_markers` present are aligned iteratively onto the current
+/// template (generalised Procrustes), and each marker's template position is the per-axis
+/// median of its aligned positions, which shrugs off LED jumps that a mean would follow.
+pub fn build_template(
+    frames: &[Vec<Option<Point3<f64>>>],
+    min_markers: usize,
+    iterations: usize,
+) -> Template {
+    let k = frames.first().map_or(0, Vec::len);
+    let usable: Vec<&Vec<Option<Point3<f64>>>> = frames
+        .iter()
+        .filter(|f| f.iter().flatten().count() >= min_markers.max(3))
+        .collect();
+    let empty = Template {
+        markers_in_body: vec![None; k],
+        spread_mm: vec![None; k],
+        frames_used: 0,
+    };
+    // Start from the frame with the most markers, in its own centred coordinates.
+    let Some(first) = usable.iter().max_by_key(|f| f.iter().flatten().count()) else {
+        return empty;
+    };
+    let c = first
+        .iter()
+        .flatten()
+        .fold(Vector3::zeros(), |a, p| a + p.coords)
+        / first.iter().flatten().count() as f64;
+    let mut template: Vec<Option<Point3<f64>>> = first
+        .iter()
+        .map(|p| p.map(|p| Point3::from(p.coords - c)))
+        .collect();
+    for _ in 0..iterations.max(1) {
+        let mut aligned: Vec<[Vec<f64>; 3]> = (0..k).map(|_| Default::default()).collect();
+        for f in &usable {
+            let (b, w): (Vec<Point3<f64>>, Vec<Point3<f64>>) =
+                (0..k).filter_map(|i| Some((template[i]?, f[i]?))).unzip();
+            let Some(fit) = fit_rigid(&b, &w) else {
+                continue;
+            };
+            let body_from_world = fit.world_from_body.inverse();
+            for i in 0..k {
+                if let Some(p) = f[i] {
+                    let q = body_from_world * p;
+                    for a in 0..3 {
+                        aligned[i][a].push(q[a]);
+                    }
+                }
+            }
+        }
+        let new: Vec<Option<Point3<f64>>> = aligned
+            .iter_mut()
+            .map(|axes| {
+                let x = median(&mut axes[0])?;
+                let y = median(&mut axes[1])?;
+                let z = median(&mut axes[2])?;
+                Some(Point3::new(x, y, z))
+            })
+            .collect();
+        template = new;
+    }
+    // Spread: median distance of the aligned observations from the final template.
+    let mut dists: Vec<Vec<f64>> = vec![Vec::new(); k];
+    let mut used = 0;
+    for f in &usable {
+        let (b, w): (Vec<Point3<f64>>, Vec<Point3<f64>>) =
+            (0..k).filter_map(|i| Some((template[i]?, f[i]?))).unzip();
+        let Some(fit) = fit_rigid(&b, &w) else {
+            continue;
+        };
+        used += 1;
+        for i in 0..k {
+            if let (Some(t), Some(p)) = (template[i], f[i]) {
+                dists[i].push((fit.world_from_body * t - p).norm());
+            }
+        }
+    }
+    let spread = dists.iter_mut().map(|d| median(d)).collect();
+    Template {
+        markers_in_body: template,
+        spread_mm: spread,
+        frames_used: used,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn body() -> Vec<Point3<f64>> {
+        vec![
+            Point3::new(0.0, 0.0, 0.0),
+            Point3::new(100.0, 0.0, 0.0),
+            Point3::new(0.0, 80.0, 0.0),
+            Point3::new(30.0, 20.0, 60.0),
+        ]
+    }
+
+    fn random_pose(rng: &mut impl Rng) -> Isometry3<f64> {
+        let axis = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        Isometry3::new(
+            Vector3::new(
+                rng.random_range(-3000.0..3000.0),
+                rng.random_range(-3000.0..3000.0),
+                rng.random_range(0.0..2000.0),
+            ),
+            axis.normalize() * rng.random_range(0.0..3.0),
+        )
+    }
+
+    #[test]
+    fn kabsch_recovers_the_pose_exactly() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..100 {
+            let pose = random_pose(&mut rng);
+            let world: Vec<Point3<f64>> = body().iter().map(|p| pose * p).collect();
+            let fit = fit_rigid(&body(), &world).unwrap();
+            assert!(fit.rms_mm < 1e-9, "{}", fit.rms_mm);
+            for (b, w) in body().iter().zip(&world) {
+                assert!((fit.world_from_body * b - w).norm() < 1e-9);
+            }
+            assert!(
+                fit.world_from_body
+                    .rotation
+                    .to_rotation_matrix()
+                    .matrix()
+                    .determinant()
+                    > 0.0
+            );
+        }
+    }
+
+    #[test]
+    fn a_mirrored_body_gets_a_proper_rotation_not_a_reflection() {
+        let mirrored: Vec<Point3<f64>> =
+            body().iter().map(|p| Point3::new(-p.x, p.y, p.z)).collect();
+        let fit = fit_rigid(&body(), &mirrored).unwrap();
+        assert!(
+            (fit.world_from_body
+                .rotation
+                .to_rotation_matrix()
+                .matrix()
+                .determinant()
+                - 1.0)
+                .abs()
+                < 1e-9
+        );
+        assert!(fit.rms_mm > 1.0, "a reflection cannot be fitted exactly");
+    }
+
+    #[test]
+    fn collinear_markers_show_no_spread() {
+        let line: Vec<Point3<f64>> = (0..3)
+            .map(|i| Point3::new(i as f64 * 50.0, 0.0, 0.0))
+            .collect();
+        let fit = fit_rigid(&line, &line).unwrap();
+        assert!(fit.spread_mm < 1e-9);
+        assert!(fit_rigid(&body(), &body()).unwrap().spread_mm > 10.0);
+        assert!(fit_rigid(&line[..2], &line[..2]).is_none());
+    }
+
+    #[test]
+    fn template_median_ignores_gross_outliers() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut frames = Vec::new();
+        for f in 0..400 {
+            let pose = random_pose(&mut rng);
+            let mut obs: Vec<Option<Point3<f64>>> = body()
+                .iter()
+                .map(|p| {
+                    let n = Vector3::new(
+                        rng.random_range(-0.5..0.5),
+                        rng.random_range(-0.5..0.5),
+                        rng.random_range(-0.5..0.5),
+                    );
+                    Some(pose * p + n)
+                })
+                .collect();
+            if f % 10 == 0 {
+                obs[3] = obs[3].map(|p| p + Vector3::new(200.0, 0.0, 0.0)); // LED jump
+            }
+            if f % 7 == 0 {
+                obs[1] = None; // occluded
+            }
+            frames.push(obs);
+        }
+        let t = build_template(&frames, 3, 3);
+        assert!(t.frames_used >= 390);
+        // The template is the body up to a rigid motion: compare inter-marker distances.
+        let tm: Vec<Point3<f64>> = t.markers_in_body.iter().map(|p| p.unwrap()).collect();
+        for i in 0..4 {
+            for j in i + 1..4 {
+                let want = (body()[i] - body()[j]).norm();
+                let got = (tm[i] - tm[j]).norm();
+                assert!((want - got).abs() < 0.3, "{i}-{j}: {got} vs {want}");
+            }
+        }
+        assert!(
+            t.spread_mm.iter().all(|s| s.unwrap() < 1.0),
+            "{:?}",
+            t.spread_mm
+        );
+    }
+}
