@@ -4,6 +4,7 @@
 //!
 //! Naming follows `world_from_body`: a transform that maps body coordinates into the world.
 
+use crate::model::stats::median;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// A fitted rigid transform and how well it fits.
@@ -74,15 +75,6 @@ pub struct Template {
     pub spread_mm: Vec<Option<f64>>,
     /// Frames that had enough markers to be used.
     pub frames_used: usize,
-}
-
-fn median(v: &mut [f64]) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    let mid = v.len() / 2;
-    v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    Some(v[mid])
 }
 
 /// Builds a template from frames of one body's markers (`frames[f][k]`, None where missing):

@@ -4,6 +4,7 @@
 //! gated for near-collinear markers, are left for the temporal stages (and counted).
 
 use super::rigid::{RigidFit, Template, build_template, fit_rigid};
+use crate::model::stats::median;
 use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
 use nalgebra::Point3;
 use serde::Serialize;
@@ -180,8 +181,7 @@ pub fn correct_within(rec: &Recording, model: &MarkerModel) -> (Recording, Withi
                 }
             }
         }
-        rms.sort_by(|a, b| a.total_cmp(b));
-        br.median_fit_rms_mm = rms.get(rms.len() / 2).copied();
+        br.median_fit_rms_mm = median(&mut rms);
         br.complete_after = complete_share(&out, ms);
         report.bodies.push(br);
     }

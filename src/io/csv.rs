@@ -21,7 +21,7 @@
 
 use super::atomic::write_atomic;
 use super::{IoError, LoadOptions, SaveOptions, read_bytes};
-use crate::model::stats::median_frame_extent;
+use crate::model::stats::{median, median_frame_extent};
 use crate::model::{LengthUnit, MarkerIndex, Recording, SourceInfo};
 use std::io::Write;
 use std::path::Path;
@@ -221,15 +221,10 @@ pub fn parse(text: &str, opts: &LoadOptions) -> Result<Recording, String> {
                 .map(|w| w[1] - w[0])
                 .filter(|d| *d > 0.0)
                 .collect();
-            if d.is_empty() {
-                return Err(
-                    "no sample rate: add a line `# rate_hz: N`, a time column, or give --rate-hz"
-                        .into(),
-                );
-            }
-            let mid = d.len() / 2;
-            d.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-            let r = 1.0 / d[mid];
+            let step = median(&mut d).ok_or(
+                "no sample rate: add a line `# rate_hz: N`, a time column, or give --rate-hz",
+            )?;
+            let r = 1.0 / step;
             // Times are often printed with few decimals; round to a plausible rate.
             if (r - r.round()).abs() < 0.01 * r {
                 r.round()

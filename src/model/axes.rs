@@ -6,6 +6,7 @@
 
 use super::index::MarkerIndex;
 use super::recording::Recording;
+use super::stats::median;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -102,15 +103,6 @@ const MAX_SAMPLED_FRAMES: usize = 4000;
 fn sampled_frames(frames: usize) -> impl Iterator<Item = usize> {
     let step = frames.div_ceil(MAX_SAMPLED_FRAMES).max(1);
     (0..frames).step_by(step)
-}
-
-fn median(values: &mut [f64]) -> Option<f64> {
-    if values.is_empty() {
-        return None;
-    }
-    let mid = values.len() / 2;
-    values.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    Some(values[mid])
 }
 
 fn centroid(rec: &Recording, frame: usize, markers: &[MarkerIndex]) -> Option<[f64; 3]> {

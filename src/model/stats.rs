@@ -105,12 +105,17 @@ pub fn median_frame_extent(positions: &[[f32; 3]], markers: usize) -> f64 {
             (n >= 2).then(|| (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max))
         })
         .collect();
-    if ext.is_empty() {
-        return f64::NAN;
+    median(&mut ext).unwrap_or(f64::NAN)
+}
+
+/// The median (the upper one for an even count), reordering `values`; `None` when empty.
+pub fn median(values: &mut [f64]) -> Option<f64> {
+    if values.is_empty() {
+        return None;
     }
-    let mid = ext.len() / 2;
-    ext.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    ext[mid]
+    let mid = values.len() / 2;
+    values.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    Some(values[mid])
 }
 
 #[cfg(test)]
