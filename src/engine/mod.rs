@@ -1,4 +1,6 @@
 //! Correction stages as plain functions over the model, with parameters as data. No I/O, no UI.
 
+pub mod between;
+pub mod interp;
 pub mod rigid;
 pub mod within;

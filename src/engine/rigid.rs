@@ -5,7 +5,9 @@
 //! Naming follows `world_from_body`: a transform that maps body coordinates into the world.
 
 use crate::model::stats::median;
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{
+    Isometry3, Matrix3, Point3, Rotation3, Similarity3, Translation3, UnitQuaternion, Vector3,
+};
 
 /// A fitted rigid transform and how well it fits.
 #[derive(Clone, Debug, PartialEq)]
@@ -62,6 +64,61 @@ pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit
         world_from_body,
         rms_mm,
         spread_mm: ev[1],
+    })
+}
+
+/// A fitted similarity transform (rotation, translation and uniform scale): one person's
+/// body template onto another's.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SimilarityFit {
+    pub world_from_body: Similarity3<f64>,
+    pub scale: f64,
+    pub rms_mm: f64,
+}
+
+/// The least-squares similarity transform taking `body[i]` onto `world[i]` (Umeyama 1991),
+/// or `None` for fewer than 3 pairs, mismatched lengths or coincident body points.
+pub fn fit_similarity(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<SimilarityFit> {
+    let n = body.len();
+    if n < 3 || world.len() != n {
+        return None;
+    }
+    let centroid =
+        |p: &[Point3<f64>]| p.iter().fold(Vector3::zeros(), |a, q| a + q.coords) / n as f64;
+    let (cb, cw) = (centroid(body), centroid(world));
+    let mut h = Matrix3::zeros();
+    let mut var_b = 0.0;
+    for (b, w) in body.iter().zip(world) {
+        let (db, dw) = (b.coords - cb, w.coords - cw);
+        h += db * dw.transpose();
+        var_b += db.norm_squared();
+    }
+    if var_b <= f64::EPSILON {
+        return None;
+    }
+    let svd = h.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut d = Matrix3::identity();
+    if (v_t.transpose() * u.transpose()).determinant() < 0.0 {
+        d[(2, 2)] = -1.0;
+    }
+    let r = v_t.transpose() * d * u.transpose();
+    let trace: f64 = (0..3).map(|i| svd.singular_values[i] * d[(i, i)]).sum();
+    let scale = trace / var_b;
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let translation = cw - scale * (rotation * cb);
+    let world_from_body = Similarity3::from_parts(Translation3::from(translation), rotation, scale);
+    let rms_mm = (body
+        .iter()
+        .zip(world)
+        .map(|(b, w)| (world_from_body * b - w).norm_squared())
+        .sum::<f64>()
+        / n as f64)
+        .sqrt();
+    Some(SimilarityFit {
+        world_from_body,
+        scale,
+        rms_mm,
     })
 }
 
@@ -230,6 +287,25 @@ mod tests {
                 < 1e-9
         );
         assert!(fit.rms_mm > 1.0, "a reflection cannot be fitted exactly");
+    }
+
+    #[test]
+    fn similarity_recovers_pose_and_scale() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let b = body();
+        for scale in [0.8, 1.0, 1.17] {
+            let pose = random_pose(&mut rng);
+            let w: Vec<Point3<f64>> = b
+                .iter()
+                .map(|p| pose * Point3::from(p.coords * scale))
+                .collect();
+            let fit = fit_similarity(&b, &w).unwrap();
+            assert!((fit.scale - scale).abs() < 1e-9, "{} vs {scale}", fit.scale);
+            assert!(fit.rms_mm < 1e-9);
+        }
+        assert!(fit_similarity(&b[..2], &b[..2]).is_none());
+        let same = vec![Point3::origin(); 3];
+        assert!(fit_similarity(&same, &same).is_none());
     }
 
     #[test]

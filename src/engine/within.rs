@@ -1,13 +1,21 @@
 //! Rigid-body correction within one block: per body, a template from the block itself; in every
 //! frame with enough markers, the rigid fit fills the missing markers and replaces present ones
-//! that sit far from the fitted template (LED jumps). Frames with too few markers, and fits
-//! gated for near-collinear markers, are left for the temporal stages (and counted).
+//! that sit far from the fitted template (LED jumps). Runs of frames with too few markers (or
+//! a fit gated for near-collinear markers) up to the model's maximum gap are bridged over time
+//! (the body pose interpolated, or each marker then a fit); longer runs stay missing and are
+//! counted.
 
+use super::interp::{Interpolant, TemporalOptions, bridge_gap, missing_runs};
 use super::rigid::{RigidFit, Template, build_template, fit_rigid};
+use crate::model::marker_model::RigidParams;
 use crate::model::stats::median;
-use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
-use nalgebra::Point3;
+use crate::model::{
+    GapMethod, MarkerIndex, MarkerModel, Provenance, ProvenanceKind, Recording, Stage,
+};
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
 use serde::Serialize;
+use std::ops::Range;
 
 /// Frames used to build a template at most (evenly spaced): the median needs no more, and it
 /// keeps one hour at 480 Hz fast.
@@ -19,14 +27,20 @@ const TEMPLATE_ITERATIONS: usize = 3;
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct BodyReport {
     pub name: String,
+    /// The body's markers, 1-based as in the model file.
+    pub markers: Vec<usize>,
     /// Per marker (model order within the body), the template's spread in mm.
     pub template_spread_mm: Vec<Option<f64>>,
     pub template_frames: usize,
     /// Share of frames with every marker of the body present, before and after.
     pub complete_before: f64,
     pub complete_after: f64,
+    /// Samples filled by the rigid fit, and present samples replaced (LED jumps).
     pub filled: usize,
     pub replaced: usize,
+    /// Per marker (in the order of `markers`): samples filled by any means, and replaced.
+    pub filled_per_marker: Vec<usize>,
+    pub replaced_per_marker: Vec<usize>,
     /// Frames fitted (enough markers present and not gated).
     pub fitted_frames: usize,
     /// Frames whose present markers were too close to collinear to fit.
@@ -35,6 +49,15 @@ pub struct BodyReport {
     pub too_few_frames: usize,
     /// Median RMS residual of the fits, mm.
     pub median_fit_rms_mm: Option<f64>,
+    /// How frames without a fit were bridged ("pose", "spline", "pchip").
+    pub gap_method: String,
+    /// Frames without a fit bridged over time, and the samples filled there.
+    pub bridged_frames: usize,
+    pub bridged_samples: usize,
+    /// Runs of frames without a fit left as they are (longer than the limit, or at the start
+    /// or end of the recording), and their frames.
+    pub gaps_left: usize,
+    pub gap_frames_left: usize,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -44,6 +67,34 @@ pub struct WithinReport {
 
 fn point(p: [f32; 3]) -> Point3<f64> {
     Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+}
+
+/// The measured samples of a body's markers in frame `f` (filled or missing ones: None).
+pub fn observed(rec: &Recording, ms: &[MarkerIndex], f: usize) -> Vec<Option<Point3<f64>>> {
+    ms.iter()
+        .map(|&m| {
+            rec.position_mm(f, m)
+                .filter(|_| rec.provenance(f, m).is_measured())
+                .map(point)
+        })
+        .collect()
+}
+
+/// A body's template from the recording's measured samples, leaving out the frames for which
+/// `exclude` says so (the validation harness hides its gaps' neighbourhood this way).
+pub fn body_template(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    p: &RigidParams,
+    exclude: &(dyn Fn(usize) -> bool + Sync),
+) -> Template {
+    let step = rec.frames().div_ceil(TEMPLATE_FRAMES).max(1);
+    let sample: Vec<_> = (0..rec.frames())
+        .step_by(step)
+        .filter(|&f| !exclude(f))
+        .map(|f| observed(rec, ms, f))
+        .collect();
+    build_template(&sample, p.template_min_markers, TEMPLATE_ITERATIONS)
 }
 
 /// Fits with the worst markers left out while one sits farther than `limit_mm` and at least
@@ -89,7 +140,339 @@ fn robust_fit(
     }
 }
 
-fn complete_share(rec: &Recording, markers: &[MarkerIndex]) -> f64 {
+/// The outcome of fitting one frame of one body.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FrameFit {
+    Fitted {
+        world_from_body: Isometry3<f64>,
+        rms_mm: f64,
+        /// Body-local markers present but left out as outliers (bit i: marker i).
+        outliers: u64,
+    },
+    /// The present markers are too close to collinear.
+    Gated,
+    /// Fewer markers present than a fit needs.
+    TooFew,
+}
+
+/// Fits the template to one frame's observations (robustly, gated on conditioning).
+pub fn fit_frame(obs: &[Option<Point3<f64>>], template: &Template, p: &RigidParams) -> FrameFit {
+    let pairs: Vec<usize> = (0..obs.len())
+        .filter(|&i| obs[i].is_some() && template.markers_in_body[i].is_some())
+        .collect();
+    if pairs.len() < p.fit_min_markers {
+        return FrameFit::TooFew;
+    }
+    let b: Vec<Point3<f64>> = pairs
+        .iter()
+        .filter_map(|&i| template.markers_in_body[i])
+        .collect();
+    let w: Vec<Point3<f64>> = pairs.iter().filter_map(|&i| obs[i]).collect();
+    let Some((fit, keep)) = robust_fit(&b, &w, p.outlier_residual_mm, p.fit_min_markers) else {
+        return FrameFit::TooFew;
+    };
+    if fit.spread_mm < p.min_spread_mm {
+        return FrameFit::Gated;
+    }
+    let outliers = pairs
+        .iter()
+        .zip(&keep)
+        .filter(|(_, k)| !**k)
+        .fold(0u64, |acc, (&i, _)| acc | (1 << i));
+    FrameFit::Fitted {
+        world_from_body: fit.world_from_body,
+        rms_mm: fit.rms_mm,
+        outliers,
+    }
+}
+
+/// One change to one sample of a body (marker body-local).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Edit {
+    pub frame: usize,
+    pub local: usize,
+    pub position_mm: [f64; 3],
+    pub provenance: Provenance,
+}
+
+/// What correcting one body over a range of frames produced.
+#[derive(Clone, Debug, Default)]
+pub struct BodyCorrection {
+    pub edits: Vec<Edit>,
+    pub fitted_frames: usize,
+    pub gated_frames: usize,
+    pub too_few_frames: usize,
+    pub fit_rms_mm: Vec<f64>,
+    pub bridged_frames: usize,
+    pub gaps_left: usize,
+    pub gap_frames_left: usize,
+}
+
+fn to_array(p: Point3<f64>) -> [f64; 3] {
+    [p.x, p.y, p.z]
+}
+
+/// Corrects one body over `frames`: rigid fits fill and replace; runs of frames without a fit
+/// that lie inside the range, between fitted frames, and are no longer than the limit are
+/// bridged over time by the model's gap method. The range's first and last frames anchor
+/// nothing beyond it: callers pass margins.
+pub fn correct_body(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    template: &Template,
+    p: &RigidParams,
+    frames: Range<usize>,
+) -> BodyCorrection {
+    let start = frames.start;
+    let fits: Vec<FrameFit> = frames
+        .clone()
+        .into_par_iter()
+        .map(|f| fit_frame(&observed(rec, ms, f), template, p))
+        .collect();
+    let mut c = BodyCorrection::default();
+    // Rigid fills and replacements.
+    for (j, fit) in fits.iter().enumerate() {
+        let f = start + j;
+        match *fit {
+            FrameFit::Fitted {
+                world_from_body,
+                rms_mm,
+                outliers,
+            } => {
+                c.fitted_frames += 1;
+                c.fit_rms_mm.push(rms_mm);
+                for (i, &m) in ms.iter().enumerate() {
+                    let Some(t) = template.markers_in_body[i] else {
+                        continue;
+                    };
+                    let provenance = if outliers & (1 << i) != 0 {
+                        Provenance::replaced(Stage::RigidWithin)
+                    } else if !rec.is_valid(f, m) {
+                        Provenance::filled(Stage::RigidWithin)
+                    } else {
+                        continue;
+                    };
+                    c.edits.push(Edit {
+                        frame: f,
+                        local: i,
+                        position_mm: to_array(world_from_body * t),
+                        provenance,
+                    });
+                }
+            }
+            FrameFit::Gated => c.gated_frames += 1,
+            FrameFit::TooFew => c.too_few_frames += 1,
+        }
+    }
+    // Runs without a fit, bridged over time.
+    let fitted: Vec<Option<Isometry3<f64>>> = fits
+        .iter()
+        .map(|f| match f {
+            FrameFit::Fitted {
+                world_from_body, ..
+            } => Some(*world_from_body),
+            _ => None,
+        })
+        .collect();
+    let max_frames = (p.max_gap_s * rec.rate_hz()).floor() as usize;
+    let opts = TemporalOptions {
+        interpolant: match p.gap_method {
+            GapMethod::Pchip => Interpolant::Pchip,
+            _ => Interpolant::Spline,
+        },
+        max_gap_s: p.max_gap_s,
+        lowpass_hz: p.lowpass_hz,
+        ..Default::default()
+    };
+    for (a, b) in missing_runs(&fitted) {
+        let anchored = a > 0 && b < fitted.len();
+        if !anchored || b - a > max_frames {
+            c.gaps_left += 1;
+            c.gap_frames_left += b - a;
+            continue;
+        }
+        let before = c.edits.len();
+        let ok = match p.gap_method {
+            GapMethod::Pose => bridge_pose(rec, ms, template, &fitted, start, a, b, &opts, &mut c),
+            GapMethod::Spline | GapMethod::Pchip => {
+                bridge_markers(rec, ms, template, &fits, start, a, b, &opts, &mut c)
+            }
+        };
+        if ok {
+            c.bridged_frames += b - a;
+        } else {
+            c.edits.truncate(before);
+            c.gaps_left += 1;
+            c.gap_frames_left += b - a;
+        }
+    }
+    c
+}
+
+/// Context frames on either side of a gap of `gap` frames (as `interp::bridge_gap` takes).
+fn context_frames(gap: usize, rate_hz: f64, opts: &TemporalOptions) -> usize {
+    ((opts.context_s * rate_hz).ceil() as usize)
+        .max(gap.min(rate_hz as usize))
+        .max(2)
+}
+
+/// Bridges frames `a..b` (indices into `fitted`, which starts at frame `start`) by
+/// interpolating the body pose, then shifts it onto any markers still measured there.
+#[allow(clippy::too_many_arguments)]
+fn bridge_pose(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    template: &Template,
+    fitted: &[Option<Isometry3<f64>>],
+    start: usize,
+    a: usize,
+    b: usize,
+    opts: &TemporalOptions,
+    c: &mut BodyCorrection,
+) -> bool {
+    let ctx = context_frames(b - a, rec.rate_hz(), opts);
+    let lo = a.saturating_sub(ctx + 1);
+    let hi = (b + ctx + 1).min(fitted.len());
+    let window = &fitted[lo..hi];
+    let translations: Vec<Option<[f64; 3]>> = window
+        .iter()
+        .map(|p| p.map(|p| to_array(Point3::from(p.translation.vector))))
+        .collect();
+    // Quaternions made sign-continuous along the window.
+    let mut last: Option<UnitQuaternion<f64>> = None;
+    let rotations: Vec<Option<[f64; 4]>> = window
+        .iter()
+        .map(|p| {
+            p.map(|p| {
+                let mut q = p.rotation;
+                if last.is_some_and(|l| l.coords.dot(&q.coords) < 0.0) {
+                    q = UnitQuaternion::new_unchecked(-q.into_inner());
+                }
+                last = Some(q);
+                let v = q.coords;
+                [v.x, v.y, v.z, v.w]
+            })
+        })
+        .collect();
+    let (Some(ts), Some(qs)) = (
+        bridge_gap(&translations, a - lo, b - lo, rec.rate_hz(), opts),
+        bridge_gap(&rotations, a - lo, b - lo, rec.rate_hz(), opts),
+    ) else {
+        return false;
+    };
+    for (j, (t, q)) in ts.iter().zip(&qs).enumerate() {
+        let f = start + a + j;
+        let rotation = UnitQuaternion::new_normalize(Quaternion::new(q[3], q[0], q[1], q[2]));
+        let mut pose = Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rotation);
+        // Markers still measured in this frame pin the interpolated pose's position.
+        let obs = observed(rec, ms, f);
+        let shifts: Vec<Vector3<f64>> = (0..ms.len())
+            .filter_map(|i| Some(obs[i]? - pose * template.markers_in_body[i]?))
+            .collect();
+        if !shifts.is_empty() {
+            let mean = shifts.iter().sum::<Vector3<f64>>() / shifts.len() as f64;
+            pose.translation.vector += mean;
+        }
+        for (i, &m) in ms.iter().enumerate() {
+            if let Some(tb) = template.markers_in_body[i]
+                && !rec.is_valid(f, m)
+            {
+                c.edits.push(Edit {
+                    frame: f,
+                    local: i,
+                    position_mm: to_array(pose * tb),
+                    provenance: Provenance::filled(Stage::PoseInterpolation),
+                });
+            }
+        }
+    }
+    true
+}
+
+/// Bridges frames `a..b` by interpolating each marker over time (the rigid fills count as
+/// knots), then fitting the body to the measured and interpolated markers of each frame.
+#[allow(clippy::too_many_arguments)]
+fn bridge_markers(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    template: &Template,
+    fits: &[FrameFit],
+    start: usize,
+    a: usize,
+    b: usize,
+    opts: &TemporalOptions,
+    c: &mut BodyCorrection,
+) -> bool {
+    let ctx = context_frames(b - a, rec.rate_hz(), opts);
+    let lo = a.saturating_sub(ctx + 1);
+    let hi = (b + ctx + 1).min(fits.len());
+    let k = ms.len();
+    // Per marker, its value over the window: measured (not an outlier) or fitted.
+    let mut interpolated: Vec<Vec<Option<[f64; 3]>>> = Vec::with_capacity(k);
+    for (i, &m) in ms.iter().enumerate() {
+        let series: Vec<Option<[f64; 3]>> = (lo..hi)
+            .map(|j| {
+                let f = start + j;
+                let fit = fits[j];
+                let outlier =
+                    matches!(fit, FrameFit::Fitted { outliers, .. } if outliers & (1 << i) != 0);
+                if rec.provenance(f, m).is_measured() && !outlier {
+                    return rec.position_mm(f, m).map(|p| to_array(point(p)));
+                }
+                match (fit, template.markers_in_body[i]) {
+                    (
+                        FrameFit::Fitted {
+                            world_from_body, ..
+                        },
+                        Some(t),
+                    ) => Some(to_array(world_from_body * t)),
+                    _ => None,
+                }
+            })
+            .collect();
+        let mut full = series.clone();
+        for (ra, rb) in missing_runs(&series[a - lo..b - lo]) {
+            let (ra, rb) = (ra + a - lo, rb + a - lo);
+            let Some(v) = bridge_gap(&series, ra, rb, rec.rate_hz(), opts) else {
+                return false;
+            };
+            for (x, p) in v.into_iter().enumerate() {
+                full[ra + x] = Some(p);
+            }
+        }
+        interpolated.push(full);
+    }
+    for j in a..b {
+        let f = start + j;
+        let (body, world): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..k)
+            .filter_map(|i| {
+                let w = interpolated[i][j - lo]?;
+                Some((template.markers_in_body[i]?, Point3::new(w[0], w[1], w[2])))
+            })
+            .unzip();
+        let fit = fit_rigid(&body, &world);
+        for (i, &m) in ms.iter().enumerate() {
+            if rec.is_valid(f, m) {
+                continue;
+            }
+            let value = match (&fit, template.markers_in_body[i]) {
+                (Some(fit), Some(t)) => Some(to_array(fit.world_from_body * t)),
+                _ => interpolated[i][j - lo],
+            };
+            if let Some(position_mm) = value {
+                c.edits.push(Edit {
+                    frame: f,
+                    local: i,
+                    position_mm,
+                    provenance: Provenance::filled(Stage::Spline),
+                });
+            }
+        }
+    }
+    true
+}
+
+pub(crate) fn complete_share(rec: &Recording, markers: &[MarkerIndex]) -> f64 {
     if rec.frames() == 0 {
         return 0.0;
     }
@@ -99,6 +482,19 @@ fn complete_share(rec: &Recording, markers: &[MarkerIndex]) -> f64 {
     n as f64 / rec.frames() as f64
 }
 
+/// Applies a body's edits to a recording.
+pub fn apply_edits(out: &mut Recording, ms: &[MarkerIndex], edits: &[Edit]) {
+    for e in edits {
+        let p = e.position_mm;
+        out.set(
+            e.frame,
+            ms[e.local],
+            [p[0] as f32, p[1] as f32, p[2] as f32],
+            e.provenance,
+        );
+    }
+}
+
 /// Runs the within-block rigid stage. `rec` must be in model order (see `io::bind`).
 pub fn correct_within(rec: &Recording, model: &MarkerModel) -> (Recording, WithinReport) {
     let p = &model.params.rigid;
@@ -106,84 +502,51 @@ pub fn correct_within(rec: &Recording, model: &MarkerModel) -> (Recording, Withi
     let mut report = WithinReport::default();
     for body in &model.rigid_bodies {
         let ms = &body.markers;
-        let observed = |f: usize| -> Vec<Option<Point3<f64>>> {
-            ms.iter()
-                .map(|&m| {
-                    rec.position_mm(f, m)
-                        .filter(|_| rec.provenance(f, m).is_measured())
-                        .map(point)
-                })
-                .collect()
+        let template = body_template(rec, ms, p, &|_| false);
+        let mut c = correct_body(rec, ms, &template, p, 0..rec.frames());
+        apply_edits(&mut out, ms, &c.edits);
+        let count = |pick: &dyn Fn(Provenance) -> bool| {
+            let mut per = vec![0usize; ms.len()];
+            for e in c.edits.iter().filter(|e| pick(e.provenance)) {
+                per[e.local] += 1;
+            }
+            per
         };
-        let step = rec.frames().div_ceil(TEMPLATE_FRAMES).max(1);
-        let sample: Vec<_> = (0..rec.frames()).step_by(step).map(observed).collect();
-        let template: Template =
-            build_template(&sample, p.template_min_markers, TEMPLATE_ITERATIONS);
-        let mut br = BodyReport {
+        let rigid_filled = Provenance::filled(Stage::RigidWithin);
+        report.bodies.push(BodyReport {
             name: body.name.clone(),
+            markers: ms.iter().map(|m| m.one_based()).collect(),
             template_spread_mm: template.spread_mm.clone(),
             template_frames: template.frames_used,
             complete_before: complete_share(rec, ms),
-            ..Default::default()
-        };
-        let mut rms = Vec::new();
-        for f in 0..rec.frames() {
-            let obs = observed(f);
-            let pairs: Vec<usize> = (0..ms.len())
-                .filter(|&i| obs[i].is_some() && template.markers_in_body[i].is_some())
-                .collect();
-            if pairs.len() < p.fit_min_markers {
-                br.too_few_frames += 1;
-                continue;
-            }
-            let b: Vec<Point3<f64>> = pairs
+            complete_after: complete_share(&out, ms),
+            filled: c
+                .edits
                 .iter()
-                .filter_map(|&i| template.markers_in_body[i])
-                .collect();
-            let w: Vec<Point3<f64>> = pairs.iter().filter_map(|&i| obs[i]).collect();
-            let Some((fit, keep)) = robust_fit(&b, &w, p.outlier_residual_mm, p.fit_min_markers)
-            else {
-                br.too_few_frames += 1;
-                continue;
-            };
-            if fit.spread_mm < p.min_spread_mm {
-                br.gated_frames += 1;
-                continue;
-            }
-            br.fitted_frames += 1;
-            rms.push(fit.rms_mm);
-            for (k, &i) in pairs.iter().enumerate() {
-                if !keep[k]
-                    && let Some(t) = template.markers_in_body[i]
-                {
-                    let q = fit.world_from_body * t;
-                    out.set(
-                        f,
-                        ms[i],
-                        [q.x as f32, q.y as f32, q.z as f32],
-                        Provenance::replaced(Stage::RigidWithin),
-                    );
-                    br.replaced += 1;
-                }
-            }
-            for (i, &m) in ms.iter().enumerate() {
-                if !rec.is_valid(f, m)
-                    && let Some(t) = template.markers_in_body[i]
-                {
-                    let q = fit.world_from_body * t;
-                    out.set(
-                        f,
-                        m,
-                        [q.x as f32, q.y as f32, q.z as f32],
-                        Provenance::filled(Stage::RigidWithin),
-                    );
-                    br.filled += 1;
-                }
-            }
-        }
-        br.median_fit_rms_mm = median(&mut rms);
-        br.complete_after = complete_share(&out, ms);
-        report.bodies.push(br);
+                .filter(|e| e.provenance == rigid_filled)
+                .count(),
+            replaced: c
+                .edits
+                .iter()
+                .filter(|e| matches!(e.provenance.kind(), ProvenanceKind::Replaced(_)))
+                .count(),
+            filled_per_marker: count(&|p| matches!(p.kind(), ProvenanceKind::Filled(_))),
+            replaced_per_marker: count(&|p| matches!(p.kind(), ProvenanceKind::Replaced(_))),
+            fitted_frames: c.fitted_frames,
+            gated_frames: c.gated_frames,
+            too_few_frames: c.too_few_frames,
+            median_fit_rms_mm: median(&mut c.fit_rms_mm),
+            gap_method: p.gap_method.name().to_owned(),
+            bridged_frames: c.bridged_frames,
+            bridged_samples: c
+                .edits
+                .iter()
+                .filter(|e| e.provenance != rigid_filled)
+                .filter(|e| matches!(e.provenance.kind(), ProvenanceKind::Filled(_)))
+                .count(),
+            gaps_left: c.gaps_left,
+            gap_frames_left: c.gap_frames_left,
+        });
     }
     (out, report)
 }
@@ -283,5 +646,77 @@ mod tests {
             vec![MarkerIndex(21)],
             "the knee stays dead here"
         );
+    }
+
+    #[test]
+    fn bridges_frames_without_a_fit_and_leaves_long_gaps() {
+        let demo = generate(&DemoConfig {
+            seconds: 60.0,
+            seed: 5,
+            ..Default::default()
+        });
+        for method in [GapMethod::Pose, GapMethod::Spline, GapMethod::Pchip] {
+            let mut model = MarkerModel::audiomaze32();
+            model.params.rigid.gap_method = method;
+            let (out, report) = correct_within(&demo.recording, &model);
+            let stage = match method {
+                GapMethod::Pose => Stage::PoseInterpolation,
+                _ => Stage::Spline,
+            };
+            let e = errors_mm(&out, &demo.truth, |p| p == Provenance::filled(stage));
+            let bridged: usize = report.bodies.iter().map(|b| b.bridged_samples).sum();
+            assert_eq!(e.len(), bridged);
+            assert!(e.len() > 100, "{method:?}: {} bridged", e.len());
+            let (median, p90) = (e[e.len() / 2], e[e.len() * 9 / 10]);
+            eprintln!(
+                "{method:?}: {} samples bridged, median {median:.1} mm, p90 {p90:.1} mm; left {} runs",
+                e.len(),
+                report.bodies.iter().map(|b| b.gaps_left).sum::<usize>()
+            );
+            assert!(median < 30.0, "{method:?}: median {median:.1} mm");
+        }
+    }
+
+    #[test]
+    fn a_short_whole_body_gap_is_bridged_and_a_long_one_left() {
+        let demo = generate(&DemoConfig {
+            seconds: 20.0,
+            seed: 9,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let head = &model.rigid_bodies[0];
+        let mut rec = demo.truth.clone();
+        let (short, long) = (2400..2496, 6000..6960); // 0.2 s and 2 s at 480 Hz
+        for f in short.clone().chain(long.clone()) {
+            for &m in &head.markers {
+                rec.set_missing(f, m);
+            }
+        }
+        let (out, report) = correct_within(&rec, &model);
+        let hr = &report.bodies[0];
+        assert_eq!(hr.name, "Head");
+        assert_eq!((hr.gaps_left, hr.gap_frames_left), (1, long.len()));
+        assert_eq!(hr.bridged_frames, short.len());
+        assert_eq!(hr.bridged_samples, short.len() * head.markers.len());
+        for f in long {
+            assert!(head.markers.iter().all(|&m| !out.is_valid(f, m)));
+        }
+        let mut worst = 0.0f64;
+        for f in short {
+            for &m in &head.markers {
+                assert_eq!(
+                    out.provenance(f, m),
+                    Provenance::filled(Stage::PoseInterpolation)
+                );
+                let (a, b) = (
+                    out.position_mm(f, m).unwrap(),
+                    demo.truth.position_mm(f, m).unwrap(),
+                );
+                let d = (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>().sqrt();
+                worst = worst.max(d as f64);
+            }
+        }
+        assert!(worst < 30.0, "worst bridged head error {worst:.1} mm");
     }
 }

@@ -89,6 +89,13 @@ pub struct RigidParams {
     pub min_spread_mm: f64,
     /// Longest gap bridged by interpolating over time, in seconds.
     pub max_gap_s: f64,
+    /// How frames with too few markers for a fit are bridged: "pose" interpolates the body's
+    /// pose (position and rotation) between the fitted frames around the gap; "spline" and
+    /// "pchip" interpolate each marker over time and then fit the body.
+    pub gap_method: GapMethod,
+    /// Low-pass cutoff applied to the samples on either side of a gap before interpolating
+    /// (0: none), in Hz.
+    pub lowpass_hz: f64,
     /// A marker present in less than this fraction of a block's frames is dead in that block
     /// (between-block and across-subject stages).
     pub dead_fraction: f64,
@@ -102,7 +109,36 @@ impl Default for RigidParams {
             outlier_residual_mm: 20.0,
             min_spread_mm: 10.0,
             max_gap_s: 1.0,
+            gap_method: GapMethod::Pose,
+            lowpass_hz: 10.0,
             dead_fraction: 0.1,
+        }
+    }
+}
+
+/// The most markers a rigid body may have (the engine keeps per-frame marker sets as bits).
+pub const MAX_BODY_MARKERS: usize = 64;
+
+/// How the rigid stages bridge frames with too few markers for a fit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum GapMethod {
+    /// Interpolate the body pose: translation by natural cubic spline, rotation by a
+    /// natural cubic spline of the (sign-continuous) quaternion, renormalised.
+    #[default]
+    Pose,
+    /// Natural cubic spline of each marker, then a rigid fit.
+    Spline,
+    /// PCHIP of each marker, then a rigid fit.
+    Pchip,
+}
+
+impl GapMethod {
+    pub fn name(self) -> &'static str {
+        match self {
+            GapMethod::Pose => "pose",
+            GapMethod::Spline => "spline",
+            GapMethod::Pchip => "pchip",
         }
     }
 }
@@ -223,6 +259,12 @@ impl Params {
             );
         }
         positive("rigid.max_gap_s", r.max_gap_s)?;
+        if !(r.lowpass_hz.is_finite() && r.lowpass_hz >= 0.0) {
+            return bad(
+                "rigid.lowpass_hz",
+                format!("must be >= 0 (0: no low-pass), got {}", r.lowpass_hz),
+            );
+        }
         if !(0.0..=1.0).contains(&r.dead_fraction) {
             return bad(
                 "rigid.dead_fraction",
@@ -544,6 +586,15 @@ impl MarkerModel {
                 return Err(ModelError::TooFewMarkers {
                     name: b.name.clone(),
                     count: markers.len(),
+                });
+            }
+            if markers.len() > MAX_BODY_MARKERS {
+                return Err(ModelError::Invalid {
+                    entry,
+                    problem: format!(
+                        "has {} markers; a rigid body has at most {MAX_BODY_MARKERS}",
+                        markers.len()
+                    ),
                 });
             }
             for &m in &markers {

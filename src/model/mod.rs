@@ -13,7 +13,7 @@ pub mod units;
 
 pub use axes::{Axis, SignedAxis, UpAxisEstimate, UpAxisMethod};
 pub use index::MarkerIndex;
-pub use marker_model::{MarkerModel, ModelError, Params};
+pub use marker_model::{GapMethod, MarkerModel, ModelError, Params};
 pub use provenance::{Provenance, ProvenanceKind, Stage};
 pub use recording::{Recording, RecordingError, SourceInfo};
 pub use units::LengthUnit;

@@ -1,0 +1,562 @@
+//! Rigid-body correction of markers dead in a whole block: the template of the missing
+//! markers comes from the subject's other blocks (between blocks, a rigid alignment: the same
+//! person) or from other subjects (across subjects, a similarity alignment: bodies differ in
+//! size, and the scale found is reported). Only the dead markers' missing samples are filled;
+//! everything else is left to the within-block stage.
+
+use super::rigid::{Template, fit_rigid, fit_similarity};
+use super::within::{body_template, complete_share, fit_frame, observed};
+use crate::model::marker_model::RigidParams;
+use crate::model::stats::median;
+use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
+use nalgebra::Point3;
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// What one fill of a dead marker did.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct DeadMarkerFill {
+    /// Block index in the subject (between) or subject index (across), 0-based as given.
+    pub block: usize,
+    /// For across-subject fills, the block within the subject.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub subject_block: Option<usize>,
+    pub body: String,
+    /// 1-based marker number.
+    pub marker: usize,
+    pub label: String,
+    /// Share of the block's frames in which the marker was measured.
+    pub measured_fraction: f64,
+    /// Blocks (or subjects) whose templates gave the marker's position.
+    pub donors: Vec<usize>,
+    /// Median RMS of the donor templates aligned onto this block's template, mm.
+    pub alignment_rms_mm: Option<f64>,
+    /// Median scale of those alignments (1 for rigid alignments).
+    pub scale: f64,
+    pub filled: usize,
+    /// Missing samples left (frames where the body could not be fitted).
+    pub left: usize,
+    /// Why nothing was filled, when so.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub problem: Option<String>,
+}
+
+/// Complete-body shares of one block, before and after the stage.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct BlockBodyShare {
+    pub block: usize,
+    pub body: String,
+    pub complete_before: f64,
+    pub complete_after: f64,
+}
+
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct DeadMarkerReport {
+    pub stage: String,
+    pub fills: Vec<DeadMarkerFill>,
+    /// Only bodies that had a dead marker somewhere.
+    pub complete: Vec<BlockBodyShare>,
+}
+
+fn measured_fraction(rec: &Recording, m: MarkerIndex) -> f64 {
+    if rec.frames() == 0 {
+        return 0.0;
+    }
+    let n = (0..rec.frames())
+        .filter(|&f| rec.provenance(f, m).is_measured())
+        .count();
+    n as f64 / rec.frames() as f64
+}
+
+/// A body's markers (body-local indices) dead in a block.
+fn dead_in(rec: &Recording, ms: &[MarkerIndex], p: &RigidParams) -> Vec<bool> {
+    ms.iter()
+        .map(|&m| measured_fraction(rec, m) < p.dead_fraction)
+        .collect()
+}
+
+/// A template with the dead markers taken out (too few observations to trust).
+fn alive_template(rec: &Recording, ms: &[MarkerIndex], p: &RigidParams) -> Template {
+    let mut t = body_template(rec, ms, p, &|_| false);
+    for (i, dead) in dead_in(rec, ms, p).into_iter().enumerate() {
+        if dead {
+            t.markers_in_body[i] = None;
+            t.spread_mm[i] = None;
+        }
+    }
+    t
+}
+
+/// Maps `donor` into `target`'s body coordinates on the markers both know (and that are not
+/// `skip`), rigidly or with a scale. Returns the mapped template, the alignment RMS and scale.
+fn align_template(
+    donor: &Template,
+    target: &Template,
+    skip: &[bool],
+    with_scale: bool,
+) -> Option<(Vec<Option<Point3<f64>>>, f64, f64)> {
+    let (d, t): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..target.markers_in_body.len())
+        .filter(|&i| !skip[i])
+        .filter_map(|i| Some((donor.markers_in_body[i]?, target.markers_in_body[i]?)))
+        .unzip();
+    let (mapped, rms, scale) = if with_scale {
+        let fit = fit_similarity(&d, &t)?;
+        let mapped = donor
+            .markers_in_body
+            .iter()
+            .map(|p| p.map(|p| fit.world_from_body * p))
+            .collect();
+        (mapped, fit.rms_mm, fit.scale)
+    } else {
+        let fit = fit_rigid(&d, &t)?;
+        let mapped = donor
+            .markers_in_body
+            .iter()
+            .map(|p| p.map(|p| fit.world_from_body * p))
+            .collect();
+        (mapped, fit.rms_mm, 1.0)
+    };
+    Some((mapped, rms, scale))
+}
+
+/// Fills the missing samples of `dead` markers in `rec` from a template completed by the
+/// donors. Returns (filled, left) per dead marker, or None when no donor could be aligned.
+struct DeadFill {
+    filled: Vec<usize>,
+    left: Vec<usize>,
+    donors: Vec<usize>,
+    alignment_rms_mm: Option<f64>,
+    scale: f64,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fill_dead(
+    rec: &mut Recording,
+    ms: &[MarkerIndex],
+    own: &Template,
+    dead: &[bool],
+    donors: &[(usize, &Template)],
+    p: &RigidParams,
+    with_scale: bool,
+    stage: Stage,
+) -> DeadFill {
+    let k = ms.len();
+    let mut positions: Vec<[Vec<f64>; 3]> = (0..k).map(|_| Default::default()).collect();
+    let (mut used, mut rms, mut scales) = (Vec::new(), Vec::new(), Vec::new());
+    for &(id, donor) in donors {
+        // A donor helps only if it knows a marker dead here.
+        if !(0..k).any(|i| dead[i] && donor.markers_in_body[i].is_some()) {
+            continue;
+        }
+        let Some((mapped, r, s)) = align_template(donor, own, dead, with_scale) else {
+            continue;
+        };
+        used.push(id);
+        rms.push(r);
+        scales.push(s);
+        for i in (0..k).filter(|&i| dead[i]) {
+            if let Some(q) = mapped[i] {
+                for a in 0..3 {
+                    positions[i][a].push(q[a]);
+                }
+            }
+        }
+    }
+    let mut template = own.clone();
+    for i in (0..k).filter(|&i| dead[i]) {
+        let [x, y, z] = &mut positions[i];
+        template.markers_in_body[i] = match (median(x), median(y), median(z)) {
+            (Some(x), Some(y), Some(z)) => Some(Point3::new(x, y, z)),
+            _ => None,
+        };
+    }
+    let mut filled = vec![0; k];
+    let mut left = vec![0; k];
+    // The fit uses the markers alive here; the dead ones are placed from the donors.
+    let mut fit_template = template.clone();
+    for i in (0..k).filter(|&i| dead[i]) {
+        fit_template.markers_in_body[i] = None;
+    }
+    let fits: Vec<_> = (0..rec.frames())
+        .into_par_iter()
+        .map(|f| {
+            if (0..k).all(|i| !dead[i] || rec.is_valid(f, ms[i])) {
+                return None;
+            }
+            match fit_frame(&observed(rec, ms, f), &fit_template, p) {
+                super::within::FrameFit::Fitted {
+                    world_from_body, ..
+                } => Some(world_from_body),
+                _ => None,
+            }
+        })
+        .collect();
+    for (f, fit) in fits.into_iter().enumerate() {
+        for i in (0..k).filter(|&i| dead[i]) {
+            if rec.is_valid(f, ms[i]) {
+                continue;
+            }
+            match (fit, template.markers_in_body[i]) {
+                (Some(w), Some(t)) => {
+                    let q = w * t;
+                    rec.set(
+                        f,
+                        ms[i],
+                        [q.x as f32, q.y as f32, q.z as f32],
+                        Provenance::filled(stage),
+                    );
+                    filled[i] += 1;
+                }
+                _ => left[i] += 1,
+            }
+        }
+    }
+    DeadFill {
+        filled,
+        left,
+        donors: used,
+        alignment_rms_mm: median(&mut rms),
+        scale: median(&mut scales).unwrap_or(1.0),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn record(
+    report: &mut DeadMarkerReport,
+    model: &MarkerModel,
+    ms: &[MarkerIndex],
+    body: &str,
+    dead: &[bool],
+    fractions: &[f64],
+    fill: &DeadFill,
+    block: usize,
+    subject_block: Option<usize>,
+) {
+    for i in (0..ms.len()).filter(|&i| dead[i]) {
+        report.fills.push(DeadMarkerFill {
+            block,
+            subject_block,
+            body: body.to_owned(),
+            marker: ms[i].one_based(),
+            label: model.label(ms[i]),
+            measured_fraction: fractions[i],
+            donors: fill.donors.clone(),
+            alignment_rms_mm: fill.alignment_rms_mm,
+            scale: fill.scale,
+            filled: fill.filled[i],
+            left: fill.left[i],
+            problem: fill
+                .donors
+                .is_empty()
+                .then(|| "no other block or subject has this marker alive".to_owned()),
+        });
+    }
+}
+
+/// Between the blocks of one subject: markers dead in a block take their template position
+/// from the subject's other blocks. Blocks must be in model order.
+pub fn correct_between(
+    blocks: &[Recording],
+    model: &MarkerModel,
+) -> (Vec<Recording>, DeadMarkerReport) {
+    let p = &model.params.rigid;
+    let mut out = blocks.to_vec();
+    let mut report = DeadMarkerReport {
+        stage: Stage::RigidBetween.name().to_owned(),
+        ..Default::default()
+    };
+    for body in &model.rigid_bodies {
+        let ms = &body.markers;
+        let dead: Vec<Vec<bool>> = blocks.iter().map(|b| dead_in(b, ms, p)).collect();
+        if dead.iter().all(|d| d.iter().all(|x| !x)) {
+            continue;
+        }
+        let templates: Vec<Template> = blocks.iter().map(|b| alive_template(b, ms, p)).collect();
+        for (bi, block) in blocks.iter().enumerate() {
+            let before = complete_share(&out[bi], ms);
+            if dead[bi].iter().any(|&d| d) {
+                let fractions: Vec<f64> = ms.iter().map(|&m| measured_fraction(block, m)).collect();
+                let donors: Vec<(usize, &Template)> = templates
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != bi)
+                    .collect();
+                let fill = fill_dead(
+                    &mut out[bi],
+                    ms,
+                    &templates[bi],
+                    &dead[bi],
+                    &donors,
+                    p,
+                    false,
+                    Stage::RigidBetween,
+                );
+                record(
+                    &mut report,
+                    model,
+                    ms,
+                    &body.name,
+                    &dead[bi],
+                    &fractions,
+                    &fill,
+                    bi,
+                    None,
+                );
+            }
+            report.complete.push(BlockBodyShare {
+                block: bi,
+                body: body.name.clone(),
+                complete_before: before,
+                complete_after: complete_share(&out[bi], ms),
+            });
+        }
+    }
+    (out, report)
+}
+
+/// Across subjects: markers dead in every block of a subject take their template position
+/// from the other subjects, aligned with a scale. `subjects[s]` are the blocks of subject s.
+pub fn correct_across(
+    subjects: &[Vec<Recording>],
+    model: &MarkerModel,
+) -> (Vec<Vec<Recording>>, DeadMarkerReport) {
+    let p = &model.params.rigid;
+    let mut out = subjects.to_vec();
+    let mut report = DeadMarkerReport {
+        stage: Stage::RigidAcross.name().to_owned(),
+        ..Default::default()
+    };
+    for body in &model.rigid_bodies {
+        let ms = &body.markers;
+        let k = ms.len();
+        // Per subject: dead in every block, and a subject template (its blocks' templates
+        // aligned onto the first and combined by per-marker median).
+        let dead: Vec<Vec<bool>> = subjects
+            .iter()
+            .map(|blocks| {
+                let per: Vec<Vec<bool>> = blocks.iter().map(|b| dead_in(b, ms, p)).collect();
+                (0..k)
+                    .map(|i| !per.is_empty() && per.iter().all(|d| d[i]))
+                    .collect()
+            })
+            .collect();
+        if dead.iter().all(|d| d.iter().all(|x| !x)) {
+            continue;
+        }
+        let subject_templates: Vec<Template> = subjects
+            .iter()
+            .map(|blocks| {
+                let ts: Vec<Template> = blocks.iter().map(|b| alive_template(b, ms, p)).collect();
+                combine(&ts)
+            })
+            .collect();
+        for (si, blocks) in subjects.iter().enumerate() {
+            if !dead[si].iter().any(|&d| d) {
+                continue;
+            }
+            let donors: Vec<(usize, &Template)> = subject_templates
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != si)
+                .collect();
+            for (bi, block) in blocks.iter().enumerate() {
+                let before = complete_share(&out[si][bi], ms);
+                let fractions: Vec<f64> = ms.iter().map(|&m| measured_fraction(block, m)).collect();
+                // This block's own template for the alive markers.
+                let own = alive_template(block, ms, p);
+                let fill = fill_dead(
+                    &mut out[si][bi],
+                    ms,
+                    &own,
+                    &dead[si],
+                    &donors,
+                    p,
+                    true,
+                    Stage::RigidAcross,
+                );
+                record(
+                    &mut report,
+                    model,
+                    ms,
+                    &body.name,
+                    &dead[si],
+                    &fractions,
+                    &fill,
+                    si,
+                    Some(bi),
+                );
+                report.complete.push(BlockBodyShare {
+                    block: si,
+                    body: format!("{} (block {})", body.name, bi),
+                    complete_before: before,
+                    complete_after: complete_share(&out[si][bi], ms),
+                });
+            }
+        }
+    }
+    (out, report)
+}
+
+/// Combines templates of one body (one person): each aligned rigidly onto the first that can
+/// be, per-marker median.
+fn combine(templates: &[Template]) -> Template {
+    let k = templates.first().map_or(0, |t| t.markers_in_body.len());
+    let Some(reference) = templates
+        .iter()
+        .max_by_key(|t| t.markers_in_body.iter().flatten().count())
+    else {
+        return Template {
+            markers_in_body: Vec::new(),
+            spread_mm: Vec::new(),
+            frames_used: 0,
+        };
+    };
+    let none = vec![false; k];
+    let mut positions: Vec<[Vec<f64>; 3]> = (0..k).map(|_| Default::default()).collect();
+    let mut frames = 0;
+    for t in templates {
+        let Some((mapped, _, _)) = align_template(t, reference, &none, false) else {
+            continue;
+        };
+        frames += t.frames_used;
+        for (i, q) in mapped.iter().enumerate() {
+            if let Some(q) = q {
+                for a in 0..3 {
+                    positions[i][a].push(q[a]);
+                }
+            }
+        }
+    }
+    let markers_in_body = positions
+        .iter_mut()
+        .map(|[x, y, z]| Some(Point3::new(median(x)?, median(y)?, median(z)?)))
+        .collect();
+    Template {
+        markers_in_body,
+        spread_mm: reference.spread_mm.clone(),
+        frames_used: frames,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate};
+
+    fn kill(rec: &mut Recording, m: MarkerIndex) {
+        for f in 0..rec.frames() {
+            rec.set_missing(f, m);
+        }
+    }
+
+    fn median_error(out: &Recording, truth: &Recording, m: MarkerIndex, stage: Stage) -> f64 {
+        let mut e: Vec<f64> = (0..out.frames())
+            .filter(|&f| out.provenance(f, m) == Provenance::filled(stage))
+            .map(|f| {
+                let (a, b) = (
+                    out.position_mm(f, m).unwrap(),
+                    truth.position_mm(f, m).unwrap(),
+                );
+                (0..3)
+                    .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect();
+        median(&mut e).unwrap_or(f64::INFINITY)
+    }
+
+    #[test]
+    fn a_marker_dead_in_one_block_is_filled_from_the_others() {
+        let model = MarkerModel::audiomaze32();
+        let demos: Vec<_> = (0..3)
+            .map(|seed| {
+                generate(&DemoConfig {
+                    seconds: 15.0,
+                    seed,
+                    ..Default::default()
+                })
+            })
+            .collect();
+        let torso_marker = MarkerIndex(9); // marker 10, torso
+        let mut blocks: Vec<Recording> = demos.iter().map(|d| d.recording.clone()).collect();
+        kill(&mut blocks[1], torso_marker);
+        let (out, report) = correct_between(&blocks, &model);
+        let fill = report
+            .fills
+            .iter()
+            .find(|f| f.marker == 10 && f.block == 1)
+            .expect("marker 10 in block 1 reported");
+        assert_eq!(fill.donors, vec![0, 2]);
+        assert!(fill.filled > blocks[1].frames() * 9 / 10, "{fill:?}");
+        let e = median_error(&out[1], &demos[1].truth, torso_marker, Stage::RigidBetween);
+        assert!(e < 3.0, "median error {e:.2} mm");
+        // Other blocks and other markers are untouched.
+        let bits = |r: &Recording| -> Vec<u32> {
+            r.positions_mm()
+                .iter()
+                .flatten()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        assert!(bits(&out[0]) == bits(&blocks[0]), "block 0 changed");
+        assert!(out[0].provenance_all() == blocks[0].provenance_all());
+        assert!(report.fills.iter().all(|f| f.block == 1 || f.marker == 22));
+        let share = report
+            .complete
+            .iter()
+            .find(|s| s.block == 1 && s.body == "Torso")
+            .unwrap();
+        assert!(
+            share.complete_before == 0.0 && share.complete_after > 0.5,
+            "{share:?}"
+        );
+    }
+
+    #[test]
+    fn across_subjects_finds_the_body_scale() {
+        let model = MarkerModel::audiomaze32();
+        let scaled = |seed: u64, s: f32| {
+            let d = generate(&DemoConfig {
+                seconds: 10.0,
+                seed,
+                ..Default::default()
+            });
+            // Scale the person about the origin: a bigger body, same motion shape.
+            let scale = |r: &Recording| {
+                let mut r = r.clone();
+                for f in 0..r.frames() {
+                    for m in 0..r.markers() {
+                        let mi = MarkerIndex(m);
+                        if let Some(p) = r.position_mm(f, mi) {
+                            let pr = r.provenance(f, mi);
+                            r.set(f, mi, [p[0] * s, p[1] * s, p[2] * s], pr);
+                        }
+                    }
+                }
+                r
+            };
+            (scale(&d.recording), scale(&d.truth))
+        };
+        let (a, _) = scaled(1, 1.0);
+        let (b, _) = scaled(2, 1.1);
+        let (mut c, c_truth) = scaled(3, 0.9);
+        let head_marker = MarkerIndex(2); // marker 3
+        kill(&mut c, head_marker);
+        let subjects = vec![vec![a], vec![b], vec![c]];
+        let (out, report) = correct_across(&subjects, &model);
+        let fill = report
+            .fills
+            .iter()
+            .find(|f| f.marker == 3 && f.block == 2)
+            .expect("marker 3 of subject 3");
+        // Donors are 1.0 and 1.1 times the size of a 0.9 person: scales about 0.9 and 0.82.
+        assert!(
+            (0.8..0.92).contains(&fill.scale),
+            "scale {:.3}, {fill:?}",
+            fill.scale
+        );
+        let e = median_error(&out[2][0], &c_truth, head_marker, Stage::RigidAcross);
+        assert!(e < 5.0, "median error {e:.2} mm");
+    }
+}
