@@ -87,6 +87,9 @@ fn alive_template(rec: &Recording, ms: &[MarkerIndex], p: &RigidParams) -> Templ
     t
 }
 
+/// A template's markers in body coordinates (None: unknown).
+type Markers = Vec<Option<Point3<f64>>>;
+
 /// Maps `donor` into `target`'s body coordinates on the markers both know (and that are not
 /// `skip`), rigidly or with a scale. Returns the mapped template, the alignment RMS and scale.
 fn align_template(
@@ -94,7 +97,7 @@ fn align_template(
     target: &Template,
     skip: &[bool],
     with_scale: bool,
-) -> Option<(Vec<Option<Point3<f64>>>, f64, f64)> {
+) -> Option<(Markers, f64, f64)> {
     let (d, t): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..target.markers_in_body.len())
         .filter(|&i| !skip[i])
         .filter_map(|i| Some((donor.markers_in_body[i]?, target.markers_in_body[i]?)))
