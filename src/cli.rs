@@ -7,8 +7,12 @@ use mocapfix::demo::DemoConfig;
 use mocapfix::io::{self, LoadOptions, Opened, SaveOptions};
 use mocapfix::model::stats::{dead_markers, marker_stats, missing_fraction};
 use mocapfix::model::{LengthUnit, MarkerIndex};
+use mocapfix::pipeline::{
+    Output, RigidStage, load_block, run_rigid_stages, store_block, study_from_args,
+};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// `writeln!` into a String (which cannot fail).
 macro_rules! outln {
@@ -67,6 +71,37 @@ pub enum Command {
         #[arg(long, default_value = "struct", value_parser = ["struct", "eeg"])]
         set_layout: String,
     },
+    /// Correct recordings with the rigid-body stages and store the results.
+    ///
+    /// Files given together are the blocks of one subject. For the across-subject stage give
+    /// one folder per subject: its recordings (.set, .c3d, .trc, .csv, .tsv, sorted by name;
+    /// backups and NAME.truth.* skipped) are that subject's blocks.
+    Correct {
+        /// Recordings (blocks of one subject), or folders (one per subject)
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        #[command(flatten)]
+        load: LoadArgs,
+        /// Stages to run, comma-separated, in this order whatever the order given: within, between, across, or all
+        #[arg(long, default_value = "within,between,across")]
+        stages: String,
+        /// Store results back into the input files (.set: as EEG.etc.audiomaze.phaseSpaceCorrected beside the raw data; other formats: overwritten; a .bak is kept)
+        #[arg(
+            long,
+            conflicts_with = "output_dir",
+            required_unless_present = "output_dir"
+        )]
+        in_place: bool,
+        /// Write results into this folder under the inputs' names
+        #[arg(long)]
+        output_dir: Option<PathBuf>,
+        /// Write the stage report as JSON here
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Overwrite without keeping NAME.bak
+        #[arg(long)]
+        no_backup: bool,
+    },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
     /// Print the variable tree of a MAT file (name, class, dims, struct fields): for files that do not load
@@ -105,20 +140,37 @@ fn parse_units(s: &str) -> Result<LengthUnit, String> {
 }
 
 impl LoadArgs {
-    fn open(&self, path: &Path) -> Result<Opened> {
-        let opts = LoadOptions {
-            units: self.units,
-            rate_hz: self.rate_hz,
-            markers: None,
-            mocap_layout: self.mocap_layout,
-        };
+    fn options(&self) -> Result<LoadOptions> {
         if let Some(r) = self.rate_hz
             && !(r.is_finite() && r > 0.0)
         {
             bail!("--rate-hz must be a positive number, got {r}");
         }
+        Ok(LoadOptions {
+            units: self.units,
+            rate_hz: self.rate_hz,
+            markers: None,
+            mocap_layout: self.mocap_layout,
+        })
+    }
+
+    fn open(&self, path: &Path) -> Result<Opened> {
+        let opts = self.options()?;
         let model = self.model.as_deref().map(io::load_model).transpose()?;
         Ok(io::open(path, &opts, model)?)
+    }
+
+    /// The model named on the command line, else the one `open` picks for `path`.
+    fn model_for(&self, path: &Path) -> Result<mocapfix::model::MarkerModel> {
+        if let Some(m) = self.model.as_deref() {
+            return Ok(io::load_model(m)?);
+        }
+        self.open(path)?.model.with_context(|| {
+            format!(
+                "{}: no marker model matches this file's labels; give --model (a preset: audiomaze32, cmu41; or a TOML file)",
+                path.display()
+            )
+        })
     }
 }
 
@@ -141,6 +193,28 @@ pub fn run(cli: Cli) -> Result<()> {
             set_layout,
         }) => demo(&output, seconds, seed, &set_layout),
         Some(Command::MatTree { file, json }) => mat_tree(&file, json),
+        Some(Command::Correct {
+            inputs,
+            load,
+            stages,
+            in_place,
+            output_dir,
+            report,
+            no_backup,
+        }) => {
+            let output = match (in_place, output_dir) {
+                (_, Some(d)) => Output::Dir(d),
+                _ => Output::InPlace,
+            };
+            correct(
+                &inputs,
+                &load,
+                &stages,
+                &output,
+                report.as_deref(),
+                !no_backup,
+            )
+        }
     }
 }
 
@@ -400,4 +474,189 @@ fn mat_tree(path: &Path, json: bool) -> Result<()> {
         mocapfix::io::mat::render_tree(name, node, 2, &mut out);
     }
     print_stdout(&out)
+}
+
+fn correct(
+    inputs: &[PathBuf],
+    load: &LoadArgs,
+    stages: &str,
+    output: &Output,
+    report_path: Option<&Path>,
+    backup: bool,
+) -> Result<()> {
+    let stages = RigidStage::parse_list(stages).map_err(anyhow::Error::msg)?;
+    let study = study_from_args(inputs)?;
+    if let Output::Dir(d) = output {
+        std::fs::create_dir_all(d).with_context(|| format!("{}: cannot create", d.display()))?;
+    }
+    for subject in &study.subjects {
+        let mut names: Vec<_> = subject.blocks.iter().map(|p| p.file_name()).collect();
+        names.sort();
+        if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
+            bail!(
+                "two blocks of one subject share the file name {}: their results would overwrite each other",
+                w[0].unwrap_or_default().to_string_lossy()
+            );
+        }
+    }
+    let first = &study.subjects[0].blocks[0];
+    let model = load.model_for(first)?;
+    let opts = load.options()?;
+    let t0 = Instant::now();
+    let mut blocks = Vec::new();
+    for subject in &study.subjects {
+        let mut loaded = Vec::new();
+        for path in &subject.blocks {
+            loaded.push(load_block(path, &opts, &model)?);
+        }
+        blocks.push(loaded);
+    }
+    let load_s = t0.elapsed().as_secs_f64();
+    let mut recordings: Vec<Vec<_>> = blocks
+        .iter()
+        .map(|s| s.iter().map(|b| b.recording.clone()).collect())
+        .collect();
+    let t1 = Instant::now();
+    let report = run_rigid_stages(&mut recordings, &model, &stages);
+    let stages_s = t1.elapsed().as_secs_f64();
+    let info = mocapfix::io::eeglab::CorrectionInfo {
+        model_toml: model.to_toml(),
+        params_toml: model.params.to_toml(),
+        stages: stages.iter().map(|s| s.name().to_owned()).collect(),
+    };
+    let t2 = Instant::now();
+    let mut written = Vec::new();
+    let by_folder = inputs.iter().all(|p| p.is_dir());
+    for (s, subject) in blocks.iter_mut().enumerate() {
+        // Subjects given as folders keep their folder under the output folder.
+        let output = match output {
+            Output::Dir(d) if by_folder => {
+                let d = d.join(&study.subjects[s].name);
+                std::fs::create_dir_all(&d)
+                    .with_context(|| format!("{}: cannot create", d.display()))?;
+                Output::Dir(d)
+            }
+            o => o.clone(),
+        };
+        for (b, block) in subject.iter_mut().enumerate() {
+            let (path, note) = store_block(block, &recordings[s][b], &output, &info, backup)?;
+            if let Some(note) = note {
+                eprintln!("note: {note}");
+            }
+            written.push(path);
+        }
+    }
+    let store_s = t2.elapsed().as_secs_f64();
+    let mut out = String::new();
+    outln!(
+        out,
+        "model {}; stages {}",
+        model.name,
+        stages
+            .iter()
+            .map(|s| s.name())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let mut k = 0;
+    for (s, subject) in study.subjects.iter().enumerate() {
+        for (b, path) in subject.blocks.iter().enumerate() {
+            outln!(out, "\n{} -> {}", path.display(), written[k].display());
+            k += 1;
+            if let Some(w) = report.within.get(s).and_then(|r| r.get(b)) {
+                outln!(
+                    out,
+                    "  {:<8} {:>17} {:>9} {:>9} {:>9} {:>10} {:>8}",
+                    "body",
+                    "complete",
+                    "filled",
+                    "replaced",
+                    "bridged",
+                    "gaps left",
+                    "gated"
+                );
+                for body in &w.bodies {
+                    outln!(
+                        out,
+                        "  {:<8} {:>7.1} -> {:>5.1} % {:>9} {:>9} {:>9} {:>10} {:>8}",
+                        body.name,
+                        body.complete_before * 100.0,
+                        body.complete_after * 100.0,
+                        body.filled,
+                        body.replaced,
+                        body.bridged_samples,
+                        body.gaps_left,
+                        body.gated_frames
+                    );
+                }
+            }
+            let dead_fills = report
+                .between
+                .get(s)
+                .into_iter()
+                .flat_map(|r| r.fills.iter().filter(|f| f.block == b))
+                .chain(report.across.iter().flat_map(|r| {
+                    r.fills
+                        .iter()
+                        .filter(|f| f.block == s && f.subject_block == Some(b))
+                }));
+            for f in dead_fills {
+                outln!(
+                    out,
+                    "  dead marker {} {} ({}, measured {:.1} %): {} filled from {} {:?}{}{}",
+                    f.marker,
+                    f.label,
+                    f.body,
+                    f.measured_fraction * 100.0,
+                    f.filled,
+                    if f.subject_block.is_some() {
+                        "subjects"
+                    } else {
+                        "blocks"
+                    },
+                    f.donors,
+                    if f.subject_block.is_some() {
+                        format!(", scale {:.3}", f.scale)
+                    } else {
+                        String::new()
+                    },
+                    f.problem
+                        .as_deref()
+                        .map(|p| format!(" ({p})"))
+                        .unwrap_or_default()
+                );
+            }
+        }
+    }
+    outln!(
+        out,
+        "\ntime: load {load_s:.2} s, stages {stages_s:.2} s, store {store_s:.2} s"
+    );
+    print_stdout(&out)?;
+    if let Some(path) = report_path {
+        #[derive(Serialize)]
+        struct Json<'a> {
+            inputs: Vec<Vec<String>>,
+            outputs: Vec<String>,
+            model: &'a str,
+            timing_s: serde_json::Value,
+            #[serde(flatten)]
+            report: &'a mocapfix::pipeline::CorrectionReport,
+        }
+        let json = Json {
+            inputs: study
+                .subjects
+                .iter()
+                .map(|s| s.blocks.iter().map(|p| p.display().to_string()).collect())
+                .collect(),
+            outputs: written.iter().map(|p| p.display().to_string()).collect(),
+            model: &model.name,
+            timing_s: serde_json::json!({"load": load_s, "stages": stages_s, "store": store_s}),
+            report: &report,
+        };
+        let text = serde_json::to_string_pretty(&json)?;
+        mocapfix::io::atomic::write_atomic(path, false, |w| w.write_all(text.as_bytes()))
+            .with_context(|| format!("{}: cannot write the report", path.display()))?;
+    }
+    Ok(())
 }

@@ -12,3 +12,4 @@ pub mod demo;
 pub mod engine;
 pub mod io;
 pub mod model;
+pub mod pipeline;

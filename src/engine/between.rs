@@ -5,7 +5,7 @@
 //! everything else is left to the within-block stage.
 
 use super::rigid::{Template, fit_rigid, fit_similarity};
-use super::within::{body_template, complete_share, fit_frame, observed};
+use super::within::{SpreadTable, body_template, complete_share, fit_frame, observed};
 use crate::model::marker_model::RigidParams;
 use crate::model::stats::median;
 use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
@@ -180,13 +180,14 @@ fn fill_dead(
     for i in (0..k).filter(|&i| dead[i]) {
         fit_template.markers_in_body[i] = None;
     }
+    let spreads = SpreadTable::new(&fit_template);
     let fits: Vec<_> = (0..rec.frames())
         .into_par_iter()
         .map(|f| {
             if (0..k).all(|i| !dead[i] || rec.is_valid(f, ms[i])) {
                 return None;
             }
-            match fit_frame(&observed(rec, ms, f), &fit_template, p) {
+            match fit_frame(&observed(rec, ms, f), &fit_template, &spreads, p) {
                 super::within::FrameFit::Fitted {
                     world_from_body, ..
                 } => Some(world_from_body),

@@ -15,9 +15,29 @@ pub struct RigidFit {
     pub world_from_body: Isometry3<f64>,
     /// Root mean square distance between the transformed body points and the world points.
     pub rms_mm: f64,
-    /// The second principal spread of the body points used, in mm: near 0 for collinear
-    /// markers, whose rotation about their line is undetermined.
-    pub spread_mm: f64,
+}
+
+/// The second principal spread of points, in mm (the root mean square distance from their
+/// best-fitting line): near 0 for collinear markers, whose rotation about their line a fit
+/// cannot determine. It depends on the body points only, so callers cache it per marker set.
+pub fn spread_mm(points: &[Point3<f64>]) -> f64 {
+    let n = points.len();
+    if n < 2 {
+        return 0.0;
+    }
+    let c = points.iter().fold(Vector3::zeros(), |a, q| a + q.coords) / n as f64;
+    let mut cov = Matrix3::zeros();
+    for p in points {
+        let d = p.coords - c;
+        cov += d * d.transpose();
+    }
+    let mut ev: Vec<f64> = cov
+        .symmetric_eigenvalues()
+        .iter()
+        .map(|&e| (e.max(0.0) / n as f64).sqrt())
+        .collect();
+    ev.sort_by(|a, b| b.total_cmp(a));
+    ev[1]
 }
 
 /// The least-squares rigid transform taking `body[i]` onto `world[i]` (Kabsch), or `None` for
@@ -31,11 +51,9 @@ pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit
         |p: &[Point3<f64>]| p.iter().fold(Vector3::zeros(), |a, q| a + q.coords) / n as f64;
     let (cb, cw) = (centroid(body), centroid(world));
     let mut h = Matrix3::zeros();
-    let mut cov = Matrix3::zeros();
     for (b, w) in body.iter().zip(world) {
         let (db, dw) = (b.coords - cb, w.coords - cw);
         h += db * dw.transpose();
-        cov += db * db.transpose();
     }
     let svd = h.svd(true, true);
     let (u, v_t) = (svd.u?, svd.v_t?);
@@ -54,16 +72,9 @@ pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit
         .sum::<f64>()
         / n as f64)
         .sqrt();
-    let mut ev: Vec<f64> = cov
-        .symmetric_eigenvalues()
-        .iter()
-        .map(|&e| (e.max(0.0) / n as f64).sqrt())
-        .collect();
-    ev.sort_by(|a, b| b.total_cmp(a));
     Some(RigidFit {
         world_from_body,
         rms_mm,
-        spread_mm: ev[1],
     })
 }
 
@@ -313,9 +324,8 @@ mod tests {
         let line: Vec<Point3<f64>> = (0..3)
             .map(|i| Point3::new(i as f64 * 50.0, 0.0, 0.0))
             .collect();
-        let fit = fit_rigid(&line, &line).unwrap();
-        assert!(fit.spread_mm < 1e-9);
-        assert!(fit_rigid(&body(), &body()).unwrap().spread_mm > 10.0);
+        assert!(spread_mm(&line) < 1e-9);
+        assert!(spread_mm(&body()) > 10.0);
         assert!(fit_rigid(&line[..2], &line[..2]).is_none());
     }
 

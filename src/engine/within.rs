@@ -6,7 +6,7 @@
 //! counted.
 
 use super::interp::{Interpolant, TemporalOptions, bridge_gap, missing_runs};
-use super::rigid::{RigidFit, Template, build_template, fit_rigid};
+use super::rigid::{RigidFit, Template, build_template, fit_rigid, spread_mm};
 use crate::model::marker_model::RigidParams;
 use crate::model::stats::median;
 use crate::model::{
@@ -155,8 +155,50 @@ pub enum FrameFit {
     TooFew,
 }
 
+/// The spread (see [`spread_mm`]) of each subset of a template's markers, by bit mask, for
+/// bodies of up to 12 markers; larger bodies compute it per frame.
+pub struct SpreadTable {
+    by_mask: Option<Vec<f64>>,
+}
+
+impl SpreadTable {
+    pub fn new(template: &Template) -> Self {
+        let k = template.markers_in_body.len();
+        let by_mask = (k <= 12).then(|| {
+            (0..1u64 << k)
+                .map(|mask| {
+                    let pts: Vec<Point3<f64>> = (0..k)
+                        .filter(|&i| mask & (1 << i) != 0)
+                        .filter_map(|i| template.markers_in_body[i])
+                        .collect();
+                    spread_mm(&pts)
+                })
+                .collect()
+        });
+        SpreadTable { by_mask }
+    }
+
+    fn get(&self, template: &Template, mask: u64) -> f64 {
+        match &self.by_mask {
+            Some(t) => t[mask as usize],
+            None => {
+                let pts: Vec<Point3<f64>> = (0..template.markers_in_body.len())
+                    .filter(|&i| mask & (1 << i) != 0)
+                    .filter_map(|i| template.markers_in_body[i])
+                    .collect();
+                spread_mm(&pts)
+            }
+        }
+    }
+}
+
 /// Fits the template to one frame's observations (robustly, gated on conditioning).
-pub fn fit_frame(obs: &[Option<Point3<f64>>], template: &Template, p: &RigidParams) -> FrameFit {
+pub fn fit_frame(
+    obs: &[Option<Point3<f64>>],
+    template: &Template,
+    spreads: &SpreadTable,
+    p: &RigidParams,
+) -> FrameFit {
     let pairs: Vec<usize> = (0..obs.len())
         .filter(|&i| obs[i].is_some() && template.markers_in_body[i].is_some())
         .collect();
@@ -171,14 +213,19 @@ pub fn fit_frame(obs: &[Option<Point3<f64>>], template: &Template, p: &RigidPara
     let Some((fit, keep)) = robust_fit(&b, &w, p.outlier_residual_mm, p.fit_min_markers) else {
         return FrameFit::TooFew;
     };
-    if fit.spread_mm < p.min_spread_mm {
-        return FrameFit::Gated;
-    }
-    let outliers = pairs
+    let (kept, outliers) = pairs
         .iter()
         .zip(&keep)
-        .filter(|(_, k)| !**k)
-        .fold(0u64, |acc, (&i, _)| acc | (1 << i));
+        .fold((0u64, 0u64), |(kept, out), (&i, &k)| {
+            if k {
+                (kept | (1 << i), out)
+            } else {
+                (kept, out | (1 << i))
+            }
+        });
+    if spreads.get(template, kept) < p.min_spread_mm {
+        return FrameFit::Gated;
+    }
     FrameFit::Fitted {
         world_from_body: fit.world_from_body,
         rms_mm: fit.rms_mm,
@@ -224,10 +271,11 @@ pub fn correct_body(
     frames: Range<usize>,
 ) -> BodyCorrection {
     let start = frames.start;
+    let spreads = SpreadTable::new(template);
     let fits: Vec<FrameFit> = frames
         .clone()
         .into_par_iter()
-        .map(|f| fit_frame(&observed(rec, ms, f), template, p))
+        .map(|f| fit_frame(&observed(rec, ms, f), template, &spreads, p))
         .collect();
     let mut c = BodyCorrection::default();
     // Rigid fills and replacements.

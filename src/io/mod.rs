@@ -12,7 +12,7 @@ pub mod mat;
 pub mod trc;
 
 use crate::model::axes::detect_up_from_cloud;
-use crate::model::{LengthUnit, MarkerModel, ModelError, Recording};
+use crate::model::{LengthUnit, MarkerIndex, MarkerModel, ModelError, Recording};
 use std::path::{Path, PathBuf};
 
 /// An I/O problem, always naming the file.
@@ -170,6 +170,8 @@ pub struct Opened {
     pub model_auto: bool,
     /// How many markers the file holds (the recording may keep fewer: the model's).
     pub file_markers: usize,
+    /// For each marker of `recording`, its column in the file.
+    pub columns: Vec<MarkerIndex>,
 }
 
 /// Opens a file with a model: the given one, or a preset whose labels the file carries.
@@ -213,9 +215,11 @@ pub fn auto_model(rec: &Recording) -> Option<MarkerModel> {
 /// Reorders a recording into model order and detects its up axis.
 pub fn bind(rec: Recording, model: Option<MarkerModel>) -> Result<Opened, ModelError> {
     let file_markers = rec.markers();
+    let mut columns: Vec<MarkerIndex> = (0..file_markers).map(MarkerIndex).collect();
     let mut rec = match &model {
         Some(m) => {
             let binding = m.bind(&rec)?;
+            columns = binding.columns.clone();
             let identity = binding.columns.len() == rec.markers()
                 && binding.columns.iter().enumerate().all(|(i, c)| c.0 == i);
             let mut rec = if identity {
@@ -249,5 +253,6 @@ pub fn bind(rec: Recording, model: Option<MarkerModel>) -> Result<Opened, ModelE
         model,
         model_auto: false,
         file_markers,
+        columns,
     })
 }

@@ -60,6 +60,8 @@ pub enum RecordingError {
         frames: usize,
         markers: usize,
     },
+    #[error("{0}")]
+    Mismatch(String),
 }
 
 /// Marker positions over time.
@@ -249,6 +251,35 @@ impl Recording {
     /// The raw frame-major provenance codes.
     pub fn provenance_all(&self) -> &[Provenance] {
         &self.provenance
+    }
+
+    /// Copies every marker `i` of `src` (same frame count) into this recording's marker
+    /// `columns[i]`, values and provenance: the inverse of [`Recording::select_markers`].
+    pub fn put_markers(
+        &mut self,
+        src: &Recording,
+        columns: &[MarkerIndex],
+    ) -> Result<(), RecordingError> {
+        if src.frames() != self.frames()
+            || columns.len() != src.markers()
+            || columns.iter().any(|c| c.0 >= self.markers())
+        {
+            return Err(RecordingError::Mismatch(format!(
+                "cannot put {} markers of {} frames into a recording of {} markers and {} frames",
+                src.markers(),
+                src.frames(),
+                self.markers(),
+                self.frames()
+            )));
+        }
+        for f in 0..self.frames() {
+            for (i, &c) in columns.iter().enumerate() {
+                let (from, to) = (src.at(f, MarkerIndex(i)), self.at(f, c));
+                self.positions_mm[to] = src.positions_mm[from];
+                self.provenance[to] = src.provenance[from];
+            }
+        }
+        Ok(())
     }
 
     /// Keeps only the given markers, in the given order.
