@@ -102,6 +102,28 @@ pub enum Command {
         #[arg(long)]
         no_backup: bool,
     },
+    /// Measure the correction methods' error by hiding measured samples and filling them
+    Validate {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[command(flatten)]
+        load: LoadArgs,
+        /// Gap lengths in seconds, comma-separated
+        #[arg(long, default_value = "0.05,0.1,0.5,1,3")]
+        gaps: String,
+        /// Gaps per marker (or per body, for whole-body methods) and gap length
+        #[arg(long, default_value_t = 20)]
+        trials: usize,
+        /// Random seed for the gap positions
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Methods, comma-separated: rigid, spline, pchip (one marker hidden); pose, body-spline, body-pchip (a whole body hidden); or all
+        #[arg(long, default_value = "all")]
+        methods: String,
+        /// Write every row (per method, marker and gap) as JSON here
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
     /// Print the variable tree of a MAT file (name, class, dims, struct fields): for files that do not load
@@ -193,6 +215,23 @@ pub fn run(cli: Cli) -> Result<()> {
             set_layout,
         }) => demo(&output, seconds, seed, &set_layout),
         Some(Command::MatTree { file, json }) => mat_tree(&file, json),
+        Some(Command::Validate {
+            files,
+            load,
+            gaps,
+            trials,
+            seed,
+            methods,
+            json,
+        }) => validate(
+            &files,
+            &load,
+            &gaps,
+            trials,
+            seed,
+            &methods,
+            json.as_deref(),
+        ),
         Some(Command::Correct {
             inputs,
             load,
@@ -657,6 +696,119 @@ fn correct(
         let text = serde_json::to_string_pretty(&json)?;
         mocapfix::io::atomic::write_atomic(path, false, |w| w.write_all(text.as_bytes()))
             .with_context(|| format!("{}: cannot write the report", path.display()))?;
+    }
+    Ok(())
+}
+
+fn validate(
+    files: &[PathBuf],
+    load: &LoadArgs,
+    gaps: &str,
+    trials: usize,
+    seed: u64,
+    methods: &str,
+    json: Option<&Path>,
+) -> Result<()> {
+    use mocapfix::engine::validate::{Method, ValidateOptions, validate};
+    let gaps_s = gaps
+        .split(',')
+        .map(|g| {
+            g.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|g| g.is_finite() && *g > 0.0)
+                .with_context(|| format!("--gaps: \"{g}\" is not a positive number of seconds"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if trials == 0 {
+        bail!("--trials must be at least 1");
+    }
+    let opts = ValidateOptions {
+        gaps_s,
+        trials,
+        seed,
+        methods: Method::parse_list(methods).map_err(anyhow::Error::msg)?,
+        ..Default::default()
+    };
+    #[derive(Serialize)]
+    struct FileRow<'a> {
+        file: String,
+        #[serde(flatten)]
+        row: &'a mocapfix::engine::validate::Row,
+    }
+    let mut results = Vec::new();
+    for file in files {
+        let opened = load.open(file)?;
+        let model = opened.model.with_context(|| {
+            format!(
+                "{}: no marker model matches this file's labels; give --model",
+                file.display()
+            )
+        })?;
+        let t = Instant::now();
+        let v = validate(&opened.recording, &model, &opts);
+        let mut out = String::new();
+        outln!(
+            out,
+            "{} ({} frames at {} Hz, model {}, {} trials per marker and gap, seed {}; {:.1} s)",
+            file.display(),
+            opened.recording.frames(),
+            opened.recording.rate_hz(),
+            model.name,
+            trials,
+            seed,
+            t.elapsed().as_secs_f64()
+        );
+        outln!(
+            out,
+            "  {:<7} {:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            "hidden",
+            "method",
+            "gap s",
+            "samples",
+            "unfilled",
+            "median mm",
+            "p90 mm",
+            "rmse mm"
+        );
+        let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
+        let mut all: Vec<_> = v.rows.iter().filter(|r| r.marker == "all").collect();
+        all.sort_by(|a, b| {
+            (a.scenario as u8, a.gap_s.to_bits()).cmp(&(b.scenario as u8, b.gap_s.to_bits()))
+        });
+        for r in all {
+            outln!(
+                out,
+                "  {:<7} {:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                match r.scenario {
+                    mocapfix::engine::validate::Scenario::Marker => "marker",
+                    mocapfix::engine::validate::Scenario::Body => "body",
+                },
+                r.method,
+                r.gap_s,
+                r.n,
+                r.unfilled,
+                fmt(r.median_mm),
+                fmt(r.p90_mm),
+                fmt(r.rmse_mm)
+            );
+        }
+        print_stdout(&out)?;
+        results.push((file.display().to_string(), v));
+    }
+    if let Some(path) = json {
+        let rows: Vec<FileRow> = results
+            .iter()
+            .flat_map(|(file, v)| {
+                v.rows.iter().map(|row| FileRow {
+                    file: file.clone(),
+                    row,
+                })
+            })
+            .collect();
+        let text = serde_json::to_string_pretty(&serde_json::json!({ "rows": rows }))?;
+        mocapfix::io::atomic::write_atomic(path, false, |w| w.write_all(text.as_bytes()))
+            .with_context(|| format!("{}: cannot write", path.display()))?;
     }
     Ok(())
 }

@@ -3,4 +3,5 @@
 pub mod between;
 pub mod interp;
 pub mod rigid;
+pub mod validate;
 pub mod within;

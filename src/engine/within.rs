@@ -88,7 +88,18 @@ pub fn body_template(
     p: &RigidParams,
     exclude: &(dyn Fn(usize) -> bool + Sync),
 ) -> Template {
-    let step = rec.frames().div_ceil(TEMPLATE_FRAMES).max(1);
+    body_template_from(rec, ms, p, exclude, TEMPLATE_FRAMES)
+}
+
+/// [`body_template`] from at most `max_frames` evenly spaced frames.
+pub fn body_template_from(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    p: &RigidParams,
+    exclude: &(dyn Fn(usize) -> bool + Sync),
+    max_frames: usize,
+) -> Template {
+    let step = rec.frames().div_ceil(max_frames.max(1)).max(1);
     let sample: Vec<_> = (0..rec.frames())
         .step_by(step)
         .filter(|&f| !exclude(f))

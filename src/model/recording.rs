@@ -282,6 +282,21 @@ impl Recording {
         Ok(())
     }
 
+    /// The frames in `range` (clipped to the recording) as a recording of their own.
+    pub fn slice_frames(&self, range: std::ops::Range<usize>) -> Recording {
+        let (a, b) = (range.start.min(self.frames()), range.end.min(self.frames()));
+        let m = self.markers();
+        let mut source = self.source.clone();
+        source.first_frame += a as i64;
+        Recording {
+            rate_hz: self.rate_hz,
+            labels: self.labels.clone(),
+            positions_mm: self.positions_mm[a * m..b.max(a) * m].to_vec(),
+            provenance: self.provenance[a * m..b.max(a) * m].to_vec(),
+            source,
+        }
+    }
+
     /// Keeps only the given markers, in the given order.
     pub fn select_markers(&self, markers: &[MarkerIndex]) -> Recording {
         let frames = self.frames();

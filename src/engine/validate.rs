@@ -1,0 +1,519 @@
+//! Knock-out validation: hide real measured samples, run a method, and measure its error
+//! against what was hidden.
+//!
+//! Two scenarios:
+//! - marker gaps: one rigid-body marker hidden for the gap while at least 3 other markers of
+//!   its body stay measured (methods `rigid`, and the baselines `spline` and `pchip`);
+//! - body gaps: every marker of a body hidden (methods `pose`, `body-spline`, `body-pchip`:
+//!   the within-block stage's ways of bridging frames without a fit; and the baselines).
+//!
+//! No leakage: templates are built from the recording without the gap and the
+//! `exclude_s` (1 s) on either side of it; the methods see the hidden samples as missing.
+
+use super::interp::{Interpolant, TemporalOptions, bridge_gap};
+use super::within::{body_template_from, correct_body};
+use crate::model::marker_model::RigidParams;
+use crate::model::{GapMethod, MarkerIndex, MarkerModel, Recording};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// A gap-filling method under test.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Method {
+    /// Within-block rigid fill from the body's other markers.
+    Rigid,
+    /// Natural cubic spline of the marker over time (the baseline).
+    Spline,
+    /// PCHIP of the marker over time.
+    Pchip,
+    /// Whole body hidden: pose interpolation.
+    Pose,
+    /// Whole body hidden: each marker by natural cubic spline, then a rigid fit.
+    BodySpline,
+    /// Whole body hidden: each marker by PCHIP, then a rigid fit.
+    BodyPchip,
+}
+
+impl Method {
+    pub const ALL: [Method; 6] = [
+        Method::Rigid,
+        Method::Spline,
+        Method::Pchip,
+        Method::Pose,
+        Method::BodySpline,
+        Method::BodyPchip,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Rigid => "rigid",
+            Method::Spline => "spline",
+            Method::Pchip => "pchip",
+            Method::Pose => "pose",
+            Method::BodySpline => "body-spline",
+            Method::BodyPchip => "body-pchip",
+        }
+    }
+
+    pub fn parse_list(text: &str) -> Result<Vec<Method>, String> {
+        let mut out = Vec::new();
+        for w in text.split(',').map(str::trim).filter(|w| !w.is_empty()) {
+            if w == "all" {
+                out.extend(Method::ALL);
+                continue;
+            }
+            out.push(
+                Method::ALL
+                    .into_iter()
+                    .find(|m| m.name() == w)
+                    .ok_or_else(|| {
+                        format!(
+                            "unknown method \"{w}\" ({}, or all)",
+                            Method::ALL.map(Method::name).join(", ")
+                        )
+                    })?,
+            );
+        }
+        out.dedup();
+        if out.is_empty() {
+            return Err("no method given".into());
+        }
+        Ok(out)
+    }
+
+    /// True for the scenarios that hide a whole body.
+    pub fn hides_body(self) -> bool {
+        matches!(self, Method::Pose | Method::BodySpline | Method::BodyPchip)
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct ValidateOptions {
+    pub gaps_s: Vec<f64>,
+    /// Gaps tried per marker (marker gaps) or per body (body gaps), per gap length.
+    pub trials: usize,
+    pub seed: u64,
+    pub methods: Vec<Method>,
+    /// Frames this close to a gap (either side) take no part in templates, in seconds.
+    pub exclude_s: f64,
+}
+
+impl Default for ValidateOptions {
+    fn default() -> Self {
+        ValidateOptions {
+            gaps_s: vec![0.05, 0.1, 0.5, 1.0, 3.0],
+            trials: 20,
+            seed: 1,
+            methods: Method::ALL.to_vec(),
+            exclude_s: 1.0,
+        }
+    }
+}
+
+/// What a trial hides.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Scenario {
+    /// One marker, while at least 3 others of its body stay measured.
+    Marker,
+    /// Every marker of a body.
+    Body,
+}
+
+/// The error of one method on one marker at one gap length.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Row {
+    pub method: String,
+    pub scenario: Scenario,
+    /// The marker's label, or "all" for every marker tried.
+    pub marker: String,
+    pub gap_s: f64,
+    /// Gaps placed (trials that found a place where the truth is known).
+    pub trials: usize,
+    /// Hidden samples with an estimate.
+    pub n: usize,
+    /// Hidden samples the method left missing.
+    pub unfilled: usize,
+    pub median_mm: Option<f64>,
+    pub p90_mm: Option<f64>,
+    pub rmse_mm: Option<f64>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Validation {
+    pub rows: Vec<Row>,
+}
+
+fn row(
+    method: Method,
+    scenario: Scenario,
+    marker: String,
+    gap_s: f64,
+    trials: usize,
+    mut e: Vec<f64>,
+    unfilled: usize,
+) -> Row {
+    e.sort_by(|a, b| a.total_cmp(b));
+    let pick = |q: f64| -> Option<f64> {
+        (!e.is_empty()).then(|| e[((e.len() - 1) as f64 * q).round() as usize])
+    };
+    Row {
+        method: method.name().to_owned(),
+        scenario,
+        marker,
+        gap_s,
+        trials,
+        n: e.len(),
+        unfilled,
+        median_mm: pick(0.5),
+        p90_mm: pick(0.9),
+        rmse_mm: (!e.is_empty())
+            .then(|| (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt()),
+    }
+}
+
+fn measured_run(rec: &Recording, ms: &[MarkerIndex], a: usize, b: usize) -> bool {
+    (a..b).all(|f| ms.iter().all(|&m| rec.provenance(f, m).is_measured()))
+}
+
+fn distance_mm(a: [f32; 3], b: [f64; 3]) -> f64 {
+    (0..3)
+        .map(|k| (a[k] as f64 - b[k]).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Frames of context kept on either side of a gap in the windowed copy the methods run on.
+fn margin_frames(gap: usize, rate_hz: f64) -> usize {
+    // As many as the temporal methods take as knots (up to 1 s), and a little more.
+    gap.min(rate_hz.ceil() as usize)
+        .max((0.1 * rate_hz).ceil() as usize)
+        + 2
+}
+
+/// Template frames used per trial at most (the stage itself uses more; the median is stable
+/// long before).
+const TRIAL_TEMPLATE_FRAMES: usize = 4000;
+
+/// One marker's (or body's) errors, samples left unfilled, and trials placed.
+type MarkerErrors = (String, Vec<f64>, usize, usize);
+
+/// Runs the knock-out validation on a recording in model order.
+pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) -> Validation {
+    let rate = rec.rate_hz();
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut out = Validation::default();
+    let marker_methods: Vec<Method> = opts
+        .methods
+        .iter()
+        .copied()
+        .filter(|m| !m.hides_body())
+        .collect();
+    // The temporal baselines run in both scenarios.
+    let body_methods: Vec<Method> = opts
+        .methods
+        .iter()
+        .copied()
+        .filter(|m| m.hides_body() || matches!(m, Method::Spline | Method::Pchip))
+        .collect();
+    for &gap_s in &opts.gaps_s {
+        let gap = ((gap_s * rate).round() as usize).max(1);
+        let margin = margin_frames(gap, rate);
+        let exclude = (opts.exclude_s * rate).ceil() as usize;
+        if rec.frames() < gap + 2 * margin {
+            continue;
+        }
+        // Per method: errors per marker, and trials.
+        // Slot: scenario (0 marker, 1 body) x method.
+        let mut errors: Vec<Vec<MarkerErrors>> = vec![Vec::new(); 2 * Method::ALL.len()];
+        for body in &model.rigid_bodies {
+            let ms = &body.markers;
+            // Marker gaps: each marker of the body in turn.
+            let targets: Vec<Option<usize>> = if marker_methods.is_empty() {
+                Vec::new()
+            } else {
+                (0..ms.len()).map(Some).collect()
+            };
+            let body_target: Vec<Option<usize>> = if body_methods.is_empty() {
+                Vec::new()
+            } else {
+                vec![None]
+            };
+            for target in targets.into_iter().chain(body_target) {
+                let methods = if target.is_some() {
+                    &marker_methods
+                } else {
+                    &body_methods
+                };
+                let mut per: Vec<(Vec<f64>, usize, usize)> =
+                    vec![(Vec::new(), 0, 0); methods.len()];
+                for _ in 0..opts.trials {
+                    // A start where the hidden samples, and the knots a temporal method needs
+                    // on either side, are measured; for marker gaps, 3 donors too.
+                    let ctx = gap.min(rate as usize).max(2);
+                    let mut placed = None;
+                    for _ in 0..200 {
+                        let s = rng.random_range(margin..rec.frames() - gap - margin + 1);
+                        let hidden: Vec<MarkerIndex> = match target {
+                            Some(i) => vec![ms[i]],
+                            None => ms.clone(),
+                        };
+                        if !measured_run(rec, &hidden, s - ctx.min(s), s + gap + ctx) {
+                            continue;
+                        }
+                        if target.is_some() {
+                            let donors = ms
+                                .iter()
+                                .filter(|&&m| m != hidden[0])
+                                .filter(|&&m| {
+                                    (s..s + gap).all(|f| rec.provenance(f, m).is_measured())
+                                })
+                                .count();
+                            if donors < 3 {
+                                continue;
+                            }
+                        }
+                        placed = Some((s, hidden));
+                        break;
+                    }
+                    let Some((s, hidden)) = placed else {
+                        continue;
+                    };
+                    let (lo, hi) = (s - margin, (s + gap + margin).min(rec.frames()));
+                    let mut window = rec.slice_frames(lo..hi);
+                    for f in s - lo..s - lo + gap {
+                        for &m in &hidden {
+                            window.set_missing(f, m);
+                        }
+                    }
+                    let (ex_a, ex_b) = (s.saturating_sub(exclude), s + gap + exclude);
+                    let template = body_template_from(
+                        rec,
+                        ms,
+                        &model.params.rigid,
+                        &|f| (ex_a..ex_b).contains(&f),
+                        TRIAL_TEMPLATE_FRAMES,
+                    );
+                    for (mi, &method) in methods.iter().enumerate() {
+                        let estimates = estimate(
+                            method,
+                            &window,
+                            ms,
+                            &hidden,
+                            &template,
+                            &model.params.rigid,
+                            s - lo,
+                            gap,
+                        );
+                        let entry = &mut per[mi];
+                        entry.2 += 1;
+                        for (k, &m) in hidden.iter().enumerate() {
+                            for (j, est) in estimates[k].iter().enumerate() {
+                                let truth = rec.position_mm(s + j, m);
+                                match (*est, truth) {
+                                    (Some(e), Some(t)) => entry.0.push(distance_mm(t, e)),
+                                    _ => entry.1 += 1,
+                                }
+                            }
+                        }
+                    }
+                }
+                let label = match target {
+                    Some(i) => model.label(ms[i]),
+                    None => body.name.clone(),
+                };
+                for (mi, &method) in methods.iter().enumerate() {
+                    let (e, unfilled, trials) = std::mem::take(&mut per[mi]);
+                    let slot = Method::ALL.iter().position(|&m| m == method).unwrap_or(0)
+                        + if target.is_some() {
+                            0
+                        } else {
+                            Method::ALL.len()
+                        };
+                    errors[slot].push((label.clone(), e, unfilled, trials));
+                }
+            }
+        }
+        for (slot, per_marker) in errors.into_iter().enumerate() {
+            let method = Method::ALL[slot % Method::ALL.len()];
+            let scenario = if slot < Method::ALL.len() {
+                Scenario::Marker
+            } else {
+                Scenario::Body
+            };
+            if per_marker.is_empty() {
+                continue;
+            }
+            let mut all = Vec::new();
+            let (mut all_unfilled, mut all_trials) = (0, 0);
+            for (label, e, unfilled, trials) in per_marker {
+                all.extend_from_slice(&e);
+                all_unfilled += unfilled;
+                all_trials += trials;
+                out.rows
+                    .push(row(method, scenario, label, gap_s, trials, e, unfilled));
+            }
+            out.rows.push(row(
+                method,
+                scenario,
+                "all".into(),
+                gap_s,
+                all_trials,
+                all,
+                all_unfilled,
+            ));
+        }
+    }
+    out
+}
+
+/// Estimates of the hidden samples (`estimates[k][j]`: hidden marker k, gap frame j) by one
+/// method, on the windowed recording in which they are missing.
+#[allow(clippy::too_many_arguments)]
+fn estimate(
+    method: Method,
+    window: &Recording,
+    ms: &[MarkerIndex],
+    hidden: &[MarkerIndex],
+    template: &super::rigid::Template,
+    p: &RigidParams,
+    gap_start: usize,
+    gap: usize,
+) -> Vec<Vec<Option<[f64; 3]>>> {
+    match method {
+        Method::Spline | Method::Pchip => hidden
+            .iter()
+            .map(|&m| {
+                let series: Vec<Option<[f64; 3]>> = (0..window.frames())
+                    .map(|f| {
+                        window
+                            .position_mm(f, m)
+                            .filter(|_| window.provenance(f, m).is_measured())
+                            .map(|p| [p[0] as f64, p[1] as f64, p[2] as f64])
+                    })
+                    .collect();
+                let opts = TemporalOptions {
+                    interpolant: if method == Method::Pchip {
+                        Interpolant::Pchip
+                    } else {
+                        Interpolant::Spline
+                    },
+                    max_gap_s: f64::INFINITY,
+                    lowpass_hz: 0.0,
+                    ..Default::default()
+                };
+                match bridge_gap(&series, gap_start, gap_start + gap, window.rate_hz(), &opts) {
+                    Some(v) => v.into_iter().map(Some).collect(),
+                    None => vec![None; gap],
+                }
+            })
+            .collect(),
+        Method::Rigid | Method::Pose | Method::BodySpline | Method::BodyPchip => {
+            let mut p = p.clone();
+            p.gap_method = match method {
+                Method::BodySpline => GapMethod::Spline,
+                Method::BodyPchip => GapMethod::Pchip,
+                _ => GapMethod::Pose,
+            };
+            // The gap must be bridged whatever its length: the table shows how errors grow.
+            p.max_gap_s = p.max_gap_s.max((gap + 1) as f64 / window.rate_hz());
+            let c = correct_body(window, ms, template, &p, 0..window.frames());
+            let mut est = vec![vec![None; gap]; hidden.len()];
+            for e in &c.edits {
+                let m = ms[e.local];
+                if let Some(k) = hidden.iter().position(|&h| h == m)
+                    && (gap_start..gap_start + gap).contains(&e.frame)
+                {
+                    est[k][e.frame - gap_start] = Some(e.position_mm);
+                }
+            }
+            est
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate};
+
+    #[test]
+    fn rigid_beats_the_spline_on_long_gaps_and_rows_are_complete() {
+        let demo = generate(&DemoConfig {
+            seconds: 30.0,
+            seed: 4,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let opts = ValidateOptions {
+            gaps_s: vec![0.1, 1.0],
+            trials: 3,
+            ..Default::default()
+        };
+        let v = validate(&demo.truth, &model, &opts);
+        let get = |method: &str, scenario: Scenario, marker: &str, gap: f64| {
+            v.rows
+                .iter()
+                .find(|r| {
+                    r.method == method
+                        && r.scenario == scenario
+                        && r.marker == marker
+                        && r.gap_s == gap
+                })
+                .unwrap_or_else(|| panic!("no row {method} {scenario:?} {marker} {gap}"))
+        };
+        let rigid = get("rigid", Scenario::Marker, "all", 1.0);
+        let spline = get("spline", Scenario::Marker, "all", 1.0);
+        assert!(rigid.n > 1000 && spline.n > 1000);
+        let (r, s) = (rigid.median_mm.unwrap(), spline.median_mm.unwrap());
+        assert!(r < 3.0, "rigid median {r:.2} mm");
+        assert!(s > 2.0 * r, "spline {s:.1} mm vs rigid {r:.1} mm");
+        assert!(get("pose", Scenario::Body, "Head", 0.1).median_mm.unwrap() < 10.0);
+        assert!(get("spline", Scenario::Body, "all", 0.1).n > 0);
+        // One row per marker of each rigid body, plus "all".
+        let markers: usize = model.rigid_bodies.iter().map(|b| b.markers.len()).sum();
+        assert_eq!(
+            v.rows
+                .iter()
+                .filter(|r| r.method == "rigid" && r.gap_s == 1.0)
+                .count(),
+            markers + 1
+        );
+    }
+
+    #[test]
+    fn the_hidden_neighbourhood_takes_no_part_in_the_template() {
+        // One marker corrupted in 70 % of the frames: a template built with those frames
+        // follows the corruption; one that excludes them (as each trial excludes its gap's
+        // neighbourhood) does not.
+        let demo = generate(&DemoConfig {
+            seconds: 10.0,
+            seed: 2,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let head = &model.rigid_bodies[0].markers;
+        let mut rec = demo.truth.clone();
+        let cut = rec.frames() * 7 / 10;
+        for f in 0..cut {
+            let p = rec.position_mm(f, head[0]).unwrap();
+            let pr = rec.provenance(f, head[0]);
+            rec.set(f, head[0], [p[0] + 300.0, p[1], p[2]], pr);
+        }
+        let p = &model.params.rigid;
+        let clean = body_template_from(&demo.truth, head, p, &|_| false, 4000);
+        let excluded = body_template_from(&rec, head, p, &|f| f < cut, 4000);
+        let leaked = body_template_from(&rec, head, p, &|_| false, 4000);
+        let moved = (leaked.markers_in_body[0].unwrap() - leaked.markers_in_body[1].unwrap())
+            .norm()
+            - (clean.markers_in_body[0].unwrap() - clean.markers_in_body[1].unwrap()).norm();
+        assert!(
+            moved.abs() > 100.0,
+            "the corruption must show without exclusion"
+        );
+        let d = (clean.markers_in_body[0].unwrap() - clean.markers_in_body[1].unwrap()).norm()
+            - (excluded.markers_in_body[0].unwrap() - excluded.markers_in_body[1].unwrap()).norm();
+        assert!(d.abs() < 1.0, "template moved {d:.2} mm");
+    }
+}

@@ -1,0 +1,243 @@
+//! `mocapfix correct` and `mocapfix validate` end to end, on demo recordings written to a
+//! temporary folder.
+
+use assert_cmd::Command;
+use mocapfix::io::eeglab::SetFile;
+use mocapfix::io::{self, LoadOptions, SaveOptions};
+use mocapfix::model::MarkerIndex;
+use serde_json::Value;
+use std::path::Path;
+
+fn mocapfix() -> Command {
+    Command::cargo_bin("mocapfix").unwrap()
+}
+
+fn demo(path: &Path, seconds: u32, seed: u32) {
+    mocapfix()
+        .args([
+            "demo",
+            "--seconds",
+            &seconds.to_string(),
+            "--seed",
+            &seed.to_string(),
+        ])
+        .arg(path)
+        .assert()
+        .success();
+}
+
+/// Makes a marker (0-based) missing in every frame of a C3D file.
+fn kill_marker(path: &Path, m: usize) {
+    let mut rec = io::load(path, &LoadOptions::default()).unwrap();
+    for f in 0..rec.frames() {
+        rec.set_missing(f, MarkerIndex(m));
+    }
+    let opts = SaveOptions {
+        units: rec.source.units,
+        backup: false,
+    };
+    io::save(&rec, path, &opts).unwrap();
+}
+
+fn measured_share(path: &Path, m: usize) -> f64 {
+    let rec = io::load(path, &LoadOptions::default()).unwrap();
+    (0..rec.frames())
+        .filter(|&f| rec.is_valid(f, MarkerIndex(m)))
+        .count() as f64
+        / rec.frames() as f64
+}
+
+#[test]
+fn in_place_on_a_set_keeps_the_raw_data_and_a_backup() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("block.set");
+    demo(&set, 20, 3);
+    let before = std::fs::read(&set).unwrap();
+    let report = dir.path().join("report.json");
+    mocapfix()
+        .args(["correct", "--in-place", "--stages", "within", "--report"])
+        .arg(&report)
+        .arg(&set)
+        .assert()
+        .success();
+    // The backup is the original file, byte for byte.
+    let bak = dir.path().join("block.set.bak");
+    assert_eq!(std::fs::read(&bak).unwrap(), before);
+    let old = SetFile::read(&bak).unwrap();
+    let new = SetFile::read(&set).unwrap();
+    let raw_old = old.audiomaze("phaseSpaceData").unwrap();
+    let raw_new = new.audiomaze("phaseSpaceData").unwrap();
+    assert!(raw_old.same_value(raw_new), "the raw data changed");
+    let corrected = new
+        .audiomaze("phaseSpaceCorrected")
+        .expect("phaseSpaceCorrected stored");
+    let nan = |a: &mocapfix::io::mat::Array| match &a.kind {
+        mocapfix::io::mat::Kind::Numeric { real, .. } => {
+            real.to_f64().iter().filter(|v| v.is_nan()).count()
+        }
+        _ => usize::MAX,
+    };
+    // The raw stream marks unseen LEDs by Conf = -1 with plausible coordinates; the
+    // corrected array has NaN where no value is known.
+    let opts = LoadOptions {
+        markers: Some(32),
+        ..Default::default()
+    };
+    let missing_raw = mocapfix::model::stats::missing_samples(&old.mocap(&opts).unwrap().recording);
+    assert!(
+        nan(corrected) / 3 < missing_raw / 2,
+        "{} NaN coordinates vs {missing_raw} missing samples",
+        nan(corrected)
+    );
+    assert!(new.audiomaze("phaseSpaceCorrectionInfo").is_some());
+    let r: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let bodies = r["within"][0][0]["bodies"].as_array().unwrap();
+    assert_eq!(bodies.len(), 5);
+    for b in bodies {
+        let (a, z) = (
+            b["complete_before"].as_f64().unwrap(),
+            b["complete_after"].as_f64().unwrap(),
+        );
+        assert!(z >= a && z > 0.85, "{}: {a} -> {z}", b["name"]);
+    }
+}
+
+#[test]
+fn folders_are_subjects_and_dead_markers_are_filled_between_and_across() {
+    let dir = tempfile::tempdir().unwrap();
+    let (s1, s2) = (dir.path().join("s1"), dir.path().join("s2"));
+    std::fs::create_dir_all(&s1).unwrap();
+    std::fs::create_dir_all(&s2).unwrap();
+    demo(&s1.join("a.c3d"), 12, 1);
+    demo(&s1.join("b.c3d"), 12, 2);
+    demo(&s2.join("a.c3d"), 12, 3);
+    // Marker 3 (head) dead in one block of subject 1: the other block knows it.
+    kill_marker(&s1.join("b.c3d"), 2);
+    // Marker 10 (torso) dead in the only block of subject 2: subject 1 knows it.
+    kill_marker(&s2.join("a.c3d"), 9);
+    let out = dir.path().join("out");
+    let report = dir.path().join("r.json");
+    mocapfix()
+        .args(["correct", "--model", "audiomaze32", "--output-dir"])
+        .arg(&out)
+        .arg("--report")
+        .arg(&report)
+        .arg(&s1)
+        .arg(&s2)
+        .assert()
+        .success();
+    // Subjects keep their folders; the demo's truth files were not taken as blocks.
+    let r: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r["inputs"].as_array().unwrap().len(), 2);
+    assert_eq!(r["inputs"][0].as_array().unwrap().len(), 2);
+    let between = &r["between"][0]["fills"];
+    let b = between
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["marker"] == 3)
+        .expect("marker 3 filled between blocks");
+    assert_eq!(b["block"], 1);
+    assert!(b["filled"].as_u64().unwrap() > 5000, "{b}");
+    let across = r["across"]["fills"].as_array().unwrap();
+    let a = across
+        .iter()
+        .find(|f| f["marker"] == 10)
+        .expect("marker 10 filled across subjects");
+    assert_eq!(a["block"], 1);
+    let scale = a["scale"].as_f64().unwrap();
+    assert!(
+        (0.95..1.05).contains(&scale),
+        "same-size demo people: {scale}"
+    );
+    assert!(measured_share(&out.join("s1/b.c3d"), 2) > 0.85);
+    assert!(measured_share(&out.join("s2/a.c3d"), 9) > 0.85);
+    // The inputs are untouched.
+    assert_eq!(measured_share(&s2.join("a.c3d"), 9), 0.0);
+}
+
+#[test]
+fn validate_writes_rows_with_the_promised_fields() {
+    let dir = tempfile::tempdir().unwrap();
+    let c3d = dir.path().join("d.c3d");
+    demo(&c3d, 10, 5);
+    let json = dir.path().join("v.json");
+    let out = mocapfix()
+        .args([
+            "validate",
+            "--gaps",
+            "0.1,1",
+            "--trials",
+            "2",
+            "--methods",
+            "rigid,spline",
+            "--json",
+        ])
+        .arg(&json)
+        .arg(dir.path().join("d.truth.c3d"))
+        .args(["--model", "audiomaze32"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains("median mm") && table.contains("rigid"),
+        "{table}"
+    );
+    let v: Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    for r in rows {
+        for key in [
+            "method",
+            "marker",
+            "gap_s",
+            "n",
+            "median_mm",
+            "p90_mm",
+            "rmse_mm",
+        ] {
+            assert!(r.get(key).is_some(), "{key} missing in {r}");
+        }
+    }
+    let all = |m: &str, g: f64| {
+        rows.iter()
+            .find(|r| r["method"] == m && r["marker"] == "all" && r["gap_s"] == g)
+            .unwrap()
+    };
+    let rigid = all("rigid", 1.0)["median_mm"].as_f64().unwrap();
+    let spline = all("spline", 1.0)["median_mm"].as_f64().unwrap();
+    assert!(rigid < spline, "rigid {rigid} vs spline {spline} at 1 s");
+}
+
+#[test]
+fn bad_arguments_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let c3d = dir.path().join("d.c3d");
+    demo(&c3d, 2, 1);
+    for args in [
+        vec!["correct", "--in-place", "--stages", "sideways"],
+        vec!["correct", "--in-place", "--model", "nosuchmodel"],
+        vec!["validate", "--gaps", "0", "--model", "audiomaze32"],
+    ] {
+        let out = mocapfix().args(&args).arg(&c3d).output().unwrap();
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(err.trim().lines().count() <= 2, "{args:?}: {err}");
+    }
+    // No output mode: refused before anything is written.
+    let out = mocapfix().arg("correct").arg(&c3d).output().unwrap();
+    assert!(!out.status.success());
+    let missing = dir.path().join("missing.c3d");
+    let out = mocapfix()
+        .args(["correct", "--in-place"])
+        .arg(&missing)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.c3d"));
+}
