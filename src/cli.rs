@@ -8,7 +8,7 @@ use mocapfix::io::{self, LoadOptions, Opened, SaveOptions};
 use mocapfix::model::stats::{dead_markers, marker_stats, missing_fraction};
 use mocapfix::model::{LengthUnit, MarkerIndex};
 use mocapfix::pipeline::{
-    Output, RigidStage, load_block, run_rigid_stages, store_block, study_from_args,
+    Output, RigidStage, load_block_with, run_rigid_stages, store_block, study_from_args,
 };
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -180,19 +180,6 @@ impl LoadArgs {
         let opts = self.options()?;
         let model = self.model.as_deref().map(io::load_model).transpose()?;
         Ok(io::open(path, &opts, model)?)
-    }
-
-    /// The model named on the command line, else the one `open` picks for `path`.
-    fn model_for(&self, path: &Path) -> Result<mocapfix::model::MarkerModel> {
-        if let Some(m) = self.model.as_deref() {
-            return Ok(io::load_model(m)?);
-        }
-        self.open(path)?.model.with_context(|| {
-            format!(
-                "{}: no marker model matches this file's labels; give --model (a preset: audiomaze32, cmu41; or a TOML file)",
-                path.display()
-            )
-        })
     }
 }
 
@@ -538,18 +525,23 @@ fn correct(
             );
         }
     }
-    let first = &study.subjects[0].blocks[0];
-    let model = load.model_for(first)?;
     let opts = load.options()?;
+    let mut model = load.model.as_deref().map(io::load_model).transpose()?;
     let t0 = Instant::now();
     let mut blocks = Vec::new();
     for subject in &study.subjects {
         let mut loaded = Vec::new();
         for path in &subject.blocks {
-            loaded.push(load_block(path, &opts, &model)?);
+            // The first block decides the model when none is given; the others follow it.
+            let (block, used) = load_block_with(path, &opts, model.as_ref())?;
+            model = Some(used);
+            loaded.push(block);
         }
         blocks.push(loaded);
     }
+    let Some(model) = model else {
+        bail!("no input files");
+    };
     let load_s = t0.elapsed().as_secs_f64();
     let mut recordings: Vec<Vec<_>> = blocks
         .iter()

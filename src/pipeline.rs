@@ -78,22 +78,47 @@ pub struct Block {
     set: Option<(SetFile, Mocap)>,
 }
 
-/// Loads one block with the given model (or the default one for the file).
+/// Loads one block with the given model.
 pub fn load_block(
     path: &Path,
     opts: &LoadOptions,
     model: &MarkerModel,
 ) -> Result<Block, PipelineError> {
+    load_block_with(path, opts, Some(model)).map(|(block, _)| block)
+}
+
+/// Loads one block with the given model, or without one the file's default: `audiomaze32`
+/// for .set files, else a preset whose labels the file carries. Returns the model used.
+pub fn load_block_with(
+    path: &Path,
+    opts: &LoadOptions,
+    model: Option<&MarkerModel>,
+) -> Result<(Block, MarkerModel), PipelineError> {
+    let is_set = Format::from_path(path) == Some(Format::EeglabSet);
+    let model = match model {
+        Some(m) => Some(m.clone()),
+        None if is_set => Some(MarkerModel::audiomaze32()),
+        None => None,
+    };
     let mut opts = opts.clone();
     if opts.markers.is_none() {
-        opts.markers = Some(model.marker_count);
+        opts.markers = model.as_ref().map(|m| m.marker_count);
     }
-    let (file_recording, set) = if Format::from_path(path) == Some(Format::EeglabSet) {
+    let (file_recording, set) = if is_set {
         let set = SetFile::read(path)?;
         let mocap = set.mocap(&opts)?;
         (mocap.recording.clone(), Some((set, mocap)))
     } else {
         (io::load(path, &opts)?, None)
+    };
+    let model = match model {
+        Some(m) => m,
+        None => io::auto_model(&file_recording).ok_or_else(|| {
+            PipelineError::Input(format!(
+                "{}: no marker model matches this file's labels; give --model (a preset: audiomaze32, cmu41; or a TOML file)",
+                path.display()
+            ))
+        })?,
     };
     let opened = io::bind(file_recording.clone(), Some(model.clone())).map_err(|err| {
         PipelineError::Model {
@@ -101,13 +126,14 @@ pub fn load_block(
             err,
         }
     })?;
-    Ok(Block {
+    let block = Block {
         path: path.to_owned(),
         recording: opened.recording,
         file_recording,
         columns: opened.columns,
         set,
-    })
+    };
+    Ok((block, model))
 }
 
 /// The blocks of each subject, as paths.
