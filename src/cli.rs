@@ -120,6 +120,9 @@ pub enum Command {
         /// Methods, comma-separated: rigid, spline, pchip (one marker hidden); pose, body-spline, body-pchip (a whole body hidden); or all
         #[arg(long, default_value = "all")]
         methods: String,
+        /// Also hide gaps as long as the real occlusions of this recording (every interior run of missing samples of every marker; repeatable)
+        #[arg(long)]
+        mask_from: Vec<PathBuf>,
         /// Write every row (per method, marker and gap) as JSON here
         #[arg(long)]
         json: Option<PathBuf>,
@@ -209,14 +212,18 @@ pub fn run(cli: Cli) -> Result<()> {
             trials,
             seed,
             methods,
+            mask_from,
             json,
         }) => validate(
             &files,
             &load,
-            &gaps,
-            trials,
-            seed,
-            &methods,
+            &ValidateArgs {
+                gaps,
+                trials,
+                seed,
+                methods,
+                mask_from,
+            },
             json.as_deref(),
         ),
         Some(Command::Correct {
@@ -692,17 +699,53 @@ fn correct(
     Ok(())
 }
 
+struct ValidateArgs {
+    gaps: String,
+    trials: usize,
+    seed: u64,
+    methods: String,
+    mask_from: Vec<PathBuf>,
+}
+
 fn validate(
     files: &[PathBuf],
     load: &LoadArgs,
-    gaps: &str,
-    trials: usize,
-    seed: u64,
-    methods: &str,
+    args: &ValidateArgs,
     json: Option<&Path>,
 ) -> Result<()> {
-    use mocapfix::engine::validate::{Method, ValidateOptions, validate};
-    let gaps_s = gaps
+    use mocapfix::engine::validate::{
+        Method, RealMask, ValidateOptions, occlusion_lengths_s, validate,
+    };
+    let (trials, seed) = (args.trials, args.seed);
+    let mut real_masks = Vec::new();
+    for path in &args.mask_from {
+        let rec = io::load(path, &LoadOptions::default())?;
+        let lengths_s = occlusion_lengths_s(&rec);
+        if lengths_s.is_empty() {
+            bail!(
+                "{}: --mask-from: the recording has no occlusions to take",
+                path.display()
+            );
+        }
+        let mut sorted = lengths_s.clone();
+        sorted.sort_by(f64::total_cmp);
+        eprintln!(
+            "{}: {} occlusions, median {:.3} s, longest {:.2} s",
+            path.display(),
+            sorted.len(),
+            sorted[sorted.len() / 2],
+            sorted[sorted.len() - 1]
+        );
+        real_masks.push(RealMask {
+            source: path.file_name().map_or_else(
+                || path.display().to_string(),
+                |n| n.to_string_lossy().into(),
+            ),
+            lengths_s,
+        });
+    }
+    let gaps_s = args
+        .gaps
         .split(',')
         .map(|g| {
             g.trim()
@@ -719,7 +762,8 @@ fn validate(
         gaps_s,
         trials,
         seed,
-        methods: Method::parse_list(methods).map_err(anyhow::Error::msg)?,
+        methods: Method::parse_list(&args.methods).map_err(anyhow::Error::msg)?,
+        real_masks,
         ..Default::default()
     };
     #[derive(Serialize)]
@@ -753,7 +797,7 @@ fn validate(
         );
         outln!(
             out,
-            "  {:<7} {:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            "  {:<7} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
             "hidden",
             "method",
             "gap s",
@@ -771,13 +815,16 @@ fn validate(
         for r in all {
             outln!(
                 out,
-                "  {:<7} {:<12} {:>7} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                "  {:<7} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
                 match r.scenario {
                     mocapfix::engine::validate::Scenario::Marker => "marker",
                     mocapfix::engine::validate::Scenario::Body => "body",
                 },
                 r.method,
-                r.gap_s,
+                match &r.mask {
+                    Some(_) => format!("~{:.2} real", r.gap_s),
+                    None => r.gap_s.to_string(),
+                },
                 r.n,
                 r.unfilled,
                 fmt(r.median_mm),

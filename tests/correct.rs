@@ -175,7 +175,8 @@ fn validate_writes_rows_with_the_promised_fields() {
         ])
         .arg(&json)
         .arg(dir.path().join("d.truth.c3d"))
-        .args(["--model", "audiomaze32"])
+        .args(["--model", "audiomaze32", "--mask-from"])
+        .arg(&c3d)
         .output()
         .unwrap();
     assert!(
@@ -205,9 +206,18 @@ fn validate_writes_rows_with_the_promised_fields() {
     }
     let all = |m: &str, g: f64| {
         rows.iter()
-            .find(|r| r["method"] == m && r["marker"] == "all" && r["gap_s"] == g)
+            .find(|r| {
+                r["method"] == m
+                    && r["marker"] == "all"
+                    && r["gap_s"] == g
+                    && r["scenario"] == "marker"
+                    && r.get("mask").is_none()
+            })
             .unwrap()
     };
+    // The demo's own occlusions as real masks: rows marked with their source.
+    let real: Vec<_> = rows.iter().filter(|r| r["mask"] == "d.c3d").collect();
+    assert!(!real.is_empty() && real.iter().all(|r| r["n"].as_u64().unwrap() > 0));
     let rigid = all("rigid", 1.0)["median_mm"].as_f64().unwrap();
     let spline = all("spline", 1.0)["median_mm"].as_f64().unwrap();
     assert!(rigid < spline, "rigid {rigid} vs spline {spline} at 1 s");

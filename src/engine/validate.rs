@@ -13,7 +13,7 @@
 use super::interp::{Interpolant, TemporalOptions, bridge_gap};
 use super::within::{body_template_from, correct_body};
 use crate::model::marker_model::RigidParams;
-use crate::model::{GapMethod, MarkerIndex, MarkerModel, Recording};
+use crate::model::{GapMethod, MarkerIndex, MarkerModel, Recording, stats};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -88,9 +88,36 @@ impl Method {
     }
 }
 
+/// Real occlusion lengths taken from a recording: every interior run of missing samples of
+/// every marker (runs touching the start or end are cut short by the recording, not by an
+/// occlusion, and are left out), in seconds.
+pub fn occlusion_lengths_s(rec: &Recording) -> Vec<f64> {
+    let mut out = Vec::new();
+    for m in 0..rec.markers() {
+        for (start, len) in stats::gaps(rec, MarkerIndex(m)) {
+            if start > 0 && start + len < rec.frames() {
+                out.push(len as f64 / rec.rate_hz());
+            }
+        }
+    }
+    out
+}
+
+/// Real occlusions to validate with: their lengths and where they come from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RealMask {
+    /// Shown in the rows' `mask` field (for example the file's name).
+    pub source: String,
+    pub lengths_s: Vec<f64>,
+}
+
 #[derive(Clone, Debug)]
 pub struct ValidateOptions {
+    /// Fixed gap lengths, placed at random.
     pub gaps_s: Vec<f64>,
+    /// Real occlusions: each trial draws one of their lengths (so the lengths follow the
+    /// real distribution) and places it at random.
+    pub real_masks: Vec<RealMask>,
     /// Gaps tried per marker (marker gaps) or per body (body gaps), per gap length.
     pub trials: usize,
     pub seed: u64,
@@ -103,6 +130,7 @@ impl Default for ValidateOptions {
     fn default() -> Self {
         ValidateOptions {
             gaps_s: vec![0.05, 0.1, 0.5, 1.0, 3.0],
+            real_masks: Vec::new(),
             trials: 20,
             seed: 1,
             methods: Method::ALL.to_vec(),
@@ -128,7 +156,11 @@ pub struct Row {
     pub scenario: Scenario,
     /// The marker's label, or "all" for every marker tried.
     pub marker: String,
+    /// The gap length; for real masks, the median length of the gaps placed.
     pub gap_s: f64,
+    /// For real masks, where their lengths came from.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mask: Option<String>,
     /// Gaps placed (trials that found a place where the truth is known).
     pub trials: usize,
     /// Hidden samples with an estimate.
@@ -145,11 +177,13 @@ pub struct Validation {
     pub rows: Vec<Row>,
 }
 
+#[allow(clippy::too_many_arguments)]
 fn row(
     method: Method,
     scenario: Scenario,
     marker: String,
     gap_s: f64,
+    mask: Option<String>,
     trials: usize,
     mut e: Vec<f64>,
     unfilled: usize,
@@ -163,6 +197,7 @@ fn row(
         scenario,
         marker,
         gap_s,
+        mask,
         trials,
         n: e.len(),
         unfilled,
@@ -217,13 +252,28 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
         .copied()
         .filter(|m| m.hides_body() || matches!(m, Method::Spline | Method::Pchip))
         .collect();
-    for &gap_s in &opts.gaps_s {
-        let gap = ((gap_s * rate).round() as usize).max(1);
-        let margin = margin_frames(gap, rate);
-        let exclude = (opts.exclude_s * rate).ceil() as usize;
-        if rec.frames() < gap + 2 * margin {
+    let exclude = (opts.exclude_s * rate).ceil() as usize;
+    let fits = |gap: usize| rec.frames() >= gap + 2 * margin_frames(gap, rate);
+    let frames_of = |s: f64| ((s * rate).round() as usize).max(1);
+    // Each spec: fixed lengths (one), or the real lengths that fit this recording.
+    let mut specs: Vec<(Vec<usize>, Option<String>, f64)> = opts
+        .gaps_s
+        .iter()
+        .map(|&g| (vec![frames_of(g)], None, g))
+        .collect();
+    for mask in &opts.real_masks {
+        specs.push((
+            mask.lengths_s.iter().map(|&l| frames_of(l)).collect(),
+            Some(mask.source.clone()),
+            0.0,
+        ));
+    }
+    for (lengths, mask, requested_s) in specs {
+        let lengths: Vec<usize> = lengths.into_iter().filter(|&g| fits(g)).collect();
+        if lengths.is_empty() {
             continue;
         }
+        let mut placed_lengths: Vec<f64> = Vec::new();
         // Per method: errors per marker, and trials.
         // Slot: scenario (0 marker, 1 body) x method.
         let mut errors: Vec<Vec<MarkerErrors>> = vec![Vec::new(); 2 * Method::ALL.len()];
@@ -249,6 +299,8 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
                 let mut per: Vec<(Vec<f64>, usize, usize)> =
                     vec![(Vec::new(), 0, 0); methods.len()];
                 for _ in 0..opts.trials {
+                    let gap = lengths[rng.random_range(0..lengths.len())];
+                    let margin = margin_frames(gap, rate);
                     // A start where the hidden samples, and the knots a temporal method needs
                     // on either side, are measured; for marker gaps, 3 donors too.
                     let ctx = gap.min(rate as usize).max(2);
@@ -280,6 +332,7 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
                     let Some((s, hidden)) = placed else {
                         continue;
                     };
+                    placed_lengths.push(gap as f64 / rate);
                     let (lo, hi) = (s - margin, (s + gap + margin).min(rec.frames()));
                     let mut window = rec.slice_frames(lo..hi);
                     for f in s - lo..s - lo + gap {
@@ -335,6 +388,11 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
                 }
             }
         }
+        let gap_s = if mask.is_some() {
+            stats::median(&mut placed_lengths).unwrap_or(0.0)
+        } else {
+            requested_s
+        };
         for (slot, per_marker) in errors.into_iter().enumerate() {
             let method = Method::ALL[slot % Method::ALL.len()];
             let scenario = if slot < Method::ALL.len() {
@@ -351,14 +409,23 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
                 all.extend_from_slice(&e);
                 all_unfilled += unfilled;
                 all_trials += trials;
-                out.rows
-                    .push(row(method, scenario, label, gap_s, trials, e, unfilled));
+                out.rows.push(row(
+                    method,
+                    scenario,
+                    label,
+                    gap_s,
+                    mask.clone(),
+                    trials,
+                    e,
+                    unfilled,
+                ));
             }
             out.rows.push(row(
                 method,
                 scenario,
                 "all".into(),
                 gap_s,
+                mask.clone(),
                 all_trials,
                 all,
                 all_unfilled,
@@ -515,5 +582,44 @@ mod tests {
         let d = (clean.markers_in_body[0].unwrap() - clean.markers_in_body[1].unwrap()).norm()
             - (excluded.markers_in_body[0].unwrap() - excluded.markers_in_body[1].unwrap()).norm();
         assert!(d.abs() < 1.0, "template moved {d:.2} mm");
+    }
+
+    #[test]
+    fn real_occlusion_lengths_drive_the_gaps() {
+        let demo = generate(&DemoConfig {
+            seconds: 30.0,
+            seed: 6,
+            ..Default::default()
+        });
+        let lengths = occlusion_lengths_s(&demo.recording);
+        // The demo's occlusions, seen as a user's file would show them.
+        assert!(lengths.len() > 50, "{} occlusions", lengths.len());
+        assert!(lengths.iter().all(|&l| l > 0.0 && l < 30.0));
+        let model = MarkerModel::audiomaze32();
+        let opts = ValidateOptions {
+            gaps_s: Vec::new(),
+            real_masks: vec![RealMask {
+                source: "demo".into(),
+                lengths_s: lengths.clone(),
+            }],
+            trials: 4,
+            methods: vec![Method::Rigid, Method::Spline],
+            ..Default::default()
+        };
+        let v = validate(&demo.truth, &model, &opts);
+        let all: Vec<&Row> = v.rows.iter().filter(|r| r.marker == "all").collect();
+        // rigid and spline with one marker hidden, spline with a whole body hidden.
+        assert_eq!(all.len(), 3);
+        for r in &all {
+            assert_eq!(r.mask.as_deref(), Some("demo"));
+            assert!(r.n > 0 && r.trials > 0);
+        }
+        // The rows' length is the median of the placed gaps: within the real range.
+        let (lo, hi) = lengths
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(a, b), &l| (a.min(l), b.max(l)));
+        assert!((lo..=hi).contains(&all[0].gap_s), "{}", all[0].gap_s);
+        // A recording without gaps has no real occlusions.
+        assert!(occlusion_lengths_s(&demo.truth).is_empty());
     }
 }
