@@ -5,7 +5,7 @@
 //! everything else is left to the within-block stage.
 
 use super::rigid::{Template, fit_rigid, fit_similarity};
-use super::within::{SpreadTable, body_template, complete_share, fit_frame, observed};
+use super::within::{FrameFit, SpreadTable, body_template, complete_share, fit_frame, observed};
 use crate::model::marker_model::RigidParams;
 use crate::model::stats::median;
 use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
@@ -187,12 +187,23 @@ fn fill_dead(
             if (0..k).all(|i| !dead[i] || rec.is_valid(f, ms[i])) {
                 return None;
             }
-            match fit_frame(&observed(rec, ms, f), &fit_template, &spreads, p) {
-                super::within::FrameFit::Fitted {
-                    world_from_body, ..
-                } => Some(world_from_body),
-                _ => None,
-            }
+            // Measured markers first; where too few are measured, the values an earlier
+            // stage filled (the within-block fit or its bridging) carry the body's pose.
+            let valid: Vec<Option<Point3<f64>>> = ms
+                .iter()
+                .map(|&m| {
+                    rec.position_mm(f, m)
+                        .map(|q| Point3::new(q[0] as f64, q[1] as f64, q[2] as f64))
+                })
+                .collect();
+            [observed(rec, ms, f), valid].iter().find_map(|obs| {
+                match fit_frame(obs, &fit_template, &spreads, p) {
+                    FrameFit::Fitted {
+                        world_from_body, ..
+                    } => Some(world_from_body),
+                    _ => None,
+                }
+            })
         })
         .collect();
     for (f, fit) in fits.into_iter().enumerate() {
