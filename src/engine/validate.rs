@@ -232,7 +232,14 @@ fn margin_frames(gap: usize, rate_hz: f64) -> usize {
 const TRIAL_TEMPLATE_FRAMES: usize = 4000;
 
 /// One marker's (or body's) errors, samples left unfilled, and trials placed.
-type MarkerErrors = (String, Vec<f64>, usize, usize);
+#[derive(Clone, Debug, Default)]
+struct MarkerErrors {
+    label: String,
+    body: String,
+    errors: Vec<f64>,
+    unfilled: usize,
+    trials: usize,
+}
 
 /// Runs the knock-out validation on a recording in model order.
 pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) -> Validation {
@@ -384,7 +391,13 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
                         } else {
                             Method::ALL.len()
                         };
-                    errors[slot].push((label.clone(), e, unfilled, trials));
+                    errors[slot].push(MarkerErrors {
+                        label: label.clone(),
+                        body: body.name.clone(),
+                        errors: e,
+                        unfilled,
+                        trials,
+                    });
                 }
             }
         }
@@ -405,19 +418,47 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
             }
             let mut all = Vec::new();
             let (mut all_unfilled, mut all_trials) = (0, 0);
-            for (label, e, unfilled, trials) in per_marker {
-                all.extend_from_slice(&e);
-                all_unfilled += unfilled;
-                all_trials += trials;
+            // Marker gaps: also one row per body ("body:NAME").
+            let mut bodies: Vec<MarkerErrors> = Vec::new();
+            for me in per_marker {
+                all.extend_from_slice(&me.errors);
+                all_unfilled += me.unfilled;
+                all_trials += me.trials;
+                if scenario == Scenario::Marker {
+                    if bodies.last().is_none_or(|b| b.body != me.body) {
+                        bodies.push(MarkerErrors {
+                            label: format!("body:{}", me.body),
+                            body: me.body.clone(),
+                            ..Default::default()
+                        });
+                    }
+                    if let Some(b) = bodies.last_mut() {
+                        b.errors.extend_from_slice(&me.errors);
+                        b.unfilled += me.unfilled;
+                        b.trials += me.trials;
+                    }
+                }
                 out.rows.push(row(
                     method,
                     scenario,
-                    label,
+                    me.label,
                     gap_s,
                     mask.clone(),
-                    trials,
-                    e,
-                    unfilled,
+                    me.trials,
+                    me.errors,
+                    me.unfilled,
+                ));
+            }
+            for b in bodies {
+                out.rows.push(row(
+                    method,
+                    scenario,
+                    b.label,
+                    gap_s,
+                    mask.clone(),
+                    b.trials,
+                    b.errors,
+                    b.unfilled,
                 ));
             }
             out.rows.push(row(
@@ -538,14 +579,14 @@ mod tests {
         assert!(s > 2.0 * r, "spline {s:.1} mm vs rigid {r:.1} mm");
         assert!(get("pose", Scenario::Body, "Head", 0.1).median_mm.unwrap() < 10.0);
         assert!(get("spline", Scenario::Body, "all", 0.1).n > 0);
-        // One row per marker of each rigid body, plus "all".
+        // One row per marker of each rigid body, one per body, plus "all".
         let markers: usize = model.rigid_bodies.iter().map(|b| b.markers.len()).sum();
         assert_eq!(
             v.rows
                 .iter()
                 .filter(|r| r.method == "rigid" && r.gap_s == 1.0)
                 .count(),
-            markers + 1
+            markers + model.rigid_bodies.len() + 1
         );
     }
 

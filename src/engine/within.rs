@@ -323,6 +323,9 @@ pub fn correct_body(
             FrameFit::TooFew => c.too_few_frames += 1,
         }
     }
+    if p.blend_ends {
+        blend_fill_ends(rec, ms, template, &fits, start, &mut c.edits);
+    }
     // Runs without a fit, bridged over time.
     let fitted: Vec<Option<Isometry3<f64>>> = fits
         .iter()
@@ -366,6 +369,68 @@ pub fn correct_body(
         }
     }
     c
+}
+
+/// Makes the rigid fills of each gap meet the measured samples on either side: the offset
+/// between measurement and fitted template at the frame before the gap and at the frame after
+/// it is blended linearly across the gap. A cluster that deforms a little (skin markers)
+/// then has no step at the gap's ends, and short gaps follow the measured motion. Gaps
+/// without a fitted, measured frame on both sides keep the plain fill.
+fn blend_fill_ends(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    template: &Template,
+    fits: &[FrameFit],
+    start: usize,
+    edits: &mut [Edit],
+) {
+    let rigid_fill = Provenance::filled(Stage::RigidWithin);
+    // The offset measured - fitted at a frame (index into `fits`), if both exist.
+    let offset = |j: usize, i: usize| -> Option<Vector3<f64>> {
+        let FrameFit::Fitted {
+            world_from_body,
+            outliers,
+            ..
+        } = fits.get(j)?
+        else {
+            return None;
+        };
+        if outliers & (1 << i) != 0 {
+            return None;
+        }
+        let f = start + j;
+        let m = ms[i];
+        if !rec.provenance(f, m).is_measured() {
+            return None;
+        }
+        let q = point(rec.position_mm(f, m)?);
+        Some(q - world_from_body * template.markers_in_body[i]?)
+    };
+    for i in 0..ms.len() {
+        let series: Vec<Option<()>> = (0..fits.len())
+            .map(|j| rec.is_valid(start + j, ms[i]).then_some(()))
+            .collect();
+        for (a, b) in missing_runs(&series) {
+            if a == 0 || b >= fits.len() {
+                continue;
+            }
+            let (Some(left), Some(right)) = (offset(a - 1, i), offset(b, i)) else {
+                continue;
+            };
+            let first = edits.partition_point(|e| e.frame < start + a);
+            for e in edits[first..]
+                .iter_mut()
+                .take_while(|e| e.frame < start + b)
+                .filter(|e| e.local == i && e.provenance == rigid_fill)
+            {
+                let s = (e.frame + 1 - start - a) as f64 / (b - a + 1) as f64;
+                let d = left + (right - left) * s;
+                for k in 0..3 {
+                    e.position_mm[k] += d[k];
+                }
+            }
+        }
+    }
 }
 
 /// Context frames on either side of a gap of `gap` frames (as `interp::bridge_gap` takes).

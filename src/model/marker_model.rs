@@ -96,6 +96,9 @@ pub struct RigidParams {
     /// Low-pass cutoff applied to the samples on either side of a gap before interpolating
     /// (0: none), in Hz.
     pub lowpass_hz: f64,
+    /// Blend each gap's rigid fill onto the measured samples at its ends (the offsets between
+    /// measurement and fit before and after the gap, interpolated linearly across it).
+    pub blend_ends: bool,
     /// A marker present in less than this fraction of a block's frames is dead in that block
     /// (between-block and across-subject stages).
     pub dead_fraction: f64,
@@ -111,6 +114,7 @@ impl Default for RigidParams {
             max_gap_s: 1.0,
             gap_method: GapMethod::Pose,
             lowpass_hz: 10.0,
+            blend_ends: true,
             dead_fraction: 0.1,
         }
     }
