@@ -406,9 +406,9 @@ fn blend_fill_ends(
         let q = point(rec.position_mm(f, m)?);
         Some(q - world_from_body * template.markers_in_body[i]?)
     };
-    for i in 0..ms.len() {
+    for (i, &m) in ms.iter().enumerate() {
         let series: Vec<Option<()>> = (0..fits.len())
-            .map(|j| rec.is_valid(start + j, ms[i]).then_some(()))
+            .map(|j| rec.is_valid(start + j, m).then_some(()))
             .collect();
         for (a, b) in missing_runs(&series) {
             if a == 0 || b >= fits.len() {
