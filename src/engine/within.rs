@@ -323,9 +323,6 @@ pub fn correct_body(
             FrameFit::TooFew => c.too_few_frames += 1,
         }
     }
-    if p.blend_ends {
-        blend_fill_ends(rec, ms, template, &fits, start, &mut c.edits);
-    }
     // Runs without a fit, bridged over time.
     let fitted: Vec<Option<Isometry3<f64>>> = fits
         .iter()
@@ -368,14 +365,19 @@ pub fn correct_body(
             c.gap_frames_left += b - a;
         }
     }
+    if p.blend_ends {
+        c.edits.sort_by_key(|e| (e.frame, e.local));
+        blend_fill_ends(rec, ms, template, &fits, start, &mut c.edits);
+    }
     c
 }
 
-/// Makes the rigid fills of each gap meet the measured samples on either side: the offset
-/// between measurement and fitted template at the frame before the gap and at the frame after
-/// it is blended linearly across the gap. A cluster that deforms a little (skin markers)
-/// then has no step at the gap's ends, and short gaps follow the measured motion. Gaps
-/// without a fitted, measured frame on both sides keep the plain fill.
+/// Makes the fills of each gap (rigid, and bridged over time) meet the measured samples on
+/// either side: the offset between measurement and fitted template at the frame before the
+/// gap and at the frame after it is blended linearly across the gap. A cluster that deforms
+/// a little (skin markers) then has no step at the gap's ends, and short gaps follow the
+/// measured motion. Gaps without a fitted, measured frame on both sides keep the plain fill.
+/// `edits` must be sorted by frame.
 fn blend_fill_ends(
     rec: &Recording,
     ms: &[MarkerIndex],
@@ -384,7 +386,6 @@ fn blend_fill_ends(
     start: usize,
     edits: &mut [Edit],
 ) {
-    let rigid_fill = Provenance::filled(Stage::RigidWithin);
     // The offset measured - fitted at a frame (index into `fits`), if both exist.
     let offset = |j: usize, i: usize| -> Option<Vector3<f64>> {
         let FrameFit::Fitted {
@@ -421,7 +422,9 @@ fn blend_fill_ends(
             for e in edits[first..]
                 .iter_mut()
                 .take_while(|e| e.frame < start + b)
-                .filter(|e| e.local == i && e.provenance == rigid_fill)
+                .filter(|e| {
+                    e.local == i && matches!(e.provenance.kind(), ProvenanceKind::Filled(_))
+                })
             {
                 let s = (e.frame + 1 - start - a) as f64 / (b - a + 1) as f64;
                 let d = left + (right - left) * s;
