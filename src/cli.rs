@@ -117,7 +117,7 @@ pub enum Command {
         /// Random seed for the gap positions
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Methods, comma-separated: rigid, spline, pchip (one marker hidden); pose, body-spline, body-pchip (a whole body hidden); or all
+        /// Methods, comma-separated: rigid, spline, pchip (one marker hidden); pose, body-spline, body-pchip (a whole body hidden); posture, pca (a non-rigid marker hidden); or all
         #[arg(long, default_value = "all")]
         methods: String,
         /// Also hide gaps as long as the real occlusions of this recording (every interior run of missing samples of every marker; repeatable)
@@ -797,7 +797,7 @@ fn validate(
         );
         outln!(
             out,
-            "  {:<7} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            "  {:<8} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
             "hidden",
             "method",
             "gap s",
@@ -815,10 +815,11 @@ fn validate(
         for r in all {
             outln!(
                 out,
-                "  {:<7} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                "  {:<8} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
                 match r.scenario {
                     mocapfix::engine::validate::Scenario::Marker => "marker",
                     mocapfix::engine::validate::Scenario::Body => "body",
+                    mocapfix::engine::validate::Scenario::NonRigid => "nonrigid",
                 },
                 r.method,
                 match &r.mask {

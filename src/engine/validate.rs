@@ -11,6 +11,7 @@
 //! `exclude_s` (1 s) on either side of it; the methods see the hidden samples as missing.
 
 use super::interp::{Interpolant, TemporalOptions, bridge_gap};
+use super::nonrigid::{BodyPoses, PcaSums, PostureIndex, all_body_poses, classify};
 use super::within::{body_template_from, correct_body};
 use crate::model::marker_model::RigidParams;
 use crate::model::{GapMethod, MarkerIndex, MarkerModel, Recording, stats};
@@ -33,16 +34,22 @@ pub enum Method {
     BodySpline,
     /// Whole body hidden: each marker by PCHIP, then a rigid fit.
     BodyPchip,
+    /// Non-rigid marker: same-posture interpolation.
+    Posture,
+    /// Non-rigid marker: PCA reconstruction from all other markers.
+    Pca,
 }
 
 impl Method {
-    pub const ALL: [Method; 6] = [
+    pub const ALL: [Method; 8] = [
         Method::Rigid,
         Method::Spline,
         Method::Pchip,
         Method::Pose,
         Method::BodySpline,
         Method::BodyPchip,
+        Method::Posture,
+        Method::Pca,
     ];
 
     pub fn name(self) -> &'static str {
@@ -53,6 +60,8 @@ impl Method {
             Method::Pose => "pose",
             Method::BodySpline => "body-spline",
             Method::BodyPchip => "body-pchip",
+            Method::Posture => "posture",
+            Method::Pca => "pca",
         }
     }
 
@@ -147,6 +156,9 @@ pub enum Scenario {
     Marker,
     /// Every marker of a body.
     Body,
+    /// A non-rigid marker (between two rigid bodies).
+    #[serde(rename = "nonrigid")]
+    NonRigid,
 }
 
 /// The error of one method on one marker at one gap length.
@@ -241,24 +253,78 @@ struct MarkerErrors {
     trials: usize,
 }
 
+/// What one trial hides.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Target {
+    /// Marker `i` of rigid body `body`.
+    Marker { body: usize, i: usize },
+    /// Every marker of a rigid body.
+    Body(usize),
+    /// The non-rigid marker `model.non_rigid[n]`.
+    NonRigid(usize),
+}
+
+impl Target {
+    fn scenario(self) -> Scenario {
+        match self {
+            Target::Marker { .. } => Scenario::Marker,
+            Target::Body(_) => Scenario::Body,
+            Target::NonRigid(_) => Scenario::NonRigid,
+        }
+    }
+}
+
+/// What the non-rigid methods need, built once per recording: body poses, each non-rigid
+/// marker's posture donors, and the PCA sums.
+struct NonRigidState {
+    poses: Vec<BodyPoses>,
+    posture: Vec<Option<PostureIndex>>,
+    pca: Option<PcaSums>,
+}
+
 /// Runs the knock-out validation on a recording in model order.
 pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) -> Validation {
     let rate = rec.rate_hz();
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let mut out = Validation::default();
-    let marker_methods: Vec<Method> = opts
-        .methods
-        .iter()
-        .copied()
-        .filter(|m| !m.hides_body())
-        .collect();
-    // The temporal baselines run in both scenarios.
-    let body_methods: Vec<Method> = opts
-        .methods
-        .iter()
-        .copied()
-        .filter(|m| m.hides_body() || matches!(m, Method::Spline | Method::Pchip))
-        .collect();
+    let wanted = |pick: &dyn Fn(Method) -> bool| -> Vec<Method> {
+        opts.methods.iter().copied().filter(|&m| pick(m)).collect()
+    };
+    // The temporal baselines run in every scenario.
+    let baseline = |m: Method| matches!(m, Method::Spline | Method::Pchip);
+    let marker_methods = wanted(&|m| m == Method::Rigid || baseline(m));
+    let body_methods = wanted(&|m| m.hides_body() || baseline(m));
+    let nonrigid_methods = wanted(&|m| matches!(m, Method::Posture | Method::Pca) || baseline(m));
+    let mut targets: Vec<Target> = Vec::new();
+    for (b, body) in model.rigid_bodies.iter().enumerate() {
+        if !marker_methods.is_empty() {
+            targets.extend((0..body.markers.len()).map(|i| Target::Marker { body: b, i }));
+        }
+        if !body_methods.is_empty() {
+            targets.push(Target::Body(b));
+        }
+    }
+    if !nonrigid_methods.is_empty() {
+        targets.extend((0..model.non_rigid.len()).map(Target::NonRigid));
+    }
+    let nonrigid = (!nonrigid_methods.is_empty() && !model.non_rigid.is_empty()).then(|| {
+        let poses = all_body_poses(rec, model);
+        let pp = &model.params.posture;
+        let posture = model
+            .non_rigid
+            .iter()
+            .map(|nr| {
+                let (_, good) = classify(rec, nr, pp.z_bad, pp.good_percentile);
+                PostureIndex::new(rec, model, &poses, nr, &good)
+            })
+            .collect();
+        let pca = PcaSums::new(rec, model, &poses);
+        NonRigidState {
+            poses,
+            posture,
+            pca,
+        }
+    });
     let exclude = (opts.exclude_s * rate).ceil() as usize;
     let fits = |gap: usize| rec.frames() >= gap + 2 * margin_frames(gap, rate);
     let frames_of = |s: f64| ((s * rate).round() as usize).max(1);
@@ -275,130 +341,173 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
             0.0,
         ));
     }
+    let scenarios = [Scenario::Marker, Scenario::Body, Scenario::NonRigid];
     for (lengths, mask, requested_s) in specs {
         let lengths: Vec<usize> = lengths.into_iter().filter(|&g| fits(g)).collect();
         if lengths.is_empty() {
             continue;
         }
         let mut placed_lengths: Vec<f64> = Vec::new();
-        // Per method: errors per marker, and trials.
-        // Slot: scenario (0 marker, 1 body) x method.
-        let mut errors: Vec<Vec<MarkerErrors>> = vec![Vec::new(); 2 * Method::ALL.len()];
-        for body in &model.rigid_bodies {
-            let ms = &body.markers;
-            // Marker gaps: each marker of the body in turn.
-            let targets: Vec<Option<usize>> = if marker_methods.is_empty() {
-                Vec::new()
-            } else {
-                (0..ms.len()).map(Some).collect()
+        // Per (scenario, method) slot: errors per marker, and trials.
+        let mut errors: Vec<Vec<MarkerErrors>> =
+            vec![Vec::new(); scenarios.len() * Method::ALL.len()];
+        for &target in &targets {
+            let (methods, ms, hidden, label, group): (
+                &[Method],
+                &[MarkerIndex],
+                Vec<MarkerIndex>,
+                String,
+                String,
+            ) = match target {
+                Target::Marker { body, i } => {
+                    let b = &model.rigid_bodies[body];
+                    (
+                        &marker_methods,
+                        &b.markers,
+                        vec![b.markers[i]],
+                        model.label(b.markers[i]),
+                        b.name.clone(),
+                    )
+                }
+                Target::Body(body) => {
+                    let b = &model.rigid_bodies[body];
+                    (
+                        &body_methods,
+                        &b.markers,
+                        b.markers.clone(),
+                        b.name.clone(),
+                        b.name.clone(),
+                    )
+                }
+                Target::NonRigid(n) => {
+                    let nr = &model.non_rigid[n];
+                    (
+                        &nonrigid_methods,
+                        &[],
+                        vec![nr.marker],
+                        model.label(nr.marker),
+                        "non-rigid".into(),
+                    )
+                }
             };
-            let body_target: Vec<Option<usize>> = if body_methods.is_empty() {
-                Vec::new()
-            } else {
-                vec![None]
-            };
-            for target in targets.into_iter().chain(body_target) {
-                let methods = if target.is_some() {
-                    &marker_methods
-                } else {
-                    &body_methods
-                };
-                let mut per: Vec<(Vec<f64>, usize, usize)> =
-                    vec![(Vec::new(), 0, 0); methods.len()];
-                for _ in 0..opts.trials {
-                    let gap = lengths[rng.random_range(0..lengths.len())];
-                    let margin = margin_frames(gap, rate);
-                    // A start where the hidden samples, and the knots a temporal method needs
-                    // on either side, are measured; for marker gaps, 3 donors too.
-                    let ctx = gap.min(rate as usize).max(2);
-                    let mut placed = None;
-                    for _ in 0..200 {
-                        let s = rng.random_range(margin..rec.frames() - gap - margin + 1);
-                        let hidden: Vec<MarkerIndex> = match target {
-                            Some(i) => vec![ms[i]],
-                            None => ms.clone(),
-                        };
-                        if !measured_run(rec, &hidden, s - ctx.min(s), s + gap + ctx) {
+            let mut per: Vec<(Vec<f64>, usize, usize)> = vec![(Vec::new(), 0, 0); methods.len()];
+            for _ in 0..opts.trials {
+                let gap = lengths[rng.random_range(0..lengths.len())];
+                let margin = margin_frames(gap, rate);
+                // A start where the hidden samples, and the knots a temporal method needs on
+                // either side, are measured; for marker gaps, 3 donors too.
+                let ctx = gap.min(rate as usize).max(2);
+                let mut placed = None;
+                for _ in 0..200 {
+                    let s = rng.random_range(margin..rec.frames() - gap - margin + 1);
+                    if !measured_run(rec, &hidden, s - ctx.min(s), s + gap + ctx) {
+                        continue;
+                    }
+                    if matches!(target, Target::Marker { .. }) {
+                        let donors = ms
+                            .iter()
+                            .filter(|&&m| m != hidden[0])
+                            .filter(|&&m| (s..s + gap).all(|f| rec.provenance(f, m).is_measured()))
+                            .count();
+                        if donors < 3 {
                             continue;
                         }
-                        if target.is_some() {
-                            let donors = ms
-                                .iter()
-                                .filter(|&&m| m != hidden[0])
-                                .filter(|&&m| {
-                                    (s..s + gap).all(|f| rec.provenance(f, m).is_measured())
-                                })
-                                .count();
-                            if donors < 3 {
-                                continue;
-                            }
-                        }
-                        placed = Some((s, hidden));
-                        break;
                     }
-                    let Some((s, hidden)) = placed else {
-                        continue;
-                    };
-                    placed_lengths.push(gap as f64 / rate);
-                    let (lo, hi) = (s - margin, (s + gap + margin).min(rec.frames()));
-                    let mut window = rec.slice_frames(lo..hi);
-                    for f in s - lo..s - lo + gap {
-                        for &m in &hidden {
-                            window.set_missing(f, m);
-                        }
+                    placed = Some(s);
+                    break;
+                }
+                let Some(s) = placed else {
+                    continue;
+                };
+                placed_lengths.push(gap as f64 / rate);
+                let (lo, hi) = (s - margin, (s + gap + margin).min(rec.frames()));
+                let mut window = rec.slice_frames(lo..hi);
+                for f in s - lo..s - lo + gap {
+                    for &m in &hidden {
+                        window.set_missing(f, m);
                     }
-                    let (ex_a, ex_b) = (s.saturating_sub(exclude), s + gap + exclude);
-                    let template = body_template_from(
+                }
+                let (ex_a, ex_b) = (s.saturating_sub(exclude), s + gap + exclude);
+                let template = (!ms.is_empty()).then(|| {
+                    body_template_from(
                         rec,
                         ms,
                         &model.params.rigid,
                         &|f| (ex_a..ex_b).contains(&f),
                         TRIAL_TEMPLATE_FRAMES,
-                    );
-                    for (mi, &method) in methods.iter().enumerate() {
-                        let estimates = estimate(
+                    )
+                });
+                for (mi, &method) in methods.iter().enumerate() {
+                    let estimates: Vec<Vec<Option<[f64; 3]>>> = match (method, target, &nonrigid) {
+                        (Method::Posture, Target::NonRigid(n), Some(st)) => {
+                            // Donors come from outside the gap's +-1 s (which covers the
+                            // stage's own exclusion window of 0.5 s).
+                            let ex = (ex_a, ex_b);
+                            let one = |f: usize| {
+                                st.posture[n]
+                                    .as_ref()?
+                                    .estimate(&st.poses, f, ex)
+                                    .map(|p| [p.x, p.y, p.z])
+                            };
+                            vec![blended(rec, hidden[0], s, gap, one)]
+                        }
+                        (Method::Pca, Target::NonRigid(_), Some(st)) => {
+                            let pca = st
+                                .pca
+                                .as_ref()
+                                .and_then(|sums| sums.without(rec, &st.poses, ex_a, ex_b).model());
+                            let one = |f: usize| {
+                                let pca = pca.as_ref()?;
+                                let j = pca.markers.iter().position(|&m| m == hidden[0])?;
+                                let mut missing = vec![false; pca.markers.len()];
+                                missing[j] = true;
+                                let r = pca.reconstruct(rec, &st.poses, f, &missing)?;
+                                r[j].map(|p| [p.x, p.y, p.z])
+                            };
+                            vec![blended(rec, hidden[0], s, gap, one)]
+                        }
+                        (Method::Posture | Method::Pca, _, _) => {
+                            vec![vec![None; gap]; hidden.len()]
+                        }
+                        _ => estimate(
                             method,
                             &window,
                             ms,
                             &hidden,
-                            &template,
+                            template.as_ref(),
                             &model.params.rigid,
                             s - lo,
                             gap,
-                        );
-                        let entry = &mut per[mi];
-                        entry.2 += 1;
-                        for (k, &m) in hidden.iter().enumerate() {
-                            for (j, est) in estimates[k].iter().enumerate() {
-                                let truth = rec.position_mm(s + j, m);
-                                match (*est, truth) {
-                                    (Some(e), Some(t)) => entry.0.push(distance_mm(t, e)),
-                                    _ => entry.1 += 1,
-                                }
+                        ),
+                    };
+                    let entry = &mut per[mi];
+                    entry.2 += 1;
+                    for (k, &m) in hidden.iter().enumerate() {
+                        for (j, est) in estimates[k].iter().enumerate() {
+                            let truth = rec.position_mm(s + j, m);
+                            match (*est, truth) {
+                                (Some(e), Some(t)) => entry.0.push(distance_mm(t, e)),
+                                _ => entry.1 += 1,
                             }
                         }
                     }
                 }
-                let label = match target {
-                    Some(i) => model.label(ms[i]),
-                    None => body.name.clone(),
-                };
-                for (mi, &method) in methods.iter().enumerate() {
-                    let (e, unfilled, trials) = std::mem::take(&mut per[mi]);
-                    let slot = Method::ALL.iter().position(|&m| m == method).unwrap_or(0)
-                        + if target.is_some() {
-                            0
-                        } else {
-                            Method::ALL.len()
-                        };
-                    errors[slot].push(MarkerErrors {
-                        label: label.clone(),
-                        body: body.name.clone(),
-                        errors: e,
-                        unfilled,
-                        trials,
-                    });
-                }
+            }
+            let scenario_index = scenarios
+                .iter()
+                .position(|&x| x == target.scenario())
+                .unwrap_or(0);
+            for (mi, &method) in methods.iter().enumerate() {
+                let (e, unfilled, trials) = std::mem::take(&mut per[mi]);
+                let slot = scenario_index * Method::ALL.len()
+                    + Method::ALL.iter().position(|&m| m == method).unwrap_or(0);
+                errors[slot].push(MarkerErrors {
+                    label: label.clone(),
+                    body: group.clone(),
+                    errors: e,
+                    unfilled,
+                    trials,
+                });
             }
         }
         let gap_s = if mask.is_some() {
@@ -408,11 +517,7 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
         };
         for (slot, per_marker) in errors.into_iter().enumerate() {
             let method = Method::ALL[slot % Method::ALL.len()];
-            let scenario = if slot < Method::ALL.len() {
-                Scenario::Marker
-            } else {
-                Scenario::Body
-            };
+            let scenario = scenarios[slot / Method::ALL.len()];
             if per_marker.is_empty() {
                 continue;
             }
@@ -476,6 +581,36 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
     out
 }
 
+/// A method's estimates over the gap `s..s + gap` of marker `m`, blended onto the measured
+/// samples at the frames just before and after the gap (as the stages blend their fills):
+/// the offsets measured - estimated there, interpolated linearly across the gap.
+fn blended(
+    rec: &Recording,
+    m: MarkerIndex,
+    s: usize,
+    gap: usize,
+    estimate: impl Fn(usize) -> Option<[f64; 3]>,
+) -> Vec<Option<[f64; 3]>> {
+    let offset = |f: usize| -> Option<[f64; 3]> {
+        let e = estimate(f)?;
+        let p = rec.position_mm(f, m)?;
+        Some([p[0] as f64 - e[0], p[1] as f64 - e[1], p[2] as f64 - e[2]])
+    };
+    let ends = s.checked_sub(1).and_then(offset).zip(offset(s + gap));
+    (0..gap)
+        .map(|j| {
+            let mut e = estimate(s + j)?;
+            if let Some((l, r)) = ends {
+                let t = (j + 1) as f64 / (gap + 1) as f64;
+                for k in 0..3 {
+                    e[k] += l[k] + (r[k] - l[k]) * t;
+                }
+            }
+            Some(e)
+        })
+        .collect()
+}
+
 /// Estimates of the hidden samples (`estimates[k][j]`: hidden marker k, gap frame j) by one
 /// method, on the windowed recording in which they are missing.
 #[allow(clippy::too_many_arguments)]
@@ -484,7 +619,7 @@ fn estimate(
     window: &Recording,
     ms: &[MarkerIndex],
     hidden: &[MarkerIndex],
-    template: &super::rigid::Template,
+    template: Option<&super::rigid::Template>,
     p: &RigidParams,
     gap_start: usize,
     gap: usize,
@@ -517,6 +652,8 @@ fn estimate(
                 }
             })
             .collect(),
+        // Not temporal or rigid: handled by the caller with the recording-wide state.
+        Method::Posture | Method::Pca => vec![vec![None; gap]; hidden.len()],
         Method::Rigid | Method::Pose | Method::BodySpline | Method::BodyPchip => {
             let mut p = p.clone();
             p.gap_method = match method {
@@ -526,6 +663,9 @@ fn estimate(
             };
             // The gap must be bridged whatever its length: the table shows how errors grow.
             p.max_gap_s = p.max_gap_s.max((gap + 1) as f64 / window.rate_hz());
+            let Some(template) = template else {
+                return vec![vec![None; gap]; hidden.len()];
+            };
             let c = correct_body(window, ms, template, &p, 0..window.frames());
             let mut est = vec![vec![None; gap]; hidden.len()];
             for e in &c.edits {
@@ -579,6 +719,21 @@ mod tests {
         assert!(s > 2.0 * r, "spline {s:.1} mm vs rigid {r:.1} mm");
         assert!(get("pose", Scenario::Body, "Head", 0.1).median_mm.unwrap() < 10.0);
         assert!(get("spline", Scenario::Body, "all", 0.1).n > 0);
+        // Non-rigid markers (knees and the arm, all measured in the truth): same posture and
+        // PCA beat the spline by far at 1 s.
+        let nr_spline = get("spline", Scenario::NonRigid, "all", 1.0)
+            .median_mm
+            .unwrap();
+        let posture = get("posture", Scenario::NonRigid, "all", 1.0)
+            .median_mm
+            .unwrap();
+        let pca = get("pca", Scenario::NonRigid, "all", 1.0)
+            .median_mm
+            .unwrap();
+        assert!(
+            posture < nr_spline / 2.0 && pca < nr_spline / 2.0 && posture < 15.0,
+            "posture {posture:.1}, pca {pca:.1}, spline {nr_spline:.1} mm"
+        );
         // One row per marker of each rigid body, one per body, plus "all".
         let markers: usize = model.rigid_bodies.iter().map(|b| b.markers.len()).sum();
         assert_eq!(
@@ -649,8 +804,9 @@ mod tests {
         };
         let v = validate(&demo.truth, &model, &opts);
         let all: Vec<&Row> = v.rows.iter().filter(|r| r.marker == "all").collect();
-        // rigid and spline with one marker hidden, spline with a whole body hidden.
-        assert_eq!(all.len(), 3);
+        // rigid and spline with one marker hidden, spline with a whole body hidden, spline
+        // on a non-rigid marker.
+        assert_eq!(all.len(), 4);
         for r in &all {
             assert_eq!(r.mask.as_deref(), Some("demo"));
             assert!(r.n > 0 && r.trials > 0);

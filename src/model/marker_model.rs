@@ -180,6 +180,9 @@ pub struct PostureParams {
     pub max_neighbours: usize,
     /// Donors closer in time than this to the repaired frame are excluded, in seconds.
     pub exclude_window_s: f64,
+    /// Take the donors within `neighbour_percentile` of all good frames (the reference rule:
+    /// their number grows with the recording) instead of `max_neighbours`.
+    pub percentile_rule: bool,
 }
 
 impl Default for PostureParams {
@@ -190,6 +193,7 @@ impl Default for PostureParams {
             neighbour_percentile: 1.0,
             max_neighbours: 50,
             exclude_window_s: 0.5,
+            percentile_rule: false,
         }
     }
 }
