@@ -8,7 +8,7 @@ use mocapfix::io::{self, LoadOptions, Opened, SaveOptions};
 use mocapfix::model::stats::{dead_markers, marker_stats, missing_fraction};
 use mocapfix::model::{LengthUnit, MarkerIndex};
 use mocapfix::pipeline::{
-    Output, RigidStage, load_block_with, run_rigid_stages, store_block, study_from_args,
+    CorrectionStage, Output, load_block_with, run_stages, store_block, study_from_args,
 };
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -71,7 +71,7 @@ pub enum Command {
         #[arg(long, default_value = "struct", value_parser = ["struct", "eeg"])]
         set_layout: String,
     },
-    /// Correct recordings with the rigid-body stages and store the results.
+    /// Correct recordings (rigid-body and non-rigid stages) and store the results.
     ///
     /// Files given together are the blocks of one subject. For the across-subject stage give
     /// one folder per subject: its recordings (.set, .c3d, .trc, .csv, .tsv, sorted by name;
@@ -82,8 +82,8 @@ pub enum Command {
         inputs: Vec<PathBuf>,
         #[command(flatten)]
         load: LoadArgs,
-        /// Stages to run, comma-separated, in this order whatever the order given: within, between, across, or all
-        #[arg(long, default_value = "within,between,across")]
+        /// Stages to run, comma-separated, in this order whatever the order given: within, between, across (rigid bodies), outlier, posture, pca (non-rigid markers), or all
+        #[arg(long, default_value = "all")]
         stages: String,
         /// Store results back into the input files (.set: as EEG.etc.audiomaze.phaseSpaceCorrected beside the raw data; other formats: overwritten; a .bak is kept)
         #[arg(
@@ -517,7 +517,7 @@ fn correct(
     report_path: Option<&Path>,
     backup: bool,
 ) -> Result<()> {
-    let stages = RigidStage::parse_list(stages).map_err(anyhow::Error::msg)?;
+    let stages = CorrectionStage::parse_list(stages).map_err(anyhow::Error::msg)?;
     let study = study_from_args(inputs)?;
     if let Output::Dir(d) = output {
         std::fs::create_dir_all(d).with_context(|| format!("{}: cannot create", d.display()))?;
@@ -555,7 +555,7 @@ fn correct(
         .map(|s| s.iter().map(|b| b.recording.clone()).collect())
         .collect();
     let t1 = Instant::now();
-    let report = run_rigid_stages(&mut recordings, &model, &stages);
+    let report = run_stages(&mut recordings, &model, &stages);
     let stages_s = t1.elapsed().as_secs_f64();
     let info = mocapfix::io::eeglab::CorrectionInfo {
         model_toml: model.to_toml(),
@@ -625,6 +625,33 @@ fn correct(
                         body.bridged_samples,
                         body.gaps_left,
                         body.gated_frames
+                    );
+                }
+            }
+            if let Some(nr) = report.nonrigid.get(s).and_then(|r| r.get(b)) {
+                outln!(
+                    out,
+                    "  {:<12} {:>17} {:>9} {:>8} {:>9} {:>9} {:>8}",
+                    "non-rigid",
+                    "missing",
+                    "outliers",
+                    "spline",
+                    "bad pose",
+                    "posture",
+                    "pca"
+                );
+                for m in &nr.markers {
+                    outln!(
+                        out,
+                        "  {:<12} {:>8} -> {:>6} {:>9} {:>8} {:>9} {:>9} {:>8}",
+                        format!("{} {}", m.marker, m.label),
+                        m.missing_before,
+                        m.missing_after,
+                        m.distance_outliers,
+                        m.spline_filled,
+                        m.posture_bad,
+                        m.posture_filled,
+                        m.pca_filled
                     );
                 }
             }

@@ -1,8 +1,9 @@
-//! File-level correction jobs: load the blocks of one or more subjects, run the rigid stages
-//! of the engine over them, and store each result (the EEGLAB layer's rules for .set files,
+//! File-level correction jobs: load the blocks of one or more subjects, run the correction
+//! stages of the engine over them, and store each result (the EEGLAB layer's rules for .set files,
 //! the format's writer otherwise). Shared by the command line, the app and batch runs; no UI.
 
 use crate::engine::between::{DeadMarkerReport, correct_across, correct_between};
+use crate::engine::nonrigid::{NonRigidReport, NonRigidStages, correct_nonrigid};
 use crate::engine::within::{WithinReport, correct_within};
 use crate::io::eeglab::{CorrectionInfo, Mocap, SetFile};
 use crate::io::{self, Format, IoError, LoadOptions, SaveOptions};
@@ -13,36 +14,51 @@ use std::path::{Path, PathBuf};
 /// A rigid correction stage, in the order they run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
 #[serde(rename_all = "lowercase")]
-pub enum RigidStage {
+pub enum CorrectionStage {
     Within,
     Between,
     Across,
+    Outlier,
+    Posture,
+    Pca,
 }
 
-impl RigidStage {
-    pub const ALL: [RigidStage; 3] = [RigidStage::Within, RigidStage::Between, RigidStage::Across];
+impl CorrectionStage {
+    pub const ALL: [CorrectionStage; 6] = [
+        CorrectionStage::Within,
+        CorrectionStage::Between,
+        CorrectionStage::Across,
+        CorrectionStage::Outlier,
+        CorrectionStage::Posture,
+        CorrectionStage::Pca,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
-            RigidStage::Within => "within",
-            RigidStage::Between => "between",
-            RigidStage::Across => "across",
+            CorrectionStage::Within => "within",
+            CorrectionStage::Between => "between",
+            CorrectionStage::Across => "across",
+            CorrectionStage::Outlier => "outlier",
+            CorrectionStage::Posture => "posture",
+            CorrectionStage::Pca => "pca",
         }
     }
 
     /// Parses a comma-separated list ("within,between" or "all"), sorted into run order.
-    pub fn parse_list(text: &str) -> Result<Vec<RigidStage>, String> {
+    pub fn parse_list(text: &str) -> Result<Vec<CorrectionStage>, String> {
         let mut out = Vec::new();
         for word in text.split(',').map(str::trim).filter(|w| !w.is_empty()) {
             if word == "all" {
-                out.extend(RigidStage::ALL);
+                out.extend(CorrectionStage::ALL);
                 continue;
             }
-            let stage = RigidStage::ALL
+            let stage = CorrectionStage::ALL
                 .into_iter()
                 .find(|s| s.name() == word)
                 .ok_or_else(|| {
-                    format!("unknown stage \"{word}\" (within, between, across, or all)")
+                    format!(
+                        "unknown stage \"{word}\" (within, between, across, outlier, posture, pca, or all)"
+                    )
                 })?;
             out.push(stage);
         }
@@ -206,25 +222,27 @@ pub fn study_from_args(inputs: &[PathBuf]) -> Result<StudyPaths, PipelineError> 
 /// What the stages did to a study.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct CorrectionReport {
-    pub stages: Vec<RigidStage>,
+    pub stages: Vec<CorrectionStage>,
     /// Per subject, per block: the within-block report.
     pub within: Vec<Vec<WithinReport>>,
     /// Per subject.
     pub between: Vec<DeadMarkerReport>,
     pub across: Option<DeadMarkerReport>,
+    /// Per subject, per block: the non-rigid stages' report.
+    pub nonrigid: Vec<Vec<NonRigidReport>>,
 }
 
 /// Runs the stages over the recordings (`subjects[s][b]`, model order), in place.
-pub fn run_rigid_stages(
+pub fn run_stages(
     subjects: &mut [Vec<Recording>],
     model: &MarkerModel,
-    stages: &[RigidStage],
+    stages: &[CorrectionStage],
 ) -> CorrectionReport {
     let mut report = CorrectionReport {
         stages: stages.to_vec(),
         ..Default::default()
     };
-    if stages.contains(&RigidStage::Within) {
+    if stages.contains(&CorrectionStage::Within) {
         for blocks in subjects.iter_mut() {
             let mut reports = Vec::new();
             for rec in blocks.iter_mut() {
@@ -235,19 +253,35 @@ pub fn run_rigid_stages(
             report.within.push(reports);
         }
     }
-    if stages.contains(&RigidStage::Between) {
+    if stages.contains(&CorrectionStage::Between) {
         for blocks in subjects.iter_mut() {
             let (out, r) = correct_between(blocks, model);
             *blocks = out;
             report.between.push(r);
         }
     }
-    if stages.contains(&RigidStage::Across) {
+    if stages.contains(&CorrectionStage::Across) {
         let (out, r) = correct_across(subjects, model);
         for (s, blocks) in out.into_iter().enumerate() {
             subjects[s] = blocks;
         }
         report.across = Some(r);
+    }
+    let nr = NonRigidStages {
+        outlier: stages.contains(&CorrectionStage::Outlier),
+        posture: stages.contains(&CorrectionStage::Posture),
+        pca: stages.contains(&CorrectionStage::Pca),
+    };
+    if nr != NonRigidStages::default() {
+        for blocks in subjects.iter_mut() {
+            let mut reports = Vec::new();
+            for rec in blocks.iter_mut() {
+                let (out, r) = correct_nonrigid(rec, model, nr);
+                *rec = out;
+                reports.push(r);
+            }
+            report.nonrigid.push(reports);
+        }
     }
     report
 }

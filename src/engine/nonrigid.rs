@@ -15,14 +15,16 @@
 //! 50 at 60 donor frames per second is the 1st percentile of about 80 s of recording.
 //! `posture.percentile_rule = true` restores the percentile rule.
 
+use super::interp::{Interpolant, TemporalOptions, fill_gaps};
 use super::rigid::Template;
 use super::within::{FrameFit, SpreadTable, body_template, fit_frame};
 use crate::model::marker_model::{NonRigidMarker, RigidParams};
 use crate::model::stats::median;
-use crate::model::{MarkerIndex, MarkerModel, Recording};
+use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{DMatrix, DVector, Isometry3, Point3, Vector3};
 use rayon::prelude::*;
+use serde::Serialize;
 use std::num::NonZero;
 
 /// Donor frames per second kept in the posture tree at most.
@@ -456,6 +458,67 @@ impl PcaSums {
 }
 
 impl PcaModel {
+    /// Principal components kept.
+    pub fn components(&self) -> usize {
+        self.axes.ncols()
+    }
+
+    /// The linear map from the observed coordinates (markers whose bit is set in `observed`,
+    /// by position in `markers`; at most 64 markers) to marker `target`'s three coordinates,
+    /// both centred on the mean: `x_target - mean = P (x_observed - mean)`.
+    pub fn projector(&self, observed: u64, target: usize) -> Option<DMatrix<f64>> {
+        let rows: Vec<usize> = (0..self.markers.len())
+            .filter(|&j| j != target && observed & (1 << j) != 0)
+            .flat_map(|j| [3 * j, 3 * j + 1, 3 * j + 2])
+            .collect();
+        let k = self.axes.ncols().min(rows.len().saturating_sub(1));
+        if k == 0 {
+            return None;
+        }
+        let a = DMatrix::from_fn(rows.len(), k, |r, c| self.axes[(rows[r], c)]);
+        let ata = a.transpose() * &a + DMatrix::identity(k, k) * 1e-6;
+        let scores_from_obs = ata.cholesky()?.solve(&a.transpose());
+        let vt = DMatrix::from_fn(3, k, |r, c| self.axes[(3 * target + r, c)]);
+        Some(vt * scores_from_obs)
+    }
+
+    /// Applies a [`PcaModel::projector`] at frame `f`.
+    pub fn apply(
+        &self,
+        rec: &Recording,
+        poses: &[BodyPoses],
+        f: usize,
+        observed: u64,
+        target: usize,
+        projector: &DMatrix<f64>,
+    ) -> Option<Point3<f64>> {
+        let row = pca_row(rec, poses, self.reference, &self.markers, f)?;
+        let y: Vec<f64> = (0..self.markers.len())
+            .filter(|&j| j != target && observed & (1 << j) != 0)
+            .flat_map(|j| [3 * j, 3 * j + 1, 3 * j + 2])
+            .map(|i| row[i].unwrap_or(0.0) - self.mean[i])
+            .collect();
+        if y.len() != projector.ncols() {
+            return None;
+        }
+        let d = projector * DVector::from_vec(y);
+        let p = Point3::new(
+            self.mean[3 * target] + d[0],
+            self.mean[3 * target + 1] + d[1],
+            self.mean[3 * target + 2] + d[2],
+        );
+        Some(poses[self.reference].world_from_body[f]? * p)
+    }
+
+    /// Which of the covered markers are valid at `f`, as bits.
+    pub fn observed_mask(&self, rec: &Recording, f: usize) -> u64 {
+        self.markers
+            .iter()
+            .enumerate()
+            .filter(|(_, m)| rec.is_valid(f, **m))
+            .fold(0, |acc, (j, _)| acc | (1 << j))
+    }
+
     /// Reconstructs frame `f`: the world positions of the covered markers that `missing`
     /// selects (by position in `markers`), from the others present there.
     pub fn reconstruct(
@@ -524,4 +587,346 @@ pub fn body_distance(
     let mut v: Vec<f64> = d.iter().flatten().copied().collect();
     let med = median(&mut v);
     (d, med)
+}
+
+// ---------------------------------------------------------------------------------------------
+// The stages over a recording
+
+/// Which non-rigid methods to run (in this order).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct NonRigidStages {
+    pub outlier: bool,
+    pub posture: bool,
+    pub pca: bool,
+}
+
+/// What the non-rigid stages did to one marker.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct NonRigidMarkerReport {
+    /// 1-based marker number.
+    pub marker: usize,
+    pub label: String,
+    pub missing_before: usize,
+    /// Samples removed as too far from a connecting body (factor x median distance).
+    pub distance_outliers: usize,
+    /// Short gaps bridged by spline (outlier stage).
+    pub spline_filled: usize,
+    /// Samples removed by the same-posture check (z-score of the neighbour distance).
+    pub posture_bad: usize,
+    pub posture_filled: usize,
+    pub pca_filled: usize,
+    pub missing_after: usize,
+    /// Same-posture donors per repaired frame.
+    pub posture_k: Option<usize>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct NonRigidReport {
+    pub markers: Vec<NonRigidMarkerReport>,
+    /// Principal components kept by the PCA stage, if it ran.
+    pub pca_components: Option<usize>,
+}
+
+fn missing_count(rec: &Recording, m: MarkerIndex) -> usize {
+    (0..rec.frames()).filter(|&f| !rec.is_valid(f, m)).count()
+}
+
+fn value(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Point3<f64>> {
+    rec.position_mm(f, m)
+        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+}
+
+/// Writes a run's estimates `est[j]` (frame `a + j`) blended onto the values at `a - 1` and `b`:
+/// the offsets value - estimate there (`left`, `right` are the estimates at those frames),
+/// interpolated linearly across the run. Returns the samples written.
+fn write_blended(
+    rec: &mut Recording,
+    m: MarkerIndex,
+    (a, b): (usize, usize),
+    est: &[Option<Point3<f64>>],
+    left: Option<Point3<f64>>,
+    right: Option<Point3<f64>>,
+    provenance: Provenance,
+) -> usize {
+    let off = |f: Option<usize>, e: Option<Point3<f64>>| -> Option<Vector3<f64>> {
+        Some(value(rec, f?, m)? - e?)
+    };
+    let ends = off(a.checked_sub(1), left).zip(off((b < rec.frames()).then_some(b), right));
+    let mut n = 0;
+    for (j, e) in est.iter().enumerate() {
+        let Some(mut p) = *e else { continue };
+        if let Some((l, r)) = ends {
+            let t = (j + 1) as f64 / (b - a + 1) as f64;
+            p += l + (r - l) * t;
+        }
+        rec.set(a + j, m, [p.x as f32, p.y as f32, p.z as f32], provenance);
+        n += 1;
+    }
+    n
+}
+
+/// Missing runs of a marker, as half-open frame ranges.
+fn runs_of(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
+    let series: Vec<Option<()>> = (0..rec.frames())
+        .map(|f| rec.is_valid(f, m).then_some(()))
+        .collect();
+    super::interp::missing_runs(&series)
+}
+
+/// Estimates over a run, and at the frames just before and after it.
+type RunEstimate = (
+    Vec<Option<Point3<f64>>>,
+    Option<Point3<f64>>,
+    Option<Point3<f64>>,
+);
+
+/// Estimates over each run and at its two end frames, by `estimate(frame)`, in parallel.
+fn estimate_runs(
+    runs: &[(usize, usize)],
+    frames: usize,
+    estimate: &(dyn Fn(usize) -> Option<Point3<f64>> + Sync),
+) -> Vec<RunEstimate> {
+    runs.par_iter()
+        .map(|&(a, b)| {
+            let est = (a..b).into_par_iter().map(estimate).collect();
+            let left = a.checked_sub(1).and_then(estimate);
+            let right = (b < frames).then(|| estimate(b)).flatten();
+            (est, left, right)
+        })
+        .collect()
+}
+
+/// Runs the non-rigid stages on a recording in model order (after the rigid stages).
+pub fn correct_nonrigid(
+    rec: &Recording,
+    model: &MarkerModel,
+    stages: NonRigidStages,
+) -> (Recording, NonRigidReport) {
+    let mut out = rec.clone();
+    let mut report = NonRigidReport::default();
+    if model.non_rigid.is_empty() || rec.frames() == 0 {
+        return (out, report);
+    }
+    let poses = all_body_poses(rec, model);
+    let rate = rec.rate_hz();
+    for nr in &model.non_rigid {
+        let m = nr.marker;
+        let mut r = NonRigidMarkerReport {
+            marker: m.one_based(),
+            label: model.label(m),
+            missing_before: missing_count(&out, m),
+            ..Default::default()
+        };
+        if stages.outlier {
+            let dp = &model.params.distance;
+            let mut bad = vec![false; rec.frames()];
+            for &b in &nr.bodies {
+                let (d, med) = body_distance(&out, &poses[b], m);
+                if let Some(med) = med {
+                    for (f, d) in d.iter().enumerate() {
+                        if d.is_some_and(|d| d > dp.outlier_factor * med) {
+                            bad[f] = true;
+                        }
+                    }
+                }
+            }
+            for (f, _) in bad.iter().enumerate().filter(|(_, b)| **b) {
+                out.set(
+                    f,
+                    m,
+                    [f32::NAN; 3],
+                    Provenance::removed(Stage::DistanceOutlier),
+                );
+                r.distance_outliers += 1;
+            }
+            let series: Vec<Option<[f64; 3]>> = (0..out.frames())
+                .map(|f| value(&out, f, m).map(|p| [p.x, p.y, p.z]))
+                .collect();
+            let opts = TemporalOptions {
+                interpolant: Interpolant::Spline,
+                max_gap_s: dp.max_spline_gap_s,
+                lowpass_hz: 0.0,
+                ..Default::default()
+            };
+            let (fills, _) = fill_gaps(&series, rate, &opts);
+            for (f, p) in fills {
+                out.set(
+                    f,
+                    m,
+                    [p[0] as f32, p[1] as f32, p[2] as f32],
+                    Provenance::filled(Stage::Spline),
+                );
+                r.spline_filled += 1;
+            }
+        }
+        if stages.posture {
+            let pp = &model.params.posture;
+            let (bad, good) = classify(&out, nr, pp.z_bad, pp.good_percentile);
+            for (f, _) in bad.iter().enumerate().filter(|(_, b)| **b) {
+                out.set(f, m, [f32::NAN; 3], Provenance::removed(Stage::SamePosture));
+                r.posture_bad += 1;
+            }
+            if let Some(index) = PostureIndex::new(&out, model, &poses, nr, &good) {
+                r.posture_k = Some(index.k);
+                let w = (pp.exclude_window_s * rate).ceil() as usize;
+                let runs = runs_of(&out, m);
+                let estimates = estimate_runs(&runs, out.frames(), &|f| {
+                    index.estimate(&poses, f, (f.saturating_sub(w), f + w + 1))
+                });
+                for (&run, (est, left, right)) in runs.iter().zip(&estimates) {
+                    r.posture_filled += write_blended(
+                        &mut out,
+                        m,
+                        run,
+                        est,
+                        *left,
+                        *right,
+                        Provenance::filled(Stage::SamePosture),
+                    );
+                }
+            }
+        }
+        report.markers.push(r);
+    }
+    if stages.pca
+        && let Some(pca) = PcaSums::new(&out, model, &poses)
+            .and_then(|s| s.model())
+            .filter(|p| p.markers.len() <= 64)
+    {
+        report.pca_components = Some(pca.components());
+        for (i, nr) in model.non_rigid.iter().enumerate() {
+            let m = nr.marker;
+            let Some(j) = pca.markers.iter().position(|&x| x == m) else {
+                continue;
+            };
+            let runs = runs_of(&out, m);
+            // One projector per pattern of present markers (patterns repeat over frames).
+            let frames: Vec<usize> = runs
+                .iter()
+                .flat_map(|&(a, b)| a.saturating_sub(1)..(b + 1).min(out.frames()))
+                .collect();
+            let mut patterns: Vec<u64> = frames
+                .iter()
+                .map(|&f| pca.observed_mask(&out, f) & !(1 << j))
+                .collect();
+            patterns.sort_unstable();
+            patterns.dedup();
+            let projectors: std::collections::HashMap<u64, DMatrix<f64>> = patterns
+                .par_iter()
+                .filter_map(|&mask| Some((mask, pca.projector(mask, j)?)))
+                .collect();
+            let estimates = estimate_runs(&runs, out.frames(), &|f| {
+                let mask = pca.observed_mask(&out, f) & !(1 << j);
+                pca.apply(&out, &poses, f, mask, j, projectors.get(&mask)?)
+            });
+            for (&run, (est, left, right)) in runs.iter().zip(&estimates) {
+                report.markers[i].pca_filled += write_blended(
+                    &mut out,
+                    m,
+                    run,
+                    est,
+                    *left,
+                    *right,
+                    Provenance::filled(Stage::Pca),
+                );
+            }
+        }
+    }
+    for (i, nr) in model.non_rigid.iter().enumerate() {
+        report.markers[i].missing_after = missing_count(&out, nr.marker);
+    }
+    (out, report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate};
+    use crate::engine::within::correct_within;
+
+    fn error_mm(a: [f32; 3], b: [f32; 3]) -> f64 {
+        (0..3)
+            .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    #[test]
+    fn the_stages_repair_non_rigid_markers_close_to_the_truth() {
+        let demo = generate(&DemoConfig {
+            seconds: 60.0,
+            seed: 8,
+            jumps_per_minute: 20.0,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let (rigid, _) = correct_within(&demo.recording, &model);
+        let all = NonRigidStages {
+            outlier: true,
+            posture: true,
+            pca: true,
+        };
+        let (out, report) = correct_nonrigid(&rigid, &model, all);
+        let mut by_stage: Vec<(Stage, Vec<f64>)> = [Stage::Spline, Stage::SamePosture, Stage::Pca]
+            .into_iter()
+            .map(|s| (s, Vec::new()))
+            .collect();
+        let mut flagged_measured = Vec::new();
+        for nr in &model.non_rigid {
+            let m = nr.marker;
+            for f in 0..out.frames() {
+                let Some(t) = demo.truth.position_mm(f, m) else {
+                    continue;
+                };
+                let p = out.provenance(f, m);
+                for (s, e) in &mut by_stage {
+                    if p == Provenance::filled(*s) {
+                        e.push(error_mm(out.position_mm(f, m).unwrap(), t));
+                    }
+                }
+                // Measured samples the stages replaced: how far the measurement was.
+                if !p.is_measured() && rigid.provenance(f, m).is_measured() {
+                    flagged_measured.push(error_mm(rigid.position_mm(f, m).unwrap(), t));
+                }
+            }
+        }
+        for (s, e) in &mut by_stage {
+            let med = median(e).unwrap_or(f64::NAN);
+            eprintln!(
+                "{}: {} samples, median error {med:.1} mm",
+                s.name(),
+                e.len()
+            );
+        }
+        let posture = &mut by_stage[1].1;
+        assert!(posture.len() > 1000, "{} posture fills", posture.len());
+        let med = median(posture).unwrap();
+        assert!(med < 15.0, "same-posture fills: median {med:.1} mm");
+        // Every LED jump on a non-rigid marker that the demo made is caught by one check.
+        let jumps_caught = flagged_measured.iter().filter(|&&e| e > 50.0).count();
+        let jumps = (0..rigid.frames())
+            .flat_map(|f| model.non_rigid.iter().map(move |nr| (f, nr.marker)))
+            .filter(|&(f, m)| {
+                rigid.provenance(f, m).is_measured()
+                    && error_mm(
+                        rigid.position_mm(f, m).unwrap(),
+                        demo.truth.position_mm(f, m).unwrap(),
+                    ) > 50.0
+            })
+            .count();
+        eprintln!(
+            "LED jumps on non-rigid markers: {jumps} samples, {jumps_caught} caught; {} measured samples replaced in all",
+            flagged_measured.len()
+        );
+        assert!(
+            jumps > 0 && jumps_caught == jumps,
+            "{jumps_caught} of {jumps} jumps caught"
+        );
+        // The dead right knee has nothing to learn from here (the learned stage's job).
+        let knee = report.markers.iter().find(|r| r.label == "RKnee").unwrap();
+        assert_eq!(knee.missing_after, out.frames());
+        for r in report.markers.iter().filter(|r| r.label != "RKnee") {
+            assert!(r.missing_after < r.missing_before / 10 + 10, "{r:?}");
+        }
+    }
 }
