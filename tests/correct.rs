@@ -251,3 +251,37 @@ fn bad_arguments_are_one_line_errors() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing.c3d"));
 }
+
+#[test]
+fn non_rigid_stages_fill_the_knee_and_arm_but_not_the_dead_knee() {
+    let dir = tempfile::tempdir().unwrap();
+    let c3d = dir.path().join("d.c3d");
+    demo(&c3d, 30, 4);
+    let out = dir.path().join("out");
+    let report = dir.path().join("r.json");
+    mocapfix()
+        .args(["correct", "--output-dir"])
+        .arg(&out)
+        .arg("--report")
+        .arg(&report)
+        .arg(&c3d)
+        .assert()
+        .success();
+    let r: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let markers = r["nonrigid"][0][0]["markers"].as_array().unwrap();
+    assert_eq!(markers.len(), 6);
+    for m in markers {
+        let (before, after) = (
+            m["missing_before"].as_u64().unwrap(),
+            m["missing_after"].as_u64().unwrap(),
+        );
+        if m["label"] == "RKnee" {
+            assert_eq!(after, before, "the dead knee has nothing to learn from");
+        } else {
+            assert!(after * 5 <= before, "{m}");
+        }
+    }
+    // The output file has the left knee (28) almost everywhere, the right (22) nowhere.
+    assert!(measured_share(&out.join("d.c3d"), 27) > 0.95);
+    assert_eq!(measured_share(&out.join("d.c3d"), 21), 0.0);
+}
