@@ -1,14 +1,15 @@
 //! The same-posture stage over long demo recordings (10 min, 30 min and 1 h at 480 Hz by
 //! default; `MOCAPFIX_BENCH_NONRIGID_S=600,1800` sets the lengths in seconds), to show that
 //! its time grows about linearly with the length. The demo's non-rigid markers have about
-//! 5 % of their samples missing or flagged by the same-posture check (the dead right knee,
-//! which has no donors, aside).
+//! 5.5 % of their samples missing or flagged by the same-posture check (the dead right knee,
+//! which has no donors, aside); the bench hides 0.5 s of each of them in every 10 s on top
+//! (staggered), so that about 10 % need repair.
 //!
 //! `cargo bench --bench nonrigid`. The time includes fitting every rigid body in every frame.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use mocapfix::demo::{DemoConfig, generate};
-use mocapfix::engine::nonrigid::{NonRigidStages, correct_nonrigid};
+use mocapfix::engine::nonrigid::{NonRigidStages, classify, correct_nonrigid};
 use mocapfix::model::MarkerModel;
 use std::time::Duration;
 
@@ -19,22 +20,56 @@ fn lengths() -> Vec<f64> {
         .unwrap_or_else(|| vec![600.0, 1800.0, 3600.0])
 }
 
+/// The share of the non-rigid samples (dead markers aside) that are missing or that the
+/// same-posture check flags.
+fn missing_or_bad_share(rec: &mocapfix::model::Recording, model: &MarkerModel) -> f64 {
+    let pp = &model.params.posture;
+    let (mut todo, mut total) = (0usize, 0usize);
+    for nr in &model.non_rigid {
+        let valid = (0..rec.frames())
+            .filter(|&f| rec.is_valid(f, nr.marker))
+            .count();
+        if valid == 0 {
+            continue;
+        }
+        let (bad, _) = classify(rec, nr, pp.z_bad, pp.good_percentile);
+        todo += rec.frames() - valid + bad.iter().filter(|b| **b).count();
+        total += rec.frames();
+    }
+    todo as f64 / total.max(1) as f64
+}
+
 fn posture(c: &mut Criterion) {
     let model = MarkerModel::audiomaze32();
     let mut g = c.benchmark_group("nonrigid");
     g.sample_size(10).measurement_time(Duration::from_secs(60));
     for s in lengths() {
-        let demo = generate(&DemoConfig {
+        let mut rec = generate(&DemoConfig {
             seconds: s,
             ..Default::default()
-        });
+        })
+        .recording;
+        let rate = rec.rate_hz();
+        for (k, nr) in model.non_rigid.iter().enumerate() {
+            for f in 0..rec.frames() {
+                let t = f as f64 / rate + k as f64 * 1.3;
+                if t % 10.0 < 0.5 {
+                    rec.set_missing(f, nr.marker);
+                }
+            }
+        }
+        let share = missing_or_bad_share(&rec, &model);
+        eprintln!(
+            "{s} s: {:.1} % of the non-rigid samples to repair",
+            share * 100.0
+        );
         let stages = NonRigidStages {
             outlier: false,
             posture: true,
             pca: false,
         };
         g.bench_function(format!("same_posture_{s}s_480hz"), |b| {
-            b.iter(|| correct_nonrigid(&demo.recording, &model, stages))
+            b.iter(|| correct_nonrigid(&rec, &model, stages))
         });
     }
     g.finish();
