@@ -82,7 +82,7 @@ pub enum Command {
         inputs: Vec<PathBuf>,
         #[command(flatten)]
         load: LoadArgs,
-        /// Stages to run, comma-separated, in this order whatever the order given: within, between, across (rigid bodies), outlier, posture, pca (non-rigid markers), or all
+        /// Stages to run, comma-separated, in this order whatever the order given: within, between, across (rigid bodies), outlier, posture, pca (non-rigid markers), learned (a dead marker from the mirrored other side), or all
         #[arg(long, default_value = "all")]
         stages: String,
         /// Store results back into the input files (.set: as EEG.etc.audiomaze.phaseSpaceCorrected beside the raw data; other formats: overwritten; a .bak is kept)
@@ -555,7 +555,7 @@ fn correct(
         .map(|s| s.iter().map(|b| b.recording.clone()).collect())
         .collect();
     let t1 = Instant::now();
-    let report = run_stages(&mut recordings, &model, &stages);
+    let report = run_stages(&mut recordings, &model, &stages)?;
     let stages_s = t1.elapsed().as_secs_f64();
     let info = mocapfix::io::eeglab::CorrectionInfo {
         model_toml: model.to_toml(),
@@ -654,6 +654,31 @@ fn correct(
                         m.pca_filled
                     );
                 }
+            }
+            for l in report
+                .learned
+                .get(s)
+                .and_then(|r| r.get(b))
+                .into_iter()
+                .flatten()
+            {
+                outln!(
+                    out,
+                    "  learned ({}): {} filled; trained on {} samples, {} epochs, {:.1} s; {}",
+                    l.map,
+                    l.filled,
+                    l.training_samples,
+                    l.epochs,
+                    l.training_s,
+                    match l.offset_mm {
+                        Some(o) => format!(
+                            "offset {:.1} mm calibrated on {} frames",
+                            (o[0] * o[0] + o[1] * o[1] + o[2] * o[2]).sqrt(),
+                            l.offset_frames
+                        ),
+                        None => "not calibrated (the target is never visible)".into(),
+                    }
+                );
             }
             let dead_fills = report
                 .between

@@ -3,6 +3,7 @@
 //! the format's writer otherwise). Shared by the command line, the app and batch runs; no UI.
 
 use crate::engine::between::{DeadMarkerReport, correct_across, correct_between};
+use crate::engine::learned::{LearnedError, LearnedReport, correct_learned};
 use crate::engine::nonrigid::{NonRigidReport, NonRigidStages, correct_nonrigid};
 use crate::engine::within::{WithinReport, correct_within};
 use crate::io::eeglab::{CorrectionInfo, Mocap, SetFile};
@@ -21,16 +22,18 @@ pub enum CorrectionStage {
     Outlier,
     Posture,
     Pca,
+    Learned,
 }
 
 impl CorrectionStage {
-    pub const ALL: [CorrectionStage; 6] = [
+    pub const ALL: [CorrectionStage; 7] = [
         CorrectionStage::Within,
         CorrectionStage::Between,
         CorrectionStage::Across,
         CorrectionStage::Outlier,
         CorrectionStage::Posture,
         CorrectionStage::Pca,
+        CorrectionStage::Learned,
     ];
 
     pub fn name(self) -> &'static str {
@@ -41,6 +44,7 @@ impl CorrectionStage {
             CorrectionStage::Outlier => "outlier",
             CorrectionStage::Posture => "posture",
             CorrectionStage::Pca => "pca",
+            CorrectionStage::Learned => "learned",
         }
     }
 
@@ -57,7 +61,7 @@ impl CorrectionStage {
                 .find(|s| s.name() == word)
                 .ok_or_else(|| {
                     format!(
-                        "unknown stage \"{word}\" (within, between, across, outlier, posture, pca, or all)"
+                        "unknown stage \"{word}\" (within, between, across, outlier, posture, pca, learned, or all)"
                     )
                 })?;
             out.push(stage);
@@ -79,6 +83,8 @@ pub enum PipelineError {
     Model { path: PathBuf, err: ModelError },
     #[error("{0}")]
     Input(String),
+    #[error("the learned stage: {0}")]
+    Learned(#[from] LearnedError),
 }
 
 /// One block: a file, its recording in model order, and what is needed to store it back.
@@ -230,6 +236,8 @@ pub struct CorrectionReport {
     pub across: Option<DeadMarkerReport>,
     /// Per subject, per block: the non-rigid stages' report.
     pub nonrigid: Vec<Vec<NonRigidReport>>,
+    /// Per subject, per block: the learned stage's report (one entry per mirror map used).
+    pub learned: Vec<Vec<Vec<LearnedReport>>>,
 }
 
 /// Runs the stages over the recordings (`subjects[s][b]`, model order), in place.
@@ -237,7 +245,7 @@ pub fn run_stages(
     subjects: &mut [Vec<Recording>],
     model: &MarkerModel,
     stages: &[CorrectionStage],
-) -> CorrectionReport {
+) -> Result<CorrectionReport, PipelineError> {
     let mut report = CorrectionReport {
         stages: stages.to_vec(),
         ..Default::default()
@@ -283,7 +291,18 @@ pub fn run_stages(
             report.nonrigid.push(reports);
         }
     }
-    report
+    if stages.contains(&CorrectionStage::Learned) {
+        for blocks in subjects.iter_mut() {
+            let mut reports = Vec::new();
+            for rec in blocks.iter_mut() {
+                let (out, r) = correct_learned(rec, model)?;
+                *rec = out;
+                reports.push(r);
+            }
+            report.learned.push(reports);
+        }
+    }
+    Ok(report)
 }
 
 /// Where results go.

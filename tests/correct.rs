@@ -253,7 +253,7 @@ fn bad_arguments_are_one_line_errors() {
 }
 
 #[test]
-fn non_rigid_stages_fill_the_knee_and_arm_but_not_the_dead_knee() {
+fn non_rigid_stages_fill_the_knee_and_arm_and_the_learned_stage_the_dead_knee() {
     let dir = tempfile::tempdir().unwrap();
     let c3d = dir.path().join("d.c3d");
     demo(&c3d, 30, 4);
@@ -281,7 +281,12 @@ fn non_rigid_stages_fill_the_knee_and_arm_but_not_the_dead_knee() {
             assert!(after * 5 <= before, "{m}");
         }
     }
-    // The output file has the left knee (28) almost everywhere, the right (22) nowhere.
+    // The output file has the left knee (28) almost everywhere, and the dead right knee (22)
+    // from the learned stage, mirrored from the left leg.
     assert!(measured_share(&out.join("d.c3d"), 27) > 0.95);
-    assert_eq!(measured_share(&out.join("d.c3d"), 21), 0.0);
+    assert!(measured_share(&out.join("d.c3d"), 21) > 0.95);
+    let learned = &r["learned"][0][0][0];
+    assert_eq!(learned["map"], "left leg to right leg");
+    assert!(learned["filled"].as_u64().unwrap() > 14_000, "{learned}");
+    assert!(learned["offset_mm"].is_null());
 }

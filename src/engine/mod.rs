@@ -2,6 +2,7 @@
 
 pub mod between;
 pub mod interp;
+pub mod learned;
 pub mod nonrigid;
 pub mod rigid;
 pub mod validate;

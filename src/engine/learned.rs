@@ -1,0 +1,630 @@
+//! Learned recovery of a marker dead for a whole recording (the right knee of the AudioMaze
+//! suit): a small MLP learns the knee from the foot on the intact leg, and is applied to the
+//! other leg through a reflection across the torso's sagittal plane.
+//!
+//! Inputs: each input marker (foot cluster) minus the origin marker (the waist of that side),
+//! rotated into the frame body's axes (the torso), so that walking direction and position in
+//! the room do not matter; output: the knee minus the origin, in the same axes. Training keeps
+//! the samples whose inputs lie within `learned.keep_percentile` of their distance to the
+//! origin (the reference's rule against LED jumps). The validation split is by blocks of time
+//! (every fifth block of 10 s), not random frames, since neighbouring frames are near
+//! duplicates; training stops early when the validation loss stops improving. candle-nn does
+//! the network (FACTS.md: far lighter to build than burn).
+
+use super::nonrigid::{BodyPoses, all_body_poses};
+use crate::model::marker_model::MirrorMap;
+use crate::model::stats::median;
+use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Linear, Module, Optimizer, VarBuilder, VarMap, linear, loss};
+use nalgebra::{Point3, Vector3};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnedError {
+    #[error("{0}")]
+    Data(String),
+    #[error("the network: {0}")]
+    Network(#[from] candle_core::Error),
+}
+
+/// Training samples at most (evenly spaced): enough for a 6-64-64-3 net, and it keeps an
+/// hour at 480 Hz within a minute.
+const MAX_SAMPLES: usize = 50_000;
+const HIDDEN: usize = 64;
+const BATCH: usize = 512;
+const MAX_EPOCHS: usize = 150;
+const PATIENCE: usize = 8;
+const LEARNING_RATE: f64 = 2e-3;
+const VALIDATION_BLOCK_S: f64 = 10.0;
+
+struct Mlp {
+    l1: Linear,
+    l2: Linear,
+    l3: Linear,
+}
+
+impl Mlp {
+    fn new(vb: VarBuilder, n_in: usize, n_out: usize) -> candle_core::Result<Mlp> {
+        Ok(Mlp {
+            l1: linear(n_in, HIDDEN, vb.pp("l1"))?,
+            l2: linear(HIDDEN, HIDDEN, vb.pp("l2"))?,
+            l3: linear(HIDDEN, n_out, vb.pp("l3"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let x = self.l1.forward(x)?.relu()?;
+        let x = self.l2.forward(&x)?.relu()?;
+        self.l3.forward(&x)
+    }
+}
+
+/// Which side of a mirror map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Side {
+    Source,
+    Target,
+}
+
+fn pick(pair: (MarkerIndex, MarkerIndex), side: Side) -> MarkerIndex {
+    match side {
+        Side::Source => pair.0,
+        Side::Target => pair.1,
+    }
+}
+
+fn point(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Point3<f64>> {
+    rec.position_mm(f, m)
+        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+}
+
+/// The geometry of one side in one frame: inputs and target relative to the origin, in the
+/// frame body's axes.
+struct Geometry<'a> {
+    rec: &'a Recording,
+    poses: &'a [BodyPoses],
+    map: &'a MirrorMap,
+}
+
+impl Geometry<'_> {
+    fn inputs(&self, f: usize, side: Side) -> Option<Vec<Vector3<f64>>> {
+        let pose = self.poses[self.map.frame_body].world_from_body[f]?;
+        let o = point(self.rec, f, pick(self.map.origin, side))?;
+        self.map
+            .inputs
+            .iter()
+            .map(|&pair| {
+                Some(pose.rotation.inverse() * (point(self.rec, f, pick(pair, side))? - o))
+            })
+            .collect()
+    }
+
+    fn target(&self, f: usize, side: Side) -> Option<Vector3<f64>> {
+        let pose = self.poses[self.map.frame_body].world_from_body[f]?;
+        let o = point(self.rec, f, pick(self.map.origin, side))?;
+        let a = point(self.rec, f, pick(self.map.target, side))?;
+        Some(pose.rotation.inverse() * (a - o))
+    }
+
+    /// The world position of a target side vector `v` (frame body axes, from the origin).
+    fn to_world(&self, f: usize, side: Side, v: Vector3<f64>) -> Option<Point3<f64>> {
+        let pose = self.poses[self.map.frame_body].world_from_body[f]?;
+        let o = point(self.rec, f, pick(self.map.origin, side))?;
+        Some(o + pose.rotation * v)
+    }
+
+    /// The unit normal of the sagittal plane in the frame body's axes: the median direction
+    /// from the source origin to the target origin (left waist to right waist).
+    fn lateral(&self) -> Option<Vector3<f64>> {
+        let mut xs: [Vec<f64>; 3] = Default::default();
+        let step = (self.rec.frames() / 20_000).max(1);
+        for f in (0..self.rec.frames()).step_by(step) {
+            let (Some(pose), Some(a), Some(b)) = (
+                self.poses[self.map.frame_body].world_from_body[f],
+                point(self.rec, f, self.map.origin.0),
+                point(self.rec, f, self.map.origin.1),
+            ) else {
+                continue;
+            };
+            let d = pose.rotation.inverse() * (b - a);
+            if let Some(u) = d.try_normalize(1e-9) {
+                for k in 0..3 {
+                    xs[k].push(u[k]);
+                }
+            }
+        }
+        let [x, y, z] = &mut xs;
+        Vector3::new(median(x)?, median(y)?, median(z)?).try_normalize(1e-9)
+    }
+}
+
+fn reflect(v: Vector3<f64>, n: Vector3<f64>) -> Vector3<f64> {
+    v - 2.0 * v.dot(&n) * n
+}
+
+/// A trained network with its input and output normalisation.
+pub struct LearnedModel {
+    varmap: VarMap,
+    net: Mlp,
+    n_in: usize,
+    x_mean: Vec<f32>,
+    x_std: Vec<f32>,
+    y_mean: Vec<f32>,
+    y_std: Vec<f32>,
+    /// Mean squared error on the validation blocks (normalised units) at the best epoch.
+    pub validation_loss: f32,
+    pub epochs: usize,
+    pub samples: usize,
+}
+
+/// What a training and application did.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct LearnedReport {
+    pub map: String,
+    pub training_samples: usize,
+    pub epochs: usize,
+    pub validation_loss: f64,
+    pub training_s: f64,
+    /// The systematic offset found on frames where the target was visible (mm, frame body
+    /// axes), and on how many frames; None when it was never visible.
+    pub offset_mm: Option<[f64; 3]>,
+    pub offset_frames: usize,
+    pub filled: usize,
+}
+
+/// Training pairs from one side: (inputs flattened, target), frames where all are present
+/// (measured) and the frame body has a pose, evenly subsampled, inputs within the percentile.
+fn samples(
+    geo: &Geometry,
+    side: Side,
+    frames: &[usize],
+    keep_percentile: f64,
+) -> Vec<(usize, Vec<f32>, [f32; 3])> {
+    let measured = |f: usize, m: MarkerIndex| geo.rec.provenance(f, m).is_measured();
+    let mut out: Vec<(usize, Vec<f32>, [f32; 3], f64)> = Vec::new();
+    for &f in frames {
+        let all = std::iter::once(pick(geo.map.origin, side))
+            .chain(std::iter::once(pick(geo.map.target, side)))
+            .chain(geo.map.inputs.iter().map(|&p| pick(p, side)));
+        if !all.into_iter().all(|m| measured(f, m)) {
+            continue;
+        }
+        let (Some(x), Some(y)) = (geo.inputs(f, side), geo.target(f, side)) else {
+            continue;
+        };
+        let dist = x.iter().map(|v| v.norm()).sum::<f64>() / x.len().max(1) as f64;
+        let flat: Vec<f32> = x
+            .iter()
+            .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
+            .collect();
+        out.push((f, flat, [y.x as f32, y.y as f32, y.z as f32], dist));
+    }
+    let mut d: Vec<f64> = out.iter().map(|s| s.3).collect();
+    d.sort_by(f64::total_cmp);
+    let limit = d
+        .get(((d.len().saturating_sub(1)) as f64 * keep_percentile / 100.0).round() as usize)
+        .copied()
+        .unwrap_or(f64::INFINITY);
+    out.into_iter()
+        .filter(|s| s.3 <= limit)
+        .map(|(f, x, y, _)| (f, x, y))
+        .collect()
+}
+
+fn mean_std(rows: &[&[f32]], d: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = rows.len().max(1) as f64;
+    let mut mean = vec![0.0f64; d];
+    for r in rows {
+        for k in 0..d {
+            mean[k] += r[k] as f64 / n;
+        }
+    }
+    let mut var = vec![0.0f64; d];
+    for r in rows {
+        for k in 0..d {
+            var[k] += (r[k] as f64 - mean[k]).powi(2) / n;
+        }
+    }
+    (
+        mean.iter().map(|&m| m as f32).collect(),
+        var.iter().map(|&v| (v.sqrt().max(1e-3)) as f32).collect(),
+    )
+}
+
+fn tensor(rows: &[Vec<f32>], d: usize) -> candle_core::Result<Tensor> {
+    let flat: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+    Tensor::from_vec(flat, (rows.len(), d), &Device::Cpu)
+}
+
+/// Trains a network on (x, y) pairs: validation by blocks of time, early stopping, the best
+/// epoch's weights kept.
+fn train(
+    data: &[(usize, Vec<f32>, [f32; 3])],
+    rate_hz: f64,
+    seed: u64,
+) -> Result<LearnedModel, LearnedError> {
+    if data.len() < 200 {
+        return Err(LearnedError::Data(format!(
+            "{} training samples; the network needs at least 200 frames with the source side measured",
+            data.len()
+        )));
+    }
+    let step = data.len().div_ceil(MAX_SAMPLES).max(1);
+    let data: Vec<&(usize, Vec<f32>, [f32; 3])> = data.iter().step_by(step).collect();
+    let n_in = data[0].1.len();
+    let block = (VALIDATION_BLOCK_S * rate_hz).max(1.0) as usize;
+    let (val, tr): (Vec<_>, Vec<_>) = data.iter().partition(|s| (s.0 / block) % 5 == 4);
+    let (tr, val) = if val.len() < 20 || tr.len() < 100 {
+        // Too short for blocks of 10 s: the last fifth of the samples validates.
+        let cut = data.len() * 4 / 5;
+        (data[..cut].to_vec(), data[cut..].to_vec())
+    } else {
+        (tr, val)
+    };
+    let xs: Vec<&[f32]> = tr.iter().map(|s| s.1.as_slice()).collect();
+    let ys: Vec<&[f32]> = tr.iter().map(|s| s.2.as_slice()).collect();
+    let (x_mean, x_std) = mean_std(&xs, n_in);
+    let (y_mean, y_std) = mean_std(&ys, 3);
+    let norm = |r: &[f32], m: &[f32], s: &[f32]| -> Vec<f32> {
+        r.iter()
+            .zip(m)
+            .zip(s)
+            .map(|((v, m), s)| (v - m) / s)
+            .collect()
+    };
+    let xt = tensor(
+        &tr.iter()
+            .map(|s| norm(&s.1, &x_mean, &x_std))
+            .collect::<Vec<_>>(),
+        n_in,
+    )?;
+    let yt = tensor(
+        &tr.iter()
+            .map(|s| norm(&s.2, &y_mean, &y_std))
+            .collect::<Vec<_>>(),
+        3,
+    )?;
+    let xv = tensor(
+        &val.iter()
+            .map(|s| norm(&s.1, &x_mean, &x_std))
+            .collect::<Vec<_>>(),
+        n_in,
+    )?;
+    let yv = tensor(
+        &val.iter()
+            .map(|s| norm(&s.2, &y_mean, &y_std))
+            .collect::<Vec<_>>(),
+        3,
+    )?;
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let net = Mlp::new(vb, n_in, 3)?;
+    let mut opt = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: LEARNING_RATE,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut order: Vec<u32> = (0..tr.len() as u32).collect();
+    let (mut best, mut since) = (f32::INFINITY, 0);
+    let mut best_weights: Vec<(String, Tensor)> = Vec::new();
+    let mut epochs = 0;
+    for epoch in 0..MAX_EPOCHS {
+        epochs = epoch + 1;
+        order.shuffle(&mut rng);
+        for chunk in order.chunks(BATCH) {
+            let idx = Tensor::from_slice(chunk, chunk.len(), &Device::Cpu)?;
+            let xb = xt.index_select(&idx, 0)?;
+            let yb = yt.index_select(&idx, 0)?;
+            let l = loss::mse(&net.forward(&xb)?, &yb)?;
+            opt.backward_step(&l)?;
+        }
+        let v = loss::mse(&net.forward(&xv)?, &yv)?.to_scalar::<f32>()?;
+        if v < best {
+            best = v;
+            since = 0;
+            best_weights = varmap
+                .data()
+                .lock()
+                .map_err(|_| LearnedError::Data("weights lock poisoned".into()))?
+                .iter()
+                .map(|(k, var)| Ok((k.clone(), var.as_tensor().copy()?)))
+                .collect::<candle_core::Result<_>>()?;
+        } else {
+            since += 1;
+            if since >= PATIENCE {
+                break;
+            }
+        }
+    }
+    {
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| LearnedError::Data("weights lock poisoned".into()))?;
+        for (k, t) in &best_weights {
+            if let Some(var) = data.get(k) {
+                var.set(t)?;
+            }
+        }
+    }
+    Ok(LearnedModel {
+        varmap,
+        net,
+        n_in,
+        x_mean,
+        x_std,
+        y_mean,
+        y_std,
+        validation_loss: best,
+        epochs,
+        samples: tr.len(),
+    })
+}
+
+impl LearnedModel {
+    /// Predicts target vectors for input rows (flattened input vectors, mm).
+    pub fn predict(&self, rows: &[Vec<f32>]) -> Result<Vec<[f64; 3]>, LearnedError> {
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        let norm: Vec<Vec<f32>> = rows
+            .iter()
+            .map(|r| {
+                r.iter()
+                    .zip(&self.x_mean)
+                    .zip(&self.x_std)
+                    .map(|((v, m), s)| (v - m) / s)
+                    .collect()
+            })
+            .collect();
+        let out = self.net.forward(&tensor(&norm, self.n_in)?)?;
+        let v: Vec<Vec<f32>> = out.to_vec2()?;
+        Ok(v.into_iter()
+            .map(|r| {
+                [
+                    (r[0] * self.y_std[0] + self.y_mean[0]) as f64,
+                    (r[1] * self.y_std[1] + self.y_mean[1]) as f64,
+                    (r[2] * self.y_std[2] + self.y_mean[2]) as f64,
+                ]
+            })
+            .collect())
+    }
+
+    /// Saves the weights (safetensors); the normalisation goes into a JSON file beside it.
+    pub fn save(&self, path: &Path) -> Result<(), LearnedError> {
+        self.varmap.save(path)?;
+        let norm = serde_json::json!({
+            "n_in": self.n_in, "x_mean": self.x_mean, "x_std": self.x_std,
+            "y_mean": self.y_mean, "y_std": self.y_std,
+        });
+        std::fs::write(path.with_extension("norm.json"), norm.to_string())
+            .map_err(|e| LearnedError::Data(format!("{}: {e}", path.display())))
+    }
+}
+
+/// World positions estimated per frame asked for (None where the inputs were missing).
+pub type Estimates = Vec<Option<Point3<f64>>>;
+
+/// How a learned recovery is trained and applied.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Recovery {
+    /// Train on the source side, apply mirrored to the target side (the dead knee).
+    Mirrored,
+    /// Train on the target side's frames in `train` only, apply to the target side (an upper
+    /// bound, for validation).
+    SameSide,
+}
+
+/// Estimates the target side's target marker in `frames` with a network trained on
+/// `train_frames` (source side for `Mirrored`, target side for `SameSide`). Returns the
+/// estimates (world, mm) and the training report; calibration on frames in `calibrate` where
+/// the target marker is measured (offset in the frame body's axes, median).
+#[allow(clippy::too_many_arguments)]
+pub fn recover(
+    rec: &Recording,
+    poses: &[BodyPoses],
+    map: &MirrorMap,
+    model: &MarkerModel,
+    recovery: Recovery,
+    train_frames: &[usize],
+    calibrate: &[usize],
+    frames: &[usize],
+    seed: u64,
+) -> Result<(Estimates, LearnedReport), LearnedError> {
+    let geo = Geometry { rec, poses, map };
+    let t0 = std::time::Instant::now();
+    let keep = model.params.learned.keep_percentile;
+    let (side, mirror) = match recovery {
+        Recovery::Mirrored => {
+            let n = geo.lateral().ok_or_else(|| {
+                LearnedError::Data(format!(
+                    "{}: the two origin markers are never seen together with the {} pose",
+                    map.name, model.rigid_bodies[map.frame_body].name
+                ))
+            })?;
+            (Side::Source, Some(n))
+        }
+        Recovery::SameSide => (Side::Target, None),
+    };
+    // The network lives in the training side's frame: target-side inputs are reflected into
+    // it, and its outputs back.
+    let data = samples(&geo, side, train_frames, keep);
+    let net = train(&data, rec.rate_hz(), seed)?;
+    let training_s = t0.elapsed().as_secs_f64();
+    // Inputs on the target side, mirrored into the training side's frame when mirroring.
+    let predict_at = |fs: &[usize]| -> Result<Vec<Option<Vector3<f64>>>, LearnedError> {
+        let rows: Vec<(usize, Vec<f32>)> = fs
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &f)| {
+                let x = geo.inputs(f, Side::Target)?;
+                let x: Vec<Vector3<f64>> = match mirror {
+                    Some(n) => x.into_iter().map(|v| reflect(v, n)).collect(),
+                    None => x,
+                };
+                Some((
+                    i,
+                    x.iter()
+                        .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
+                        .collect(),
+                ))
+            })
+            .collect();
+        let preds = net.predict(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>())?;
+        let mut out = vec![None; fs.len()];
+        for ((i, _), p) in rows.iter().zip(preds) {
+            let v = Vector3::new(p[0], p[1], p[2]);
+            out[*i] = Some(match mirror {
+                Some(n) => reflect(v, n),
+                None => v,
+            });
+        }
+        Ok(out)
+    };
+    // Calibration: the median offset measured - predicted where the target is visible.
+    let cal: Vec<usize> = calibrate
+        .iter()
+        .copied()
+        .filter(|&f| rec.provenance(f, map.target.1).is_measured())
+        .collect();
+    let mut offset = None;
+    if !cal.is_empty() {
+        let preds = predict_at(&cal)?;
+        let mut d: [Vec<f64>; 3] = Default::default();
+        for (&f, p) in cal.iter().zip(&preds) {
+            if let (Some(p), Some(t)) = (p, geo.target(f, Side::Target)) {
+                for k in 0..3 {
+                    d[k].push(t[k] - p[k]);
+                }
+            }
+        }
+        let [x, y, z] = &mut d;
+        if let (Some(x), Some(y), Some(z)) = (median(x), median(y), median(z)) {
+            offset = Some(Vector3::new(x, y, z));
+        }
+    }
+    let preds = predict_at(frames)?;
+    let out = frames
+        .iter()
+        .zip(preds)
+        .map(|(&f, p)| geo.to_world(f, Side::Target, p? + offset.unwrap_or_else(Vector3::zeros)))
+        .collect();
+    Ok((
+        out,
+        LearnedReport {
+            map: map.name.clone(),
+            training_samples: net.samples,
+            epochs: net.epochs,
+            validation_loss: net.validation_loss as f64,
+            training_s,
+            offset_mm: offset.map(|o| [o.x, o.y, o.z]),
+            offset_frames: cal.len(),
+            filled: 0,
+        },
+    ))
+}
+
+/// The learned stage: for each mirror map whose target marker is missing in more than half
+/// the frames, train on the source side and fill the target's missing samples (provenance 25),
+/// calibrated on the frames where it is visible.
+pub fn correct_learned(
+    rec: &Recording,
+    model: &MarkerModel,
+) -> Result<(Recording, Vec<LearnedReport>), LearnedError> {
+    let mut out = rec.clone();
+    let mut reports = Vec::new();
+    let poses = all_body_poses(rec, model);
+    let all: Vec<usize> = (0..rec.frames()).collect();
+    for map in &model.mirrors {
+        let missing: Vec<usize> = all
+            .iter()
+            .copied()
+            .filter(|&f| !rec.is_valid(f, map.target.1))
+            .collect();
+        if missing.len() * 2 < rec.frames() {
+            continue;
+        }
+        let (est, mut report) = recover(
+            rec,
+            &poses,
+            map,
+            model,
+            Recovery::Mirrored,
+            &all,
+            &all,
+            &missing,
+            1,
+        )?;
+        for (&f, p) in missing.iter().zip(est) {
+            if let Some(p) = p {
+                out.set(
+                    f,
+                    map.target.1,
+                    [p.x as f32, p.y as f32, p.z as f32],
+                    Provenance::filled(Stage::Learned),
+                );
+                report.filled += 1;
+            }
+        }
+        reports.push(report);
+    }
+    Ok((out, reports))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate};
+
+    #[test]
+    fn the_dead_knee_is_learned_from_the_other_leg() {
+        let demo = generate(&DemoConfig {
+            seconds: 120.0,
+            seed: 2,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let (rigid, _) = crate::engine::within::correct_within(&demo.recording, &model);
+        let (out, reports) = correct_learned(&rigid, &model).unwrap();
+        assert_eq!(reports.len(), 1);
+        let r = &reports[0];
+        assert!(r.filled > rigid.frames() * 9 / 10, "{r:?}");
+        assert!(
+            r.offset_mm.is_none(),
+            "the knee is never visible: no calibration"
+        );
+        let knee = MarkerIndex(21);
+        let mut e: Vec<f64> = (0..out.frames())
+            .filter(|&f| out.provenance(f, knee) == Provenance::filled(Stage::Learned))
+            .map(|f| {
+                let (a, b) = (
+                    out.position_mm(f, knee).unwrap(),
+                    demo.truth.position_mm(f, knee).unwrap(),
+                );
+                (0..3)
+                    .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect();
+        let med = median(&mut e).unwrap();
+        eprintln!(
+            "learned knee: {} samples, median error {med:.1} mm, {} epochs, {:.1} s",
+            e.len(),
+            r.epochs,
+            r.training_s
+        );
+        assert!(med < 40.0, "median {med:.1} mm");
+    }
+}
