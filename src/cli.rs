@@ -117,7 +117,7 @@ pub enum Command {
         /// Random seed for the gap positions
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Methods, comma-separated: rigid, spline, pchip (one marker hidden); pose, body-spline, body-pchip (a whole body hidden); posture, pca (a non-rigid marker hidden); or all
+        /// Methods, comma-separated: rigid, spline, pchip (one marker hidden); pose, body-spline, body-pchip (a whole body hidden); posture, pca (a non-rigid marker hidden); learned-same, learned-mirror, learned-mirror-cal (a mirror map's target hidden in the whole recording); or all
         #[arg(long, default_value = "all")]
         methods: String,
         /// Also hide gaps as long as the real occlusions of this recording (every interior run of missing samples of every marker; repeatable)
@@ -860,7 +860,13 @@ fn validate(
             "rmse mm"
         );
         let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
-        let mut all: Vec<_> = v.rows.iter().filter(|r| r.marker == "all").collect();
+        let mut all: Vec<_> = v
+            .rows
+            .iter()
+            .filter(|r| {
+                r.marker == "all" || r.scenario == mocapfix::engine::validate::Scenario::Learned
+            })
+            .collect();
         all.sort_by(|a, b| {
             (a.scenario as u8, a.gap_s.to_bits()).cmp(&(b.scenario as u8, b.gap_s.to_bits()))
         });
@@ -872,11 +878,13 @@ fn validate(
                     mocapfix::engine::validate::Scenario::Marker => "marker",
                     mocapfix::engine::validate::Scenario::Body => "body",
                     mocapfix::engine::validate::Scenario::NonRigid => "nonrigid",
+                    mocapfix::engine::validate::Scenario::Learned => "learned",
                 },
                 r.method,
-                match &r.mask {
-                    Some(_) => format!("~{:.2} real", r.gap_s),
-                    None => r.gap_s.to_string(),
+                match (&r.mask, r.scenario) {
+                    (_, mocapfix::engine::validate::Scenario::Learned) => r.marker.clone(),
+                    (Some(_), _) => format!("~{:.2} real", r.gap_s),
+                    (None, _) => r.gap_s.to_string(),
                 },
                 r.n,
                 r.unfilled,

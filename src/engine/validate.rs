@@ -38,10 +38,17 @@ pub enum Method {
     Posture,
     /// Non-rigid marker: PCA reconstruction from all other markers.
     Pca,
+    /// A mirror map's target hidden in the whole recording: a network trained on the same
+    /// side (two folds by halves of the recording), an upper bound.
+    LearnedSame,
+    /// The same, trained on the other side and mirrored, without calibration.
+    LearnedMirror,
+    /// Mirrored, calibrated on the first 10 % of the recording (errors over the rest).
+    LearnedMirrorCal,
 }
 
 impl Method {
-    pub const ALL: [Method; 8] = [
+    pub const ALL: [Method; 11] = [
         Method::Rigid,
         Method::Spline,
         Method::Pchip,
@@ -50,6 +57,9 @@ impl Method {
         Method::BodyPchip,
         Method::Posture,
         Method::Pca,
+        Method::LearnedSame,
+        Method::LearnedMirror,
+        Method::LearnedMirrorCal,
     ];
 
     pub fn name(self) -> &'static str {
@@ -62,6 +72,9 @@ impl Method {
             Method::BodyPchip => "body-pchip",
             Method::Posture => "posture",
             Method::Pca => "pca",
+            Method::LearnedSame => "learned-same",
+            Method::LearnedMirror => "learned-mirror",
+            Method::LearnedMirrorCal => "learned-mirror-cal",
         }
     }
 
@@ -159,6 +172,8 @@ pub enum Scenario {
     /// A non-rigid marker (between two rigid bodies).
     #[serde(rename = "nonrigid")]
     NonRigid,
+    /// A mirror map's target marker, hidden in the whole recording.
+    Learned,
 }
 
 /// The error of one method on one marker at one gap length.
@@ -251,6 +266,83 @@ struct MarkerErrors {
     errors: Vec<f64>,
     unfilled: usize,
     trials: usize,
+}
+
+/// Hides each mirror map's target in the whole recording (or in the part not used for
+/// training or calibration) and recovers it with the learned methods.
+fn validate_learned(
+    rec: &Recording,
+    model: &MarkerModel,
+    methods: &[Method],
+    seed: u64,
+) -> Vec<Row> {
+    use super::learned::{Recovery, recover};
+    let mut rows = Vec::new();
+    let n = rec.frames();
+    for map in &model.mirrors {
+        let target = map.target.1;
+        let measured: Vec<usize> = (0..n)
+            .filter(|&f| rec.provenance(f, target).is_measured())
+            .collect();
+        if measured.len() < n / 2 {
+            continue; // No truth to compare with.
+        }
+        for &method in methods {
+            // (training frames, calibration frames, frames hidden and scored) per fold.
+            let folds: Vec<(Vec<usize>, Vec<usize>, Vec<usize>)> = match method {
+                Method::LearnedSame => {
+                    let (a, b): (Vec<usize>, Vec<usize>) = (0..n).partition(|&f| f < n / 2);
+                    vec![(a.clone(), Vec::new(), b.clone()), (b, Vec::new(), a)]
+                }
+                Method::LearnedMirror => vec![((0..n).collect(), Vec::new(), (0..n).collect())],
+                Method::LearnedMirrorCal => {
+                    let (a, b): (Vec<usize>, Vec<usize>) = (0..n).partition(|&f| f < n / 10);
+                    vec![((0..n).collect(), a, b)]
+                }
+                _ => continue,
+            };
+            let recovery = if method == Method::LearnedSame {
+                Recovery::SameSide
+            } else {
+                Recovery::Mirrored
+            };
+            let (mut e, mut unfilled) = (Vec::new(), 0);
+            for (train, calibrate, scored) in folds {
+                let mut masked = rec.clone();
+                for &f in &scored {
+                    masked.set_missing(f, target);
+                }
+                let poses = all_body_poses(&masked, model);
+                match recover(
+                    &masked, &poses, map, model, recovery, &train, &calibrate, &scored, seed,
+                ) {
+                    Ok((est, _)) => {
+                        for (&f, p) in scored.iter().zip(est) {
+                            match (p, rec.position_mm(f, target)) {
+                                (Some(p), Some(t)) if rec.provenance(f, target).is_measured() => {
+                                    e.push(distance_mm(t, [p.x, p.y, p.z]))
+                                }
+                                (None, _) => unfilled += 1,
+                                _ => {}
+                            }
+                        }
+                    }
+                    Err(_) => unfilled += scored.len(),
+                }
+            }
+            rows.push(row(
+                method,
+                Scenario::Learned,
+                model.label(target),
+                rec.duration_s(),
+                None,
+                1,
+                e,
+                unfilled,
+            ));
+        }
+    }
+    rows
 }
 
 /// What one trial hides.
@@ -578,6 +670,16 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
             ));
         }
     }
+    let learned = wanted(&|m| {
+        matches!(
+            m,
+            Method::LearnedSame | Method::LearnedMirror | Method::LearnedMirrorCal
+        )
+    });
+    if !learned.is_empty() {
+        out.rows
+            .extend(validate_learned(rec, model, &learned, opts.seed));
+    }
     out
 }
 
@@ -653,7 +755,11 @@ fn estimate(
             })
             .collect(),
         // Not temporal or rigid: handled by the caller with the recording-wide state.
-        Method::Posture | Method::Pca => vec![vec![None; gap]; hidden.len()],
+        Method::Posture
+        | Method::Pca
+        | Method::LearnedSame
+        | Method::LearnedMirror
+        | Method::LearnedMirrorCal => vec![vec![None; gap]; hidden.len()],
         Method::Rigid | Method::Pose | Method::BodySpline | Method::BodyPchip => {
             let mut p = p.clone();
             p.gap_method = match method {
@@ -818,5 +924,30 @@ mod tests {
         assert!((lo..=hi).contains(&all[0].gap_s), "{}", all[0].gap_s);
         // A recording without gaps has no real occlusions.
         assert!(occlusion_lengths_s(&demo.truth).is_empty());
+    }
+
+    #[test]
+    fn a_fully_hidden_knee_is_recovered_from_the_other_leg() {
+        let demo = generate(&DemoConfig {
+            seconds: 60.0,
+            seed: 12,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let opts = ValidateOptions {
+            methods: vec![Method::LearnedMirror, Method::LearnedMirrorCal],
+            ..Default::default()
+        };
+        let v = validate(&demo.truth, &model, &opts);
+        assert_eq!(v.rows.len(), 2, "{:?}", v.rows);
+        for r in &v.rows {
+            assert_eq!(
+                (r.scenario, r.marker.as_str()),
+                (Scenario::Learned, "RKnee")
+            );
+            assert!(r.n > demo.truth.frames() * 8 / 10, "{r:?}");
+            let med = r.median_mm.unwrap();
+            assert!(med < 25.0, "{}: median {med:.1} mm", r.method);
+        }
     }
 }
