@@ -101,6 +101,9 @@ pub enum Command {
         /// Overwrite without keeping NAME.bak
         #[arg(long)]
         no_backup: bool,
+        /// Save the networks the learned stage trains into this folder (BLOCK.MAP.safetensors, with the normalisation and the marker model beside)
+        #[arg(long)]
+        save_learned: Option<PathBuf>,
     },
     /// Measure the correction methods' error by hiding measured samples and filling them
     Validate {
@@ -234,6 +237,7 @@ pub fn run(cli: Cli) -> Result<()> {
             output_dir,
             report,
             no_backup,
+            save_learned,
         }) => {
             let output = match (in_place, output_dir) {
                 (_, Some(d)) => Output::Dir(d),
@@ -246,6 +250,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 &output,
                 report.as_deref(),
                 !no_backup,
+                save_learned.as_deref(),
             )
         }
     }
@@ -516,6 +521,7 @@ fn correct(
     output: &Output,
     report_path: Option<&Path>,
     backup: bool,
+    save_learned: Option<&Path>,
 ) -> Result<()> {
     let stages = CorrectionStage::parse_list(stages).map_err(anyhow::Error::msg)?;
     let study = study_from_args(inputs)?;
@@ -555,7 +561,35 @@ fn correct(
         .map(|s| s.iter().map(|b| b.recording.clone()).collect())
         .collect();
     let t1 = Instant::now();
-    let report = run_stages(&mut recordings, &model, &stages)?;
+    let prefixes: Option<Vec<Vec<PathBuf>>> = match save_learned {
+        Some(dir) => {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("{}: cannot create", dir.display()))?;
+            let several = study.subjects.len() > 1;
+            Some(
+                study
+                    .subjects
+                    .iter()
+                    .map(|subject| {
+                        subject
+                            .blocks
+                            .iter()
+                            .map(|p| {
+                                let stem = p.file_stem().unwrap_or_default().to_string_lossy();
+                                if several {
+                                    dir.join(format!("{}.{stem}", subject.name))
+                                } else {
+                                    dir.join(stem.as_ref())
+                                }
+                            })
+                            .collect()
+                    })
+                    .collect(),
+            )
+        }
+        None => None,
+    };
+    let report = run_stages(&mut recordings, &model, &stages, prefixes.as_deref())?;
     let stages_s = t1.elapsed().as_secs_f64();
     let info = mocapfix::io::eeglab::CorrectionInfo {
         model_toml: model.to_toml(),

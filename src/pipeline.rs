@@ -241,10 +241,14 @@ pub struct CorrectionReport {
 }
 
 /// Runs the stages over the recordings (`subjects[s][b]`, model order), in place.
+///
+/// `save_learned[s][b]`, when given, is the path prefix under which the learned stage saves
+/// the networks it trains for block b of subject s.
 pub fn run_stages(
     subjects: &mut [Vec<Recording>],
     model: &MarkerModel,
     stages: &[CorrectionStage],
+    save_learned: Option<&[Vec<PathBuf>]>,
 ) -> Result<CorrectionReport, PipelineError> {
     let mut report = CorrectionReport {
         stages: stages.to_vec(),
@@ -292,10 +296,11 @@ pub fn run_stages(
         }
     }
     if stages.contains(&CorrectionStage::Learned) {
-        for blocks in subjects.iter_mut() {
+        for (si, blocks) in subjects.iter_mut().enumerate() {
             let mut reports = Vec::new();
-            for rec in blocks.iter_mut() {
-                let (out, r) = correct_learned(rec, model)?;
+            for (bi, rec) in blocks.iter_mut().enumerate() {
+                let prefix = save_learned.and_then(|p| p.get(si)?.get(bi));
+                let (out, r) = correct_learned(rec, model, prefix.map(PathBuf::as_path))?;
                 *rec = out;
                 reports.push(r);
             }

@@ -401,15 +401,67 @@ impl LearnedModel {
             .collect())
     }
 
-    /// Saves the weights (safetensors); the normalisation goes into a JSON file beside it.
-    pub fn save(&self, path: &Path) -> Result<(), LearnedError> {
-        self.varmap.save(path)?;
+    /// Saves the weights as safetensors at `path`, the normalisation as `NAME.norm.json` and
+    /// the marker model as `NAME.model.toml` beside it; each written beside and renamed into
+    /// place.
+    pub fn save(&self, path: &Path, model: &MarkerModel) -> Result<(), LearnedError> {
+        let io = |p: &Path, e: std::io::Error| LearnedError::Data(format!("{}: {e}", p.display()));
+        let tmp = path.with_extension("safetensors.tmp");
+        self.varmap.save(&tmp)?;
+        std::fs::rename(&tmp, path).map_err(|e| io(path, e))?;
         let norm = serde_json::json!({
             "n_in": self.n_in, "x_mean": self.x_mean, "x_std": self.x_std,
             "y_mean": self.y_mean, "y_std": self.y_std,
+            "validation_loss": self.validation_loss, "epochs": self.epochs, "samples": self.samples,
         });
-        std::fs::write(path.with_extension("norm.json"), norm.to_string())
-            .map_err(|e| LearnedError::Data(format!("{}: {e}", path.display())))
+        for (ext, text) in [
+            ("norm.json", norm.to_string()),
+            ("model.toml", model.to_toml()),
+        ] {
+            let p = path.with_extension(ext);
+            let t = path.with_extension(format!("{ext}.tmp"));
+            std::fs::write(&t, text).map_err(|e| io(&t, e))?;
+            std::fs::rename(&t, &p).map_err(|e| io(&p, e))?;
+        }
+        Ok(())
+    }
+
+    /// Loads a network saved by [`LearnedModel::save`].
+    pub fn load(path: &Path) -> Result<LearnedModel, LearnedError> {
+        let bad = |what: String| LearnedError::Data(format!("{}: {what}", path.display()));
+        let norm_path = path.with_extension("norm.json");
+        let text = std::fs::read_to_string(&norm_path)
+            .map_err(|e| bad(format!("{}: {e}", norm_path.display())))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let floats = |key: &str| -> Result<Vec<f32>, LearnedError> {
+            v[key]
+                .as_array()
+                .ok_or_else(|| bad(format!("no {key} in the normalisation file")))?
+                .iter()
+                .map(|x| {
+                    x.as_f64()
+                        .map(|x| x as f32)
+                        .ok_or_else(|| bad(format!("{key} is not numbers")))
+                })
+                .collect()
+        };
+        let n_in = v["n_in"].as_u64().ok_or_else(|| bad("no n_in".into()))? as usize;
+        let mut varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let net = Mlp::new(vb, n_in, 3)?;
+        varmap.load(path)?;
+        Ok(LearnedModel {
+            varmap,
+            net,
+            n_in,
+            x_mean: floats("x_mean")?,
+            x_std: floats("x_std")?,
+            y_mean: floats("y_mean")?,
+            y_std: floats("y_std")?,
+            validation_loss: v["validation_loss"].as_f64().unwrap_or(f64::NAN) as f32,
+            epochs: v["epochs"].as_u64().unwrap_or(0) as usize,
+            samples: v["samples"].as_u64().unwrap_or(0) as usize,
+        })
     }
 }
 
@@ -441,7 +493,7 @@ pub fn recover(
     calibrate: &[usize],
     frames: &[usize],
     seed: u64,
-) -> Result<(Estimates, LearnedReport), LearnedError> {
+) -> Result<(Estimates, LearnedReport, LearnedModel), LearnedError> {
     let geo = Geometry { rec, poses, map };
     let t0 = std::time::Instant::now();
     let keep = model.params.learned.keep_percentile;
@@ -520,27 +572,29 @@ pub fn recover(
         .zip(preds)
         .map(|(&f, p)| geo.to_world(f, Side::Target, p? + offset.unwrap_or_else(Vector3::zeros)))
         .collect();
-    Ok((
-        out,
-        LearnedReport {
-            map: map.name.clone(),
-            training_samples: net.samples,
-            epochs: net.epochs,
-            validation_loss: net.validation_loss as f64,
-            training_s,
-            offset_mm: offset.map(|o| [o.x, o.y, o.z]),
-            offset_frames: cal.len(),
-            filled: 0,
-        },
-    ))
+    let report = LearnedReport {
+        map: map.name.clone(),
+        training_samples: net.samples,
+        epochs: net.epochs,
+        validation_loss: net.validation_loss as f64,
+        training_s,
+        offset_mm: offset.map(|o| [o.x, o.y, o.z]),
+        offset_frames: cal.len(),
+        filled: 0,
+    };
+    Ok((out, report, net))
 }
 
 /// The learned stage: for each mirror map whose target marker is missing in more than half
 /// the frames, train on the source side and fill the target's missing samples (provenance 25),
 /// calibrated on the frames where it is visible.
+///
+/// With `save_as`, each trained network is saved as `SAVE_AS.<map>.safetensors` (see
+/// [`LearnedModel::save`]).
 pub fn correct_learned(
     rec: &Recording,
     model: &MarkerModel,
+    save_as: Option<&Path>,
 ) -> Result<(Recording, Vec<LearnedReport>), LearnedError> {
     let mut out = rec.clone();
     let mut reports = Vec::new();
@@ -555,7 +609,7 @@ pub fn correct_learned(
         if missing.len() * 2 < rec.frames() {
             continue;
         }
-        let (est, mut report) = recover(
+        let (est, mut report, net) = recover(
             rec,
             &poses,
             map,
@@ -577,6 +631,18 @@ pub fn correct_learned(
                 report.filled += 1;
             }
         }
+        if let Some(prefix) = save_as {
+            let slug: String = map
+                .name
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+                .collect();
+            let name = format!(
+                "{}.{slug}.safetensors",
+                prefix.file_name().unwrap_or_default().to_string_lossy()
+            );
+            net.save(&prefix.with_file_name(name), model)?;
+        }
         reports.push(report);
     }
     Ok((out, reports))
@@ -596,7 +662,7 @@ mod tests {
         });
         let model = MarkerModel::audiomaze32();
         let (rigid, _) = crate::engine::within::correct_within(&demo.recording, &model);
-        let (out, reports) = correct_learned(&rigid, &model).unwrap();
+        let (out, reports) = correct_learned(&rigid, &model, None).unwrap();
         assert_eq!(reports.len(), 1);
         let r = &reports[0];
         assert!(r.filled > rigid.frames() * 9 / 10, "{r:?}");
@@ -626,5 +692,41 @@ mod tests {
             r.training_s
         );
         assert!(med < 40.0, "median {med:.1} mm");
+    }
+
+    #[test]
+    fn a_saved_network_loads_and_predicts_the_same() {
+        let demo = generate(&DemoConfig {
+            seconds: 30.0,
+            seed: 3,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let poses = all_body_poses(&demo.truth, &model);
+        let all: Vec<usize> = (0..demo.truth.frames()).collect();
+        let (_, _, net) = recover(
+            &demo.truth,
+            &poses,
+            &model.mirrors[0],
+            &model,
+            Recovery::Mirrored,
+            &all,
+            &[],
+            &all[..10],
+            1,
+        )
+        .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("knee.safetensors");
+        net.save(&path, &model).unwrap();
+        assert!(dir.path().join("knee.model.toml").exists());
+        let loaded = LearnedModel::load(&path).unwrap();
+        let rows = vec![vec![10.0f32; net.n_in], vec![-50.0f32; net.n_in]];
+        assert_eq!(net.predict(&rows).unwrap(), loaded.predict(&rows).unwrap());
+        // A missing or broken file is an error naming it, not a panic.
+        let err = LearnedModel::load(&dir.path().join("none.safetensors"))
+            .err()
+            .unwrap();
+        assert!(err.to_string().contains("none"), "{err}");
     }
 }

@@ -316,7 +316,7 @@ fn validate_learned(
                 match recover(
                     &masked, &poses, map, model, recovery, &train, &calibrate, &scored, seed,
                 ) {
-                    Ok((est, _)) => {
+                    Ok((est, _, _)) => {
                         for (&f, p) in scored.iter().zip(est) {
                             match (p, rec.position_mm(f, target)) {
                                 (Some(p), Some(t)) if rec.provenance(f, target).is_measured() => {
