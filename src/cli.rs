@@ -689,16 +689,17 @@ fn correct(
                     );
                 }
             }
+            // One network per subject: reported under its first block.
             for l in report
                 .learned
                 .get(s)
-                .and_then(|r| r.get(b))
                 .into_iter()
                 .flatten()
+                .filter(|_| b == 0)
             {
                 outln!(
                     out,
-                    "  learned ({}): {} filled; trained on {} samples, {} epochs, {:.1} s; {}",
+                    "  learned ({}, all blocks of the subject): {} filled; trained on {} samples, {} epochs, {:.1} s; {}",
                     l.map,
                     l.filled,
                     l.training_samples,

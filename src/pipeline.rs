@@ -236,14 +236,14 @@ pub struct CorrectionReport {
     pub across: Option<DeadMarkerReport>,
     /// Per subject, per block: the non-rigid stages' report.
     pub nonrigid: Vec<Vec<NonRigidReport>>,
-    /// Per subject, per block: the learned stage's report (one entry per mirror map used).
-    pub learned: Vec<Vec<Vec<LearnedReport>>>,
+    /// Per subject: the learned stage's report (one entry per mirror map used).
+    pub learned: Vec<Vec<LearnedReport>>,
 }
 
 /// Runs the stages over the recordings (`subjects[s][b]`, model order), in place.
 ///
-/// `save_learned[s][b]`, when given, is the path prefix under which the learned stage saves
-/// the networks it trains for block b of subject s.
+/// `save_learned[s][0]`, when given, is the path prefix under which the learned stage saves
+/// the networks it trains for subject s (on all its blocks).
 pub fn run_stages(
     subjects: &mut [Vec<Recording>],
     model: &MarkerModel,
@@ -297,14 +297,11 @@ pub fn run_stages(
     }
     if stages.contains(&CorrectionStage::Learned) {
         for (si, blocks) in subjects.iter_mut().enumerate() {
-            let mut reports = Vec::new();
-            for (bi, rec) in blocks.iter_mut().enumerate() {
-                let prefix = save_learned.and_then(|p| p.get(si)?.get(bi));
-                let (out, r) = correct_learned(rec, model, prefix.map(PathBuf::as_path))?;
-                *rec = out;
-                reports.push(r);
-            }
-            report.learned.push(reports);
+            // One network per subject: saved under the first block's prefix.
+            let prefix = save_learned.and_then(|p| p.get(si)?.first());
+            let (out, r) = correct_learned(blocks, model, prefix.map(PathBuf::as_path))?;
+            *blocks = out;
+            report.learned.push(r);
         }
     }
     Ok(report)

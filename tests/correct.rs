@@ -285,7 +285,7 @@ fn non_rigid_stages_fill_the_knee_and_arm_and_the_learned_stage_the_dead_knee() 
     // from the learned stage, mirrored from the left leg.
     assert!(measured_share(&out.join("d.c3d"), 27) > 0.95);
     assert!(measured_share(&out.join("d.c3d"), 21) > 0.95);
-    let learned = &r["learned"][0][0][0];
+    let learned = &r["learned"][0][0];
     assert_eq!(learned["map"], "left leg to right leg");
     assert!(learned["filled"].as_u64().unwrap() > 14_000, "{learned}");
     assert!(learned["offset_mm"].is_null());

@@ -478,10 +478,20 @@ pub enum Recovery {
     SameSide,
 }
 
+/// One recording taking part in a learned recovery: its poses, the frames that train, those
+/// that calibrate (where the target is measured), and those to estimate.
+pub struct Part<'a> {
+    pub rec: &'a Recording,
+    pub poses: &'a [BodyPoses],
+    pub train: &'a [usize],
+    pub calibrate: &'a [usize],
+    pub frames: &'a [usize],
+}
+
 /// Estimates the target side's target marker in `frames` with a network trained on
 /// `train_frames` (source side for `Mirrored`, target side for `SameSide`). Returns the
-/// estimates (world, mm) and the training report; calibration on frames in `calibrate` where
-/// the target marker is measured (offset in the frame body's axes, median).
+/// estimates (world, mm), the training report and the network; calibration on frames in
+/// `calibrate` where the target marker is measured (offset in the frame body's axes, median).
 #[allow(clippy::too_many_arguments)]
 pub fn recover(
     rec: &Recording,
@@ -494,84 +504,138 @@ pub fn recover(
     frames: &[usize],
     seed: u64,
 ) -> Result<(Estimates, LearnedReport, LearnedModel), LearnedError> {
-    let geo = Geometry { rec, poses, map };
+    let part = Part {
+        rec,
+        poses,
+        train: train_frames,
+        calibrate,
+        frames,
+    };
+    let (mut est, report, net) = recover_parts(&[part], map, model, recovery, seed)?;
+    Ok((est.pop().unwrap_or_default(), report, net))
+}
+
+/// [`recover`] over several recordings of one person (the blocks of a subject): one network
+/// trained on all their training frames, one calibration over all their visible frames.
+pub fn recover_parts(
+    parts: &[Part],
+    map: &MirrorMap,
+    model: &MarkerModel,
+    recovery: Recovery,
+    seed: u64,
+) -> Result<(Vec<Estimates>, LearnedReport, LearnedModel), LearnedError> {
+    let geos: Vec<Geometry> = parts
+        .iter()
+        .map(|p| Geometry {
+            rec: p.rec,
+            poses: p.poses,
+            map,
+        })
+        .collect();
     let t0 = std::time::Instant::now();
     let keep = model.params.learned.keep_percentile;
-    let (side, mirror) = match recovery {
+    let mirror = match recovery {
         Recovery::Mirrored => {
-            let n = geo.lateral().ok_or_else(|| {
+            let longest = (0..parts.len()).max_by_key(|&i| parts[i].rec.frames());
+            let n = longest.and_then(|i| geos[i].lateral()).ok_or_else(|| {
                 LearnedError::Data(format!(
                     "{}: the two origin markers are never seen together with the {} pose",
                     map.name, model.rigid_bodies[map.frame_body].name
                 ))
             })?;
-            (Side::Source, Some(n))
+            Some(n)
         }
-        Recovery::SameSide => (Side::Target, None),
+        Recovery::SameSide => None,
+    };
+    let side = if mirror.is_some() {
+        Side::Source
+    } else {
+        Side::Target
     };
     // The network lives in the training side's frame: target-side inputs are reflected into
-    // it, and its outputs back.
-    let data = samples(&geo, side, train_frames, keep);
-    let net = train(&data, rec.rate_hz(), seed)?;
+    // it, and its outputs back. Frames of later parts are numbered after the earlier ones, so
+    // that the validation blocks of time stay blocks.
+    let mut data = Vec::new();
+    let mut offset_frames = 0;
+    for (p, geo) in parts.iter().zip(&geos) {
+        data.extend(
+            samples(geo, side, p.train, keep)
+                .into_iter()
+                .map(|(f, x, y)| (f + offset_frames, x, y)),
+        );
+        offset_frames += p.rec.frames();
+    }
+    let rate = parts.first().map_or(1.0, |p| p.rec.rate_hz());
+    let net = train(&data, rate, seed)?;
     let training_s = t0.elapsed().as_secs_f64();
     // Inputs on the target side, mirrored into the training side's frame when mirroring.
-    let predict_at = |fs: &[usize]| -> Result<Vec<Option<Vector3<f64>>>, LearnedError> {
-        let rows: Vec<(usize, Vec<f32>)> = fs
-            .iter()
-            .enumerate()
-            .filter_map(|(i, &f)| {
-                let x = geo.inputs(f, Side::Target)?;
-                let x: Vec<Vector3<f64>> = match mirror {
-                    Some(n) => x.into_iter().map(|v| reflect(v, n)).collect(),
-                    None => x,
-                };
-                Some((
-                    i,
-                    x.iter()
-                        .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
-                        .collect(),
-                ))
-            })
-            .collect();
-        let preds = net.predict(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>())?;
-        let mut out = vec![None; fs.len()];
-        for ((i, _), p) in rows.iter().zip(preds) {
-            let v = Vector3::new(p[0], p[1], p[2]);
-            out[*i] = Some(match mirror {
-                Some(n) => reflect(v, n),
-                None => v,
-            });
-        }
-        Ok(out)
-    };
+    let predict_at =
+        |geo: &Geometry, fs: &[usize]| -> Result<Vec<Option<Vector3<f64>>>, LearnedError> {
+            let rows: Vec<(usize, Vec<f32>)> = fs
+                .iter()
+                .enumerate()
+                .filter_map(|(i, &f)| {
+                    let x = geo.inputs(f, Side::Target)?;
+                    let x: Vec<Vector3<f64>> = match mirror {
+                        Some(n) => x.into_iter().map(|v| reflect(v, n)).collect(),
+                        None => x,
+                    };
+                    Some((
+                        i,
+                        x.iter()
+                            .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
+                            .collect(),
+                    ))
+                })
+                .collect();
+            let preds = net.predict(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>())?;
+            let mut out = vec![None; fs.len()];
+            for ((i, _), p) in rows.iter().zip(preds) {
+                let v = Vector3::new(p[0], p[1], p[2]);
+                out[*i] = Some(match mirror {
+                    Some(n) => reflect(v, n),
+                    None => v,
+                });
+            }
+            Ok(out)
+        };
     // Calibration: the median offset measured - predicted where the target is visible.
-    let cal: Vec<usize> = calibrate
-        .iter()
-        .copied()
-        .filter(|&f| rec.provenance(f, map.target.1).is_measured())
-        .collect();
-    let mut offset = None;
-    if !cal.is_empty() {
-        let preds = predict_at(&cal)?;
-        let mut d: [Vec<f64>; 3] = Default::default();
-        for (&f, p) in cal.iter().zip(&preds) {
-            if let (Some(p), Some(t)) = (p, geo.target(f, Side::Target)) {
+    let mut d: [Vec<f64>; 3] = Default::default();
+    let mut cal_frames = 0;
+    for (p, geo) in parts.iter().zip(&geos) {
+        let cal: Vec<usize> = p
+            .calibrate
+            .iter()
+            .copied()
+            .filter(|&f| p.rec.provenance(f, map.target.1).is_measured())
+            .collect();
+        cal_frames += cal.len();
+        for (&f, pred) in cal.iter().zip(predict_at(geo, &cal)?) {
+            if let (Some(pred), Some(t)) = (pred, geo.target(f, Side::Target)) {
                 for k in 0..3 {
-                    d[k].push(t[k] - p[k]);
+                    d[k].push(t[k] - pred[k]);
                 }
             }
         }
-        let [x, y, z] = &mut d;
-        if let (Some(x), Some(y), Some(z)) = (median(x), median(y), median(z)) {
-            offset = Some(Vector3::new(x, y, z));
-        }
     }
-    let preds = predict_at(frames)?;
-    let out = frames
-        .iter()
-        .zip(preds)
-        .map(|(&f, p)| geo.to_world(f, Side::Target, p? + offset.unwrap_or_else(Vector3::zeros)))
-        .collect();
+    let [x, y, z] = &mut d;
+    let offset = match (median(x), median(y), median(z)) {
+        (Some(x), Some(y), Some(z)) => Some(Vector3::new(x, y, z)),
+        _ => None,
+    };
+    let mut estimates = Vec::with_capacity(parts.len());
+    for (p, geo) in parts.iter().zip(&geos) {
+        let preds = predict_at(geo, p.frames)?;
+        estimates.push(
+            p.frames
+                .iter()
+                .zip(preds)
+                .map(|(&f, v)| {
+                    geo.to_world(f, Side::Target, v? + offset.unwrap_or_else(Vector3::zeros))
+                })
+                .collect(),
+        );
+    }
     let report = LearnedReport {
         map: map.name.clone(),
         training_samples: net.samples,
@@ -579,56 +643,69 @@ pub fn recover(
         validation_loss: net.validation_loss as f64,
         training_s,
         offset_mm: offset.map(|o| [o.x, o.y, o.z]),
-        offset_frames: cal.len(),
+        offset_frames: cal_frames,
         filled: 0,
     };
-    Ok((out, report, net))
+    Ok((estimates, report, net))
 }
 
-/// The learned stage: for each mirror map whose target marker is missing in more than half
-/// the frames, train on the source side and fill the target's missing samples (provenance 25),
-/// calibrated on the frames where it is visible.
+/// The learned stage over the blocks of one subject: for each mirror map whose target is
+/// missing in more than half of some block, one network trained on the source side of every
+/// block and calibrated where the target is visible in any of them fills the target's missing
+/// samples (provenance 25) in those blocks.
 ///
 /// With `save_as`, each trained network is saved as `SAVE_AS.<map>.safetensors` (see
 /// [`LearnedModel::save`]).
 pub fn correct_learned(
-    rec: &Recording,
+    blocks: &[Recording],
     model: &MarkerModel,
     save_as: Option<&Path>,
-) -> Result<(Recording, Vec<LearnedReport>), LearnedError> {
-    let mut out = rec.clone();
+) -> Result<(Vec<Recording>, Vec<LearnedReport>), LearnedError> {
+    let mut out = blocks.to_vec();
     let mut reports = Vec::new();
-    let poses = all_body_poses(rec, model);
-    let all: Vec<usize> = (0..rec.frames()).collect();
+    if model.mirrors.is_empty() {
+        return Ok((out, reports));
+    }
+    let poses: Vec<Vec<BodyPoses>> = blocks.iter().map(|b| all_body_poses(b, model)).collect();
+    let all: Vec<Vec<usize>> = blocks.iter().map(|b| (0..b.frames()).collect()).collect();
     for map in &model.mirrors {
-        let missing: Vec<usize> = all
+        let missing: Vec<Vec<usize>> = blocks
             .iter()
-            .copied()
-            .filter(|&f| !rec.is_valid(f, map.target.1))
+            .map(|b| {
+                let m: Vec<usize> = (0..b.frames())
+                    .filter(|&f| !b.is_valid(f, map.target.1))
+                    .collect();
+                if m.len() * 2 > b.frames() {
+                    m
+                } else {
+                    Vec::new()
+                }
+            })
             .collect();
-        if missing.len() * 2 < rec.frames() {
+        if missing.iter().all(Vec::is_empty) {
             continue;
         }
-        let (est, mut report, net) = recover(
-            rec,
-            &poses,
-            map,
-            model,
-            Recovery::Mirrored,
-            &all,
-            &all,
-            &missing,
-            1,
-        )?;
-        for (&f, p) in missing.iter().zip(est) {
-            if let Some(p) = p {
-                out.set(
-                    f,
-                    map.target.1,
-                    [p.x as f32, p.y as f32, p.z as f32],
-                    Provenance::filled(Stage::Learned),
-                );
-                report.filled += 1;
+        let parts: Vec<Part> = (0..blocks.len())
+            .map(|i| Part {
+                rec: &blocks[i],
+                poses: &poses[i],
+                train: &all[i],
+                calibrate: &all[i],
+                frames: &missing[i],
+            })
+            .collect();
+        let (est, mut report, net) = recover_parts(&parts, map, model, Recovery::Mirrored, 1)?;
+        for (i, est) in est.into_iter().enumerate() {
+            for (&f, p) in missing[i].iter().zip(est) {
+                if let Some(p) = p {
+                    out[i].set(
+                        f,
+                        map.target.1,
+                        [p.x as f32, p.y as f32, p.z as f32],
+                        Provenance::filled(Stage::Learned),
+                    );
+                    report.filled += 1;
+                }
             }
         }
         if let Some(prefix) = save_as {
@@ -662,7 +739,8 @@ mod tests {
         });
         let model = MarkerModel::audiomaze32();
         let (rigid, _) = crate::engine::within::correct_within(&demo.recording, &model);
-        let (out, reports) = correct_learned(&rigid, &model, None).unwrap();
+        let (out, reports) = correct_learned(std::slice::from_ref(&rigid), &model, None).unwrap();
+        let out = &out[0];
         assert_eq!(reports.len(), 1);
         let r = &reports[0];
         assert!(r.filled > rigid.frames() * 9 / 10, "{r:?}");
@@ -728,5 +806,33 @@ mod tests {
             .err()
             .unwrap();
         assert!(err.to_string().contains("none"), "{err}");
+    }
+
+    #[test]
+    fn a_block_where_the_knee_is_seen_calibrates_the_blocks_where_it_is_dead() {
+        let model = MarkerModel::audiomaze32();
+        let knee = MarkerIndex(21);
+        let seen = generate(&DemoConfig {
+            seconds: 40.0,
+            seed: 4,
+            dead_markers: Vec::new(),
+            ..Default::default()
+        });
+        let dead = generate(&DemoConfig {
+            seconds: 40.0,
+            seed: 5,
+            ..Default::default()
+        });
+        let blocks = vec![seen.recording.clone(), dead.recording.clone()];
+        let (out, reports) = correct_learned(&blocks, &model, None).unwrap();
+        let r = &reports[0];
+        assert!(r.offset_mm.is_some() && r.offset_frames > 1000, "{r:?}");
+        // The block where the knee is seen is left to the other stages.
+        assert!(out[0].provenance_all() == blocks[0].provenance_all());
+        let filled = (0..out[1].frames())
+            .filter(|&f| out[1].provenance(f, knee) == Provenance::filled(Stage::Learned))
+            .count();
+        assert_eq!(filled, r.filled);
+        assert!(filled > out[1].frames() / 2, "{filled}");
     }
 }
