@@ -860,6 +860,7 @@ fn validate(
         row: &'a mocapfix::engine::validate::Row,
     }
     let mut results = Vec::new();
+    let mut loaded = Vec::new();
     for file in files {
         let opened = load.open(file)?;
         let model = opened.model.with_context(|| {
@@ -930,6 +931,40 @@ fn validate(
         }
         print_stdout(&out)?;
         results.push((file.display().to_string(), v));
+        loaded.push((opened.recording, model));
+    }
+    // learned-donors: each file's target recovered from the other files (other people).
+    if opts.methods.contains(&Method::LearnedDonors) {
+        if loaded.len() < 2 {
+            bail!("--methods learned-donors needs at least two files (the others are the donors)");
+        }
+        let mut out = String::from(
+            "learned-donors: each file's target hidden, learned from the other files\n",
+        );
+        for (i, (rec, model)) in loaded.iter().enumerate() {
+            let donors: Vec<&mocapfix::model::Recording> = loaded
+                .iter()
+                .enumerate()
+                .filter(|(j, (_, m))| *j != i && m.name == model.name)
+                .map(|(_, (r, _))| r)
+                .collect();
+            let rows =
+                mocapfix::engine::validate::validate_learned_donors(rec, &donors, model, seed);
+            for r in &rows {
+                let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
+                outln!(
+                    out,
+                    "  {:<40} {:<8} n {:>7}  median {:>8} mm  p90 {:>8} mm",
+                    results[i].0,
+                    r.marker,
+                    r.n,
+                    fmt(r.median_mm),
+                    fmt(r.p90_mm)
+                );
+            }
+            results[i].1.rows.extend(rows);
+        }
+        print_stdout(&out)?;
     }
     if let Some(path) = json {
         let rows: Vec<FileRow> = results

@@ -649,6 +649,107 @@ pub fn recover_parts(
     Ok((estimates, report, net))
 }
 
+/// A person's size for the learned stage: the median mean distance of the source side's
+/// input markers from its origin (a leg length), mm.
+pub fn side_size_mm(rec: &Recording, poses: &[BodyPoses], map: &MirrorMap) -> Option<f64> {
+    let geo = Geometry { rec, poses, map };
+    let step = (rec.frames() / 20_000).max(1);
+    let mut d: Vec<f64> = (0..rec.frames())
+        .step_by(step)
+        .filter_map(|f| {
+            let x = geo.inputs(f, Side::Source)?;
+            Some(x.iter().map(|v| v.norm()).sum::<f64>() / x.len().max(1) as f64)
+        })
+        .collect();
+    median(&mut d)
+}
+
+/// Estimates the target side's target marker of one person from other people whose target
+/// side is intact: a network trained on their target side (no mirroring), their vectors
+/// scaled by the ratio of this person's size to theirs ([`side_size_mm`]). For a person whose
+/// target is dead in every recording, with nothing to calibrate on.
+pub fn recover_from_donors(
+    target: &Part,
+    donors: &[Part],
+    map: &MirrorMap,
+    model: &MarkerModel,
+    seed: u64,
+) -> Result<(Estimates, LearnedReport), LearnedError> {
+    let t0 = std::time::Instant::now();
+    let keep = model.params.learned.keep_percentile;
+    let size = side_size_mm(target.rec, target.poses, map).ok_or_else(|| {
+        LearnedError::Data(format!("{}: no frame gives the person's size", map.name))
+    })?;
+    let mut data = Vec::new();
+    let mut offset_frames = 0;
+    for d in donors {
+        let Some(donor_size) = side_size_mm(d.rec, d.poses, map) else {
+            continue;
+        };
+        let scale = (size / donor_size) as f32;
+        let geo = Geometry {
+            rec: d.rec,
+            poses: d.poses,
+            map,
+        };
+        data.extend(
+            samples(&geo, Side::Target, d.train, keep)
+                .into_iter()
+                .map(|(f, x, y)| {
+                    (
+                        f + offset_frames,
+                        x.into_iter().map(|v| v * scale).collect(),
+                        y.map(|v| v * scale),
+                    )
+                }),
+        );
+        offset_frames += d.rec.frames();
+    }
+    let net = train(&data, target.rec.rate_hz(), seed)?;
+    let training_s = t0.elapsed().as_secs_f64();
+    let geo = Geometry {
+        rec: target.rec,
+        poses: target.poses,
+        map,
+    };
+    let rows: Vec<(usize, Vec<f32>)> = target
+        .frames
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &f)| {
+            let x = geo.inputs(f, Side::Target)?;
+            Some((
+                i,
+                x.iter()
+                    .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
+                    .collect(),
+            ))
+        })
+        .collect();
+    let preds = net.predict(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>())?;
+    let mut out: Estimates = vec![None; target.frames.len()];
+    for ((i, _), p) in rows.iter().zip(preds) {
+        out[*i] = geo.to_world(
+            target.frames[*i],
+            Side::Target,
+            Vector3::new(p[0], p[1], p[2]),
+        );
+    }
+    Ok((
+        out,
+        LearnedReport {
+            map: format!("{} (from other people)", map.name),
+            training_samples: net.samples,
+            epochs: net.epochs,
+            validation_loss: net.validation_loss as f64,
+            training_s,
+            offset_mm: None,
+            offset_frames: 0,
+            filled: 0,
+        },
+    ))
+}
+
 /// The learned stage over the blocks of one subject: for each mirror map whose target is
 /// missing in more than half of some block, one network trained on the source side of every
 /// block and calibrated where the target is visible in any of them fills the target's missing

@@ -45,10 +45,13 @@ pub enum Method {
     LearnedMirror,
     /// Mirrored, calibrated on the first 10 % of the recording (errors over the rest).
     LearnedMirrorCal,
+    /// Trained on other recordings' (people's) intact target side, scaled to this person;
+    /// needs several files.
+    LearnedDonors,
 }
 
 impl Method {
-    pub const ALL: [Method; 11] = [
+    pub const ALL: [Method; 12] = [
         Method::Rigid,
         Method::Spline,
         Method::Pchip,
@@ -60,6 +63,7 @@ impl Method {
         Method::LearnedSame,
         Method::LearnedMirror,
         Method::LearnedMirrorCal,
+        Method::LearnedDonors,
     ];
 
     pub fn name(self) -> &'static str {
@@ -75,6 +79,7 @@ impl Method {
             Method::LearnedSame => "learned-same",
             Method::LearnedMirror => "learned-mirror",
             Method::LearnedMirrorCal => "learned-mirror-cal",
+            Method::LearnedDonors => "learned-donors",
         }
     }
 
@@ -341,6 +346,84 @@ fn validate_learned(
                 unfilled,
             ));
         }
+    }
+    rows
+}
+
+/// Hides each mirror map's target of `rec` in the whole recording and recovers it from the
+/// other recordings' intact target side (other people), scaled to this person
+/// (`learned-donors`). One row per map.
+pub fn validate_learned_donors(
+    rec: &Recording,
+    donors: &[&Recording],
+    model: &MarkerModel,
+    seed: u64,
+) -> Vec<Row> {
+    use super::learned::{Part, recover_from_donors};
+    let mut rows = Vec::new();
+    let n = rec.frames();
+    let all: Vec<usize> = (0..n).collect();
+    let mut masked = rec.clone();
+    let donor_poses: Vec<Vec<BodyPoses>> =
+        donors.iter().map(|d| all_body_poses(d, model)).collect();
+    let donor_frames: Vec<Vec<usize>> = donors.iter().map(|d| (0..d.frames()).collect()).collect();
+    for map in &model.mirrors {
+        let target = map.target.1;
+        if (0..n)
+            .filter(|&f| rec.provenance(f, target).is_measured())
+            .count()
+            < n / 2
+        {
+            continue;
+        }
+        for f in 0..n {
+            masked.set_missing(f, target);
+        }
+        let poses = all_body_poses(&masked, model);
+        let part = Part {
+            rec: &masked,
+            poses: &poses,
+            train: &[],
+            calibrate: &[],
+            frames: &all,
+        };
+        let parts: Vec<Part> = donors
+            .iter()
+            .enumerate()
+            .map(|(i, d)| Part {
+                rec: d,
+                poses: &donor_poses[i],
+                train: &donor_frames[i],
+                calibrate: &[],
+                frames: &[],
+            })
+            .collect();
+        let (mut e, mut unfilled) = (Vec::new(), 0);
+        match recover_from_donors(&part, &parts, map, model, seed) {
+            Ok((est, _)) => {
+                for (f, p) in est.into_iter().enumerate() {
+                    match (p, rec.position_mm(f, target)) {
+                        (Some(p), Some(t)) if rec.provenance(f, target).is_measured() => {
+                            e.push(distance_mm(t, [p.x, p.y, p.z]))
+                        }
+                        (None, _) => unfilled += 1,
+                        _ => {}
+                    }
+                }
+            }
+            Err(_) => unfilled += n,
+        }
+        rows.push(row(
+            Method::LearnedDonors,
+            Scenario::Learned,
+            model.label(target),
+            rec.duration_s(),
+            None,
+            1,
+            e,
+            unfilled,
+        ));
+        masked = rec.clone();
     }
     rows
 }
@@ -759,7 +842,8 @@ fn estimate(
         | Method::Pca
         | Method::LearnedSame
         | Method::LearnedMirror
-        | Method::LearnedMirrorCal => vec![vec![None; gap]; hidden.len()],
+        | Method::LearnedMirrorCal
+        | Method::LearnedDonors => vec![vec![None; gap]; hidden.len()],
         Method::Rigid | Method::Pose | Method::BodySpline | Method::BodyPchip => {
             let mut p = p.clone();
             p.gap_method = match method {
