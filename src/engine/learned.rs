@@ -279,30 +279,19 @@ fn train(
             .map(|((v, m), s)| (v - m) / s)
             .collect()
     };
-    let xt = tensor(
-        &tr.iter()
-            .map(|s| norm(&s.1, &x_mean, &x_std))
-            .collect::<Vec<_>>(),
-        n_in,
-    )?;
-    let yt = tensor(
-        &tr.iter()
-            .map(|s| norm(&s.2, &y_mean, &y_std))
-            .collect::<Vec<_>>(),
-        3,
-    )?;
-    let xv = tensor(
-        &val.iter()
-            .map(|s| norm(&s.1, &x_mean, &x_std))
-            .collect::<Vec<_>>(),
-        n_in,
-    )?;
-    let yv = tensor(
-        &val.iter()
-            .map(|s| norm(&s.2, &y_mean, &y_std))
-            .collect::<Vec<_>>(),
-        3,
-    )?;
+    // Normalised tensors of inputs (x) or outputs (y) of a set of samples.
+    let normalised = |set: &[&(usize, Vec<f32>, [f32; 3])], inputs: bool| {
+        let rows: Vec<Vec<f32>> = set
+            .iter()
+            .map(|s| match inputs {
+                true => norm(&s.1, &x_mean, &x_std),
+                false => norm(&s.2, &y_mean, &y_std),
+            })
+            .collect();
+        tensor(&rows, if inputs { n_in } else { 3 })
+    };
+    let (xt, yt) = (normalised(&tr, true)?, normalised(&tr, false)?);
+    let (xv, yv) = (normalised(&val, true)?, normalised(&val, false)?);
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let net = Mlp::new(vb, n_in, 3)?;

@@ -40,9 +40,18 @@ pub fn spread_mm(points: &[Point3<f64>]) -> f64 {
     ev[1]
 }
 
-/// The least-squares rigid transform taking `body[i]` onto `world[i]` (Kabsch), or `None` for
-/// fewer than 3 pairs or mismatched lengths. The rotation is proper (no reflection).
-pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit> {
+/// The core Kabsch and Umeyama share: both centroids, the proper rotation (no reflection)
+/// that best maps the centred body points onto the centred world points, the trace of D S
+/// (Umeyama's numerator of the scale) and the sum of the centred body points' squared norms.
+struct Alignment {
+    body_centroid: Vector3<f64>,
+    world_centroid: Vector3<f64>,
+    rotation: UnitQuaternion<f64>,
+    trace: f64,
+    body_variance: f64,
+}
+
+fn align(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<Alignment> {
     let n = body.len();
     if n < 3 || world.len() != n {
         return None;
@@ -51,9 +60,11 @@ pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit
         |p: &[Point3<f64>]| p.iter().fold(Vector3::zeros(), |a, q| a + q.coords) / n as f64;
     let (cb, cw) = (centroid(body), centroid(world));
     let mut h = Matrix3::zeros();
+    let mut body_variance = 0.0;
     for (b, w) in body.iter().zip(world) {
         let (db, dw) = (b.coords - cb, w.coords - cw);
         h += db * dw.transpose();
+        body_variance += db.norm_squared();
     }
     let svd = h.svd(true, true);
     let (u, v_t) = (svd.u?, svd.v_t?);
@@ -62,19 +73,39 @@ pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit
         d[(2, 2)] = -1.0;
     }
     let r = v_t.transpose() * d * u.transpose();
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let translation = cw - rotation * cb;
-    let world_from_body = Isometry3::from_parts(Translation3::from(translation), rotation);
-    let rms_mm = (body
+    Some(Alignment {
+        body_centroid: cb,
+        world_centroid: cw,
+        rotation: UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+        trace: (0..3).map(|i| svd.singular_values[i] * d[(i, i)]).sum(),
+        body_variance,
+    })
+}
+
+/// The root mean square distance between the mapped body points and the world points.
+fn rms_mm(
+    body: &[Point3<f64>],
+    world: &[Point3<f64>],
+    map: impl Fn(&Point3<f64>) -> Point3<f64>,
+) -> f64 {
+    (body
         .iter()
         .zip(world)
-        .map(|(b, w)| (world_from_body * b - w).norm_squared())
+        .map(|(b, w)| (map(b) - w).norm_squared())
         .sum::<f64>()
-        / n as f64)
-        .sqrt();
+        / body.len().max(1) as f64)
+        .sqrt()
+}
+
+/// The least-squares rigid transform taking `body[i]` onto `world[i]` (Kabsch), or `None` for
+/// fewer than 3 pairs or mismatched lengths. The rotation is proper (no reflection).
+pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit> {
+    let a = align(body, world)?;
+    let translation = a.world_centroid - a.rotation * a.body_centroid;
+    let world_from_body = Isometry3::from_parts(Translation3::from(translation), a.rotation);
     Some(RigidFit {
         world_from_body,
-        rms_mm,
+        rms_mm: rms_mm(body, world, |b| world_from_body * b),
     })
 }
 
@@ -90,46 +121,18 @@ pub struct SimilarityFit {
 /// The least-squares similarity transform taking `body[i]` onto `world[i]` (Umeyama 1991),
 /// or `None` for fewer than 3 pairs, mismatched lengths or coincident body points.
 pub fn fit_similarity(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<SimilarityFit> {
-    let n = body.len();
-    if n < 3 || world.len() != n {
+    let a = align(body, world)?;
+    if a.body_variance <= f64::EPSILON {
         return None;
     }
-    let centroid =
-        |p: &[Point3<f64>]| p.iter().fold(Vector3::zeros(), |a, q| a + q.coords) / n as f64;
-    let (cb, cw) = (centroid(body), centroid(world));
-    let mut h = Matrix3::zeros();
-    let mut var_b = 0.0;
-    for (b, w) in body.iter().zip(world) {
-        let (db, dw) = (b.coords - cb, w.coords - cw);
-        h += db * dw.transpose();
-        var_b += db.norm_squared();
-    }
-    if var_b <= f64::EPSILON {
-        return None;
-    }
-    let svd = h.svd(true, true);
-    let (u, v_t) = (svd.u?, svd.v_t?);
-    let mut d = Matrix3::identity();
-    if (v_t.transpose() * u.transpose()).determinant() < 0.0 {
-        d[(2, 2)] = -1.0;
-    }
-    let r = v_t.transpose() * d * u.transpose();
-    let trace: f64 = (0..3).map(|i| svd.singular_values[i] * d[(i, i)]).sum();
-    let scale = trace / var_b;
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let translation = cw - scale * (rotation * cb);
-    let world_from_body = Similarity3::from_parts(Translation3::from(translation), rotation, scale);
-    let rms_mm = (body
-        .iter()
-        .zip(world)
-        .map(|(b, w)| (world_from_body * b - w).norm_squared())
-        .sum::<f64>()
-        / n as f64)
-        .sqrt();
+    let scale = a.trace / a.body_variance;
+    let translation = a.world_centroid - scale * (a.rotation * a.body_centroid);
+    let world_from_body =
+        Similarity3::from_parts(Translation3::from(translation), a.rotation, scale);
     Some(SimilarityFit {
         world_from_body,
         scale,
-        rms_mm,
+        rms_mm: rms_mm(body, world, |b| world_from_body * b),
     })
 }
 
