@@ -3,7 +3,7 @@
 //! the format's writer otherwise). Shared by the command line, the app and batch runs; no UI.
 
 use crate::engine::between::{DeadMarkerReport, correct_across, correct_between};
-use crate::engine::learned::{LearnedError, LearnedReport, correct_learned};
+use crate::engine::learned::{LearnedError, LearnedReport, correct_learned_study};
 use crate::engine::nonrigid::{NonRigidReport, NonRigidStages, correct_nonrigid};
 use crate::engine::within::{WithinReport, correct_within};
 use crate::io::eeglab::{CorrectionInfo, Mocap, SetFile};
@@ -296,13 +296,13 @@ pub fn run_stages(
         }
     }
     if stages.contains(&CorrectionStage::Learned) {
-        for (si, blocks) in subjects.iter_mut().enumerate() {
-            // One network per subject: saved under the first block's prefix.
-            let prefix = save_learned.and_then(|p| p.get(si)?.first());
-            let (out, r) = correct_learned(blocks, model, prefix.map(PathBuf::as_path))?;
-            *blocks = out;
-            report.learned.push(r);
+        // One network per subject: saved under its first block's prefix.
+        let prefix = |si: usize| save_learned.and_then(|p| p.get(si)?.first().cloned());
+        let (out, r) = correct_learned_study(subjects, model, &prefix)?;
+        for (s, blocks) in out.into_iter().enumerate() {
+            subjects[s] = blocks;
         }
+        report.learned = r;
     }
     Ok(report)
 }

@@ -675,7 +675,31 @@ pub fn recover_from_donors(
         let Some(donor_size) = side_size_mm(d.rec, d.poses, map) else {
             continue;
         };
-        let scale = (size / donor_size) as f32;
+        // Each recording's body frame comes from its own template, so the donor's axes are
+        // turned onto this person's by fitting the two frame-body templates.
+        let (tb, tt) = (
+            &d.poses[map.frame_body].template,
+            &target.poses[map.frame_body].template,
+        );
+        let (from, to): (Vec<Point3<f64>>, Vec<Point3<f64>>) = tb
+            .markers_in_body
+            .iter()
+            .zip(&tt.markers_in_body)
+            .filter_map(|(a, b)| Some(((*a)?, (*b)?)))
+            .unzip();
+        let Some(fit) = super::rigid::fit_rigid(&from, &to) else {
+            continue;
+        };
+        let turn = fit.world_from_body.rotation;
+        let scale = size / donor_size;
+        let map_vec = |v: &[f32]| -> Vec<f32> {
+            v.chunks(3)
+                .flat_map(|c| {
+                    let w = turn * Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64) * scale;
+                    [w.x as f32, w.y as f32, w.z as f32]
+                })
+                .collect()
+        };
         let geo = Geometry {
             rec: d.rec,
             poses: d.poses,
@@ -685,11 +709,8 @@ pub fn recover_from_donors(
             samples(&geo, Side::Target, d.train, keep)
                 .into_iter()
                 .map(|(f, x, y)| {
-                    (
-                        f + offset_frames,
-                        x.into_iter().map(|v| v * scale).collect(),
-                        y.map(|v| v * scale),
-                    )
+                    let y2 = map_vec(&y);
+                    (f + offset_frames, map_vec(&x), [y2[0], y2[1], y2[2]])
                 }),
         );
         offset_frames += d.rec.frames();
@@ -815,6 +836,113 @@ pub fn correct_learned(
     Ok((out, reports))
 }
 
+/// Corrected blocks per subject, and the learned stage's reports per subject.
+pub type StudyResult = (Vec<Vec<Recording>>, Vec<Vec<LearnedReport>>);
+
+/// The learned stage over a study (`subjects[s]` are the blocks of subject s): per subject as
+/// [`correct_learned`], except that with `learned.from_other_subjects` a subject whose target
+/// is dead in every block learns it from the subjects where it is seen (in more than half of
+/// a block), scaled to its size.
+pub fn correct_learned_study(
+    subjects: &[Vec<Recording>],
+    model: &MarkerModel,
+    save_as: &dyn Fn(usize) -> Option<std::path::PathBuf>,
+) -> Result<StudyResult, LearnedError> {
+    let mut out = Vec::with_capacity(subjects.len());
+    let mut reports = Vec::with_capacity(subjects.len());
+    let seen_in = |blocks: &[Recording], m: MarkerIndex| {
+        blocks.iter().any(|b| {
+            (0..b.frames())
+                .filter(|&f| b.provenance(f, m).is_measured())
+                .count()
+                * 2
+                > b.frames()
+        })
+    };
+    for (si, blocks) in subjects.iter().enumerate() {
+        let (mut recs, mut rs) = correct_learned(blocks, model, save_as(si).as_deref())?;
+        if model.params.learned.from_other_subjects {
+            for map in &model.mirrors {
+                let target = map.target.1;
+                let dead_everywhere = blocks.iter().all(|b| {
+                    (0..b.frames())
+                        .filter(|&f| b.provenance(f, target).is_measured())
+                        .count()
+                        < (b.frames() as f64 * model.params.rigid.dead_fraction) as usize + 1
+                });
+                let donors: Vec<&Recording> = subjects
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, d)| *j != si && seen_in(d, target))
+                    .flat_map(|(_, d)| d.iter())
+                    .collect();
+                if !dead_everywhere || donors.is_empty() {
+                    continue;
+                }
+                let donor_poses: Vec<Vec<BodyPoses>> =
+                    donors.iter().map(|d| all_body_poses(d, model)).collect();
+                let donor_frames: Vec<Vec<usize>> =
+                    donors.iter().map(|d| (0..d.frames()).collect()).collect();
+                let parts: Vec<Part> = donors
+                    .iter()
+                    .enumerate()
+                    .map(|(i, d)| Part {
+                        rec: d,
+                        poses: &donor_poses[i],
+                        train: &donor_frames[i],
+                        calibrate: &[],
+                        frames: &[],
+                    })
+                    .collect();
+                // Replace the mirrored fills of this map by the learned-from-others ones.
+                rs.retain(|r| r.map != map.name);
+                let mut report: Option<LearnedReport> = None;
+                for (bi, block) in blocks.iter().enumerate() {
+                    let poses = all_body_poses(block, model);
+                    let frames: Vec<usize> = (0..block.frames())
+                        .filter(|&f| !block.is_valid(f, target))
+                        .collect();
+                    let part = Part {
+                        rec: block,
+                        poses: &poses,
+                        train: &[],
+                        calibrate: &[],
+                        frames: &frames,
+                    };
+                    let (est, mut r) = recover_from_donors(&part, &parts, map, model, 1)?;
+                    let mut rec = recs[bi].clone();
+                    for (&f, p) in frames.iter().zip(est) {
+                        match p {
+                            Some(p) => {
+                                rec.set(
+                                    f,
+                                    target,
+                                    [p.x as f32, p.y as f32, p.z as f32],
+                                    Provenance::filled(Stage::Learned),
+                                );
+                                r.filled += 1;
+                            }
+                            None => rec.set_missing(f, target),
+                        }
+                    }
+                    recs[bi] = rec;
+                    report = Some(match report.take() {
+                        None => r,
+                        Some(mut acc) => {
+                            acc.filled += r.filled;
+                            acc
+                        }
+                    });
+                }
+                rs.extend(report);
+            }
+        }
+        out.push(recs);
+        reports.push(rs);
+    }
+    Ok((out, reports))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -924,5 +1052,49 @@ mod tests {
             .count();
         assert_eq!(filled, r.filled);
         assert!(filled > out[1].frames() / 2, "{filled}");
+    }
+
+    #[test]
+    fn a_subject_dead_everywhere_can_learn_from_other_subjects() {
+        let mut model = MarkerModel::audiomaze32();
+        model.params.learned.from_other_subjects = true;
+        let knee = MarkerIndex(21);
+        let donor = generate(&DemoConfig {
+            seconds: 40.0,
+            seed: 6,
+            dead_markers: Vec::new(),
+            ..Default::default()
+        });
+        let dead = generate(&DemoConfig {
+            seconds: 30.0,
+            seed: 7,
+            ..Default::default()
+        });
+        let subjects = vec![vec![donor.recording.clone()], vec![dead.recording.clone()]];
+        let (out, reports) = correct_learned_study(&subjects, &model, &|_| None).unwrap();
+        assert!(
+            reports[0].is_empty(),
+            "the donor's knee is seen: nothing to learn"
+        );
+        let r = &reports[1][0];
+        assert!(r.map.contains("other people"), "{r:?}");
+        let mut e: Vec<f64> = (0..out[1][0].frames())
+            .filter(|&f| out[1][0].provenance(f, knee) == Provenance::filled(Stage::Learned))
+            .map(|f| {
+                let (a, b) = (
+                    out[1][0].position_mm(f, knee).unwrap(),
+                    dead.truth.position_mm(f, knee).unwrap(),
+                );
+                (0..3)
+                    .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect();
+        assert_eq!(e.len(), r.filled);
+        assert!(r.filled > out[1][0].frames() / 2);
+        let med = median(&mut e).unwrap();
+        // The demo's people share one body plan: learning from another one works here.
+        assert!(med < 30.0, "median {med:.1} mm");
     }
 }

@@ -204,12 +204,17 @@ impl Default for PostureParams {
 pub struct LearnedParams {
     /// Training samples keep those whose input-to-origin distance is within this percentile.
     pub keep_percentile: f64,
+    /// A subject whose target marker is dead in every block learns it from the other
+    /// subjects' intact target side (scaled to its size) instead of mirroring its own other
+    /// side. Off by default: across labs and people it measured worse (README).
+    pub from_other_subjects: bool,
 }
 
 impl Default for LearnedParams {
     fn default() -> Self {
         LearnedParams {
             keep_percentile: 90.0,
+            from_other_subjects: false,
         }
     }
 }
