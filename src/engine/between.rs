@@ -189,21 +189,14 @@ fn fill_dead(
             }
             // Measured markers first; where too few are measured, the values an earlier
             // stage filled (the within-block fit or its bridging) carry the body's pose.
-            let valid: Vec<Option<Point3<f64>>> = ms
+            [observed(rec, ms, f), super::positions(rec, ms, f)]
                 .iter()
-                .map(|&m| {
-                    rec.position_mm(f, m)
-                        .map(|q| Point3::new(q[0] as f64, q[1] as f64, q[2] as f64))
-                })
-                .collect();
-            [observed(rec, ms, f), valid].iter().find_map(|obs| {
-                match fit_frame(obs, &fit_template, &spreads, p) {
+                .find_map(|obs| match fit_frame(obs, &fit_template, &spreads, p) {
                     FrameFit::Fitted {
                         world_from_body, ..
                     } => Some(world_from_body),
                     _ => None,
-                }
-            })
+                })
         })
         .collect();
     for (f, fit) in fits.into_iter().enumerate() {

@@ -12,6 +12,7 @@
 //! the network (FACTS.md: far lighter to build than burn).
 
 use super::nonrigid::{BodyPoses, all_body_poses};
+use super::position;
 use crate::model::marker_model::MirrorMap;
 use crate::model::stats::median;
 use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
@@ -80,11 +81,6 @@ fn pick(pair: (MarkerIndex, MarkerIndex), side: Side) -> MarkerIndex {
     }
 }
 
-fn point(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Point3<f64>> {
-    rec.position_mm(f, m)
-        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-}
-
 /// The geometry of one side in one frame: inputs and target relative to the origin, in the
 /// frame body's axes.
 struct Geometry<'a> {
@@ -96,27 +92,27 @@ struct Geometry<'a> {
 impl Geometry<'_> {
     fn inputs(&self, f: usize, side: Side) -> Option<Vec<Vector3<f64>>> {
         let pose = self.poses[self.map.frame_body].world_from_body[f]?;
-        let o = point(self.rec, f, pick(self.map.origin, side))?;
+        let o = position(self.rec, f, pick(self.map.origin, side))?;
         self.map
             .inputs
             .iter()
             .map(|&pair| {
-                Some(pose.rotation.inverse() * (point(self.rec, f, pick(pair, side))? - o))
+                Some(pose.rotation.inverse() * (position(self.rec, f, pick(pair, side))? - o))
             })
             .collect()
     }
 
     fn target(&self, f: usize, side: Side) -> Option<Vector3<f64>> {
         let pose = self.poses[self.map.frame_body].world_from_body[f]?;
-        let o = point(self.rec, f, pick(self.map.origin, side))?;
-        let a = point(self.rec, f, pick(self.map.target, side))?;
+        let o = position(self.rec, f, pick(self.map.origin, side))?;
+        let a = position(self.rec, f, pick(self.map.target, side))?;
         Some(pose.rotation.inverse() * (a - o))
     }
 
     /// The world position of a target side vector `v` (frame body axes, from the origin).
     fn to_world(&self, f: usize, side: Side, v: Vector3<f64>) -> Option<Point3<f64>> {
         let pose = self.poses[self.map.frame_body].world_from_body[f]?;
-        let o = point(self.rec, f, pick(self.map.origin, side))?;
+        let o = position(self.rec, f, pick(self.map.origin, side))?;
         Some(o + pose.rotation * v)
     }
 
@@ -128,8 +124,8 @@ impl Geometry<'_> {
         for f in (0..self.rec.frames()).step_by(step) {
             let (Some(pose), Some(a), Some(b)) = (
                 self.poses[self.map.frame_body].world_from_body[f],
-                point(self.rec, f, self.map.origin.0),
-                point(self.rec, f, self.map.origin.1),
+                position(self.rec, f, self.map.origin.0),
+                position(self.rec, f, self.map.origin.1),
             ) else {
                 continue;
             };

@@ -18,6 +18,7 @@
 use super::interp::{Interpolant, TemporalOptions, fill_gaps};
 use super::rigid::Template;
 use super::within::{FrameFit, SpreadTable, body_template, fit_frame};
+use super::{position, positions};
 use crate::model::marker_model::{NonRigidMarker, RigidParams};
 use crate::model::stats::median;
 use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
@@ -37,15 +38,6 @@ pub struct BodyPoses {
     pub world_from_body: Vec<Option<Isometry3<f64>>>,
 }
 
-fn valid_points(rec: &Recording, ms: &[MarkerIndex], f: usize) -> Vec<Option<Point3<f64>>> {
-    ms.iter()
-        .map(|&m| {
-            rec.position_mm(f, m)
-                .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        })
-        .collect()
-}
-
 /// Fits every frame of a body on its valid samples.
 pub fn body_poses(rec: &Recording, ms: &[MarkerIndex], p: &RigidParams) -> BodyPoses {
     let template = body_template(rec, ms, p, &|_| false);
@@ -53,7 +45,7 @@ pub fn body_poses(rec: &Recording, ms: &[MarkerIndex], p: &RigidParams) -> BodyP
     let world_from_body = (0..rec.frames())
         .into_par_iter()
         .map(
-            |f| match fit_frame(&valid_points(rec, ms, f), &template, &spreads, p) {
+            |f| match fit_frame(&positions(rec, ms, f), &template, &spreads, p) {
                 FrameFit::Fitted {
                     world_from_body, ..
                 } => Some(world_from_body),
@@ -112,9 +104,8 @@ fn relative(
     m: MarkerIndex,
     f: usize,
 ) -> Option<Point3<f64>> {
-    let p = rec.position_mm(f, m)?;
     let pose = poses[reference].world_from_body[f]?;
-    Some(pose.inverse() * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+    Some(pose.inverse() * position(rec, f, m)?)
 }
 
 /// The geometric mean of a marker's distances to its two connecting markers, per frame.
@@ -351,9 +342,9 @@ fn pca_row(
     let ref_from_world = poses[reference].world_from_body[f]?.inverse();
     let mut row = Vec::with_capacity(3 * markers.len());
     for &m in markers {
-        match rec.position_mm(f, m) {
+        match position(rec, f, m) {
             Some(p) => {
-                let r = ref_from_world * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let r = ref_from_world * p;
                 row.extend([Some(r.x), Some(r.y), Some(r.z)]);
             }
             None => row.extend([None, None, None]),
@@ -631,11 +622,6 @@ fn missing_count(rec: &Recording, m: MarkerIndex) -> usize {
     (0..rec.frames()).filter(|&f| !rec.is_valid(f, m)).count()
 }
 
-fn value(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Point3<f64>> {
-    rec.position_mm(f, m)
-        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-}
-
 /// Writes a run's estimates `est[j]` (frame `a + j`) blended onto the values at `a - 1` and `b`:
 /// the offsets value - estimate there (`left`, `right` are the estimates at those frames),
 /// interpolated linearly across the run. Returns the samples written.
@@ -649,7 +635,7 @@ fn write_blended(
     provenance: Provenance,
 ) -> usize {
     let off = |f: Option<usize>, e: Option<Point3<f64>>| -> Option<Vector3<f64>> {
-        Some(value(rec, f?, m)? - e?)
+        Some(position(rec, f?, m)? - e?)
     };
     let ends = off(a.checked_sub(1), left).zip(off((b < rec.frames()).then_some(b), right));
     let mut n = 0;
@@ -740,7 +726,7 @@ pub fn correct_nonrigid(
                 r.distance_outliers += 1;
             }
             let series: Vec<Option<[f64; 3]>> = (0..out.frames())
-                .map(|f| value(&out, f, m).map(|p| [p.x, p.y, p.z]))
+                .map(|f| position(&out, f, m).map(|p| [p.x, p.y, p.z]))
                 .collect();
             let opts = TemporalOptions {
                 interpolant: Interpolant::Spline,

@@ -6,6 +6,7 @@
 //! counted.
 
 use super::interp::{Interpolant, TemporalOptions, bridge_gap, missing_runs};
+use super::position;
 use super::rigid::{RigidFit, Template, build_template, fit_rigid, spread_mm};
 use crate::model::marker_model::RigidParams;
 use crate::model::stats::median;
@@ -65,18 +66,10 @@ pub struct WithinReport {
     pub bodies: Vec<BodyReport>,
 }
 
-fn point(p: [f32; 3]) -> Point3<f64> {
-    Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)
-}
-
 /// The measured samples of a body's markers in frame `f` (filled or missing ones: None).
 pub fn observed(rec: &Recording, ms: &[MarkerIndex], f: usize) -> Vec<Option<Point3<f64>>> {
     ms.iter()
-        .map(|&m| {
-            rec.position_mm(f, m)
-                .filter(|_| rec.provenance(f, m).is_measured())
-                .map(point)
-        })
+        .map(|&m| position(rec, f, m).filter(|_| rec.provenance(f, m).is_measured()))
         .collect()
 }
 
@@ -404,7 +397,7 @@ fn blend_fill_ends(
         if !rec.provenance(f, m).is_measured() {
             return None;
         }
-        let q = point(rec.position_mm(f, m)?);
+        let q = position(rec, f, m)?;
         Some(q - world_from_body * template.markers_in_body[i]?)
     };
     for (i, &m) in ms.iter().enumerate() {
@@ -544,7 +537,7 @@ fn bridge_markers(
                 let outlier =
                     matches!(fit, FrameFit::Fitted { outliers, .. } if outliers & (1 << i) != 0);
                 if rec.provenance(f, m).is_measured() && !outlier {
-                    return rec.position_mm(f, m).map(|p| to_array(point(p)));
+                    return position(rec, f, m).map(to_array);
                 }
                 match (fit, template.markers_in_body[i]) {
                     (
