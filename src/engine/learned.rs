@@ -649,13 +649,26 @@ pub fn side_size_mm(rec: &Recording, poses: &[BodyPoses], map: &MirrorMap) -> Op
     median(&mut d)
 }
 
+/// Other people's recordings to learn a target from, with their body poses (fitted once).
+pub struct Donors<'a> {
+    recs: Vec<&'a Recording>,
+    poses: Vec<Vec<BodyPoses>>,
+}
+
+impl<'a> Donors<'a> {
+    pub fn new(recs: Vec<&'a Recording>, model: &MarkerModel) -> Donors<'a> {
+        let poses = recs.iter().map(|r| all_body_poses(r, model)).collect();
+        Donors { recs, poses }
+    }
+}
+
 /// Estimates the target side's target marker of one person from other people whose target
 /// side is intact: a network trained on their target side (no mirroring), their vectors
 /// scaled by the ratio of this person's size to theirs ([`side_size_mm`]). For a person whose
 /// target is dead in every recording, with nothing to calibrate on.
 pub fn recover_from_donors(
     target: &Part,
-    donors: &[Part],
+    donors: &Donors,
     map: &MirrorMap,
     model: &MarkerModel,
     seed: u64,
@@ -667,7 +680,14 @@ pub fn recover_from_donors(
     })?;
     let mut data = Vec::new();
     let mut offset_frames = 0;
-    for d in donors {
+    for (rec, poses) in donors.recs.iter().zip(&donors.poses) {
+        let d = Part {
+            rec,
+            poses,
+            train: &(0..rec.frames()).collect::<Vec<_>>(),
+            calibrate: &[],
+            frames: &[],
+        };
         let Some(donor_size) = side_size_mm(d.rec, d.poses, map) else {
             continue;
         };
@@ -875,21 +895,7 @@ pub fn correct_learned_study(
                 if !dead_everywhere || donors.is_empty() {
                     continue;
                 }
-                let donor_poses: Vec<Vec<BodyPoses>> =
-                    donors.iter().map(|d| all_body_poses(d, model)).collect();
-                let donor_frames: Vec<Vec<usize>> =
-                    donors.iter().map(|d| (0..d.frames()).collect()).collect();
-                let parts: Vec<Part> = donors
-                    .iter()
-                    .enumerate()
-                    .map(|(i, d)| Part {
-                        rec: d,
-                        poses: &donor_poses[i],
-                        train: &donor_frames[i],
-                        calibrate: &[],
-                        frames: &[],
-                    })
-                    .collect();
+                let donors = Donors::new(donors, model);
                 // Replace the mirrored fills of this map by the learned-from-others ones.
                 rs.retain(|r| r.map != map.name);
                 let mut report: Option<LearnedReport> = None;
@@ -905,7 +911,7 @@ pub fn correct_learned_study(
                         calibrate: &[],
                         frames: &frames,
                     };
-                    let (est, mut r) = recover_from_donors(&part, &parts, map, model, 1)?;
+                    let (est, mut r) = recover_from_donors(&part, &donors, map, model, 1)?;
                     let mut rec = recs[bi].clone();
                     for (&f, p) in frames.iter().zip(est) {
                         match p {

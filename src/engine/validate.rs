@@ -359,14 +359,12 @@ pub fn validate_learned_donors(
     model: &MarkerModel,
     seed: u64,
 ) -> Vec<Row> {
-    use super::learned::{Part, recover_from_donors};
+    use super::learned::{Donors, Part, recover_from_donors};
     let mut rows = Vec::new();
     let n = rec.frames();
     let all: Vec<usize> = (0..n).collect();
     let mut masked = rec.clone();
-    let donor_poses: Vec<Vec<BodyPoses>> =
-        donors.iter().map(|d| all_body_poses(d, model)).collect();
-    let donor_frames: Vec<Vec<usize>> = donors.iter().map(|d| (0..d.frames()).collect()).collect();
+    let donors = Donors::new(donors.to_vec(), model);
     for map in &model.mirrors {
         let target = map.target.1;
         if (0..n)
@@ -387,19 +385,8 @@ pub fn validate_learned_donors(
             calibrate: &[],
             frames: &all,
         };
-        let parts: Vec<Part> = donors
-            .iter()
-            .enumerate()
-            .map(|(i, d)| Part {
-                rec: d,
-                poses: &donor_poses[i],
-                train: &donor_frames[i],
-                calibrate: &[],
-                frames: &[],
-            })
-            .collect();
         let (mut e, mut unfilled) = (Vec::new(), 0);
-        match recover_from_donors(&part, &parts, map, model, seed) {
+        match recover_from_donors(&part, &donors, map, model, seed) {
             Ok((est, _)) => {
                 for (f, p) in est.into_iter().enumerate() {
                     match (p, rec.position_mm(f, target)) {
