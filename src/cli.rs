@@ -885,7 +885,7 @@ fn validate(
         );
         outln!(
             out,
-            "  {:<8} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
+            "  {:<8} {:<18} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
             "hidden",
             "method",
             "gap s",
@@ -909,7 +909,7 @@ fn validate(
         for r in all {
             outln!(
                 out,
-                "  {:<8} {:<12} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                "  {:<8} {:<18} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
                 match r.scenario {
                     mocapfix::engine::validate::Scenario::Marker => "marker",
                     mocapfix::engine::validate::Scenario::Body => "body",
@@ -928,6 +928,47 @@ fn validate(
                 fmt(r.p90_mm),
                 fmt(r.rmse_mm)
             );
+        }
+        // The learned targets' own rows from the gap scenarios, for comparison: same posture
+        // and PCA need the marker's other frames, so they can only fill gaps, not a marker
+        // hidden in the whole recording.
+        let targets: Vec<&str> = v
+            .rows
+            .iter()
+            .filter(|r| r.scenario == mocapfix::engine::validate::Scenario::Learned)
+            .map(|r| r.marker.as_str())
+            .collect();
+        let same: Vec<_> = v
+            .rows
+            .iter()
+            .filter(|r| {
+                r.scenario == mocapfix::engine::validate::Scenario::NonRigid
+                    && r.mask.is_none()
+                    && targets.contains(&r.marker.as_str())
+            })
+            .collect();
+        if !same.is_empty() {
+            outln!(
+                out,
+                "  the same markers in gaps of an otherwise measured recording, for comparison:"
+            );
+            for r in same {
+                outln!(
+                    out,
+                    "  {:<8} {:<18} {:>11} {:>9} {:>9} {:>9} {:>9} {:>9}",
+                    "gap",
+                    r.method,
+                    format!("{} {}s", r.marker, r.gap_s),
+                    r.n,
+                    r.unfilled,
+                    fmt(r.median_mm),
+                    fmt(r.p90_mm),
+                    fmt(r.rmse_mm)
+                );
+            }
+        }
+        for why in &v.skipped {
+            outln!(out, "  not measured: {why}");
         }
         print_stdout(&out)?;
         results.push((file.display().to_string(), v));

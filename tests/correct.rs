@@ -290,3 +290,94 @@ fn non_rigid_stages_fill_the_knee_and_arm_and_the_learned_stage_the_dead_knee() 
     assert!(learned["filled"].as_u64().unwrap() > 14_000, "{learned}");
     assert!(learned["offset_mm"].is_null());
 }
+
+/// The frames of marker `m` missing in `input` and present in `output`, and the median
+/// distance (mm) there between `output` and `truth`.
+fn median_error_of_fills(input: &Path, output: &Path, truth: &Path, m: usize) -> (usize, f64) {
+    let i = io::load(input, &LoadOptions::default()).unwrap();
+    let a = io::load(output, &LoadOptions::default()).unwrap();
+    let t = io::load(truth, &LoadOptions::default()).unwrap();
+    let mut e: Vec<f64> = (0..a.frames())
+        .filter(|&f| !i.is_valid(f, MarkerIndex(m)))
+        .filter_map(|f| {
+            let (p, q) = (
+                a.position_mm(f, MarkerIndex(m))?,
+                t.position_mm(f, MarkerIndex(m))?,
+            );
+            Some(
+                (0..3)
+                    .map(|k| (p[k] as f64 - q[k] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt(),
+            )
+        })
+        .collect();
+    e.sort_by(f64::total_cmp);
+    (e.len(), e.get(e.len() / 2).copied().unwrap_or(f64::NAN))
+}
+
+#[test]
+fn a_subject_whose_knee_is_dead_everywhere_can_learn_it_from_other_subjects() {
+    let dir = tempfile::tempdir().unwrap();
+    let (s1, s2) = (dir.path().join("s1"), dir.path().join("s2"));
+    std::fs::create_dir_all(&s1).unwrap();
+    std::fs::create_dir_all(&s2).unwrap();
+    // Subject 1's knee is seen (its blocks are demo truth files); subject 2's is dead in both.
+    for (i, seed) in [(1, 11), (2, 12)] {
+        demo(&dir.path().join(format!("t{i}.c3d")), 20, seed);
+        std::fs::rename(
+            dir.path().join(format!("t{i}.truth.c3d")),
+            s1.join(format!("b{i}.c3d")),
+        )
+        .unwrap();
+    }
+    demo(&s2.join("b1.c3d"), 20, 13);
+    demo(&s2.join("b2.c3d"), 20, 14);
+    let toml = std::fs::read_to_string("assets/models/audiomaze32.toml").unwrap();
+    let toml = toml.replace(
+        "[params.learned]\n",
+        "[params.learned]\nfrom_other_subjects = true\n",
+    );
+    assert!(toml.contains("from_other_subjects = true"));
+    let model = dir.path().join("model.toml");
+    std::fs::write(&model, toml).unwrap();
+    let (out, report) = (dir.path().join("out"), dir.path().join("r.json"));
+    mocapfix()
+        .args(["correct", "--stages", "within,learned", "--model"])
+        .arg(&model)
+        .arg("--output-dir")
+        .arg(&out)
+        .arg("--report")
+        .arg(&report)
+        .arg(&s1)
+        .arg(&s2)
+        .assert()
+        .success();
+    let r: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    // Subject 1 needs nothing; subject 2 learned from subject 1, one network for both blocks.
+    assert_eq!(
+        r["learned"][0].as_array().unwrap().len(),
+        0,
+        "{}",
+        r["learned"]
+    );
+    let l = &r["learned"][1].as_array().unwrap();
+    assert_eq!(l.len(), 1, "{l:?}");
+    assert!(
+        l[0]["map"].as_str().unwrap().contains("other people"),
+        "{l:?}"
+    );
+    assert!(l[0]["filled"].as_u64().unwrap() > 2 * 9000, "{l:?}");
+    for b in ["b1", "b2"] {
+        let truth = s2.join(format!("{b}.truth.c3d"));
+        let (n, med) = median_error_of_fills(
+            &s2.join(format!("{b}.c3d")),
+            &out.join(format!("s2/{b}.c3d")),
+            &truth,
+            21,
+        );
+        eprintln!("{b}: {n} fills, median {med:.1} mm");
+        assert!(n > 9000, "{b}: {n} fills");
+        assert!(med < 40.0, "{b}: median {med:.1} mm from other people");
+    }
+}

@@ -18,9 +18,9 @@ use crate::model::stats::median;
 use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Linear, Module, Optimizer, VarBuilder, VarMap, linear, loss};
-use nalgebra::{Point3, Vector3};
-use rand::SeedableRng;
+use nalgebra::{Point3, UnitQuaternion, Vector3};
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::path::Path;
@@ -145,17 +145,20 @@ fn reflect(v: Vector3<f64>, n: Vector3<f64>) -> Vector3<f64> {
     v - 2.0 * v.dot(&n) * n
 }
 
-/// A trained network with its input and output normalisation.
+/// Trained networks (an ensemble from different seeds, predictions averaged) with their
+/// shared input and output normalisation. Member `i`'s weights are named `m{i}.*`.
 pub struct LearnedModel {
     varmap: VarMap,
-    net: Mlp,
+    nets: Vec<Mlp>,
     n_in: usize,
     x_mean: Vec<f32>,
     x_std: Vec<f32>,
     y_mean: Vec<f32>,
     y_std: Vec<f32>,
-    /// Mean squared error on the validation blocks (normalised units) at the best epoch.
+    /// Mean squared error on the validation blocks (normalised units) at the best epoch,
+    /// averaged over the members.
     pub validation_loss: f32,
+    /// Epochs trained, summed over the members.
     pub epochs: usize,
     pub samples: usize,
 }
@@ -239,12 +242,41 @@ fn tensor(rows: &[Vec<f32>], d: usize) -> candle_core::Result<Tensor> {
     Tensor::from_vec(flat, (rows.len(), d), &Device::Cpu)
 }
 
+/// Sets every weight and bias from the seeded generator: uniform in +-1/sqrt(fan_in), the
+/// default of candle's `linear` (and PyTorch's), whose own generator is not seeded. With
+/// this, training is a function of its data and seed: the same run gives the same network.
+fn seed_weights(varmap: &VarMap, rng: &mut ChaCha8Rng) -> Result<(), LearnedError> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| LearnedError::Data("weights lock poisoned".into()))?;
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        // Weights are (out, in); a bias (out) shares its layer's fan-in.
+        let fan_in = if dims.len() == 2 {
+            dims[1]
+        } else {
+            let w = name.replace(".bias", ".weight");
+            data.get(&w).map_or(dims[0], |w| w.dims()[1])
+        };
+        let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
+        let n: usize = dims.iter().product();
+        let values: Vec<f32> = (0..n).map(|_| rng.random_range(-bound..bound)).collect();
+        var.set(&Tensor::from_vec(values, dims.as_slice(), &Device::Cpu)?)?;
+    }
+    Ok(())
+}
+
 /// Trains a network on (x, y) pairs: validation by blocks of time, early stopping, the best
 /// epoch's weights kept.
 fn train(
     data: &[(usize, Vec<f32>, [f32; 3])],
     rate_hz: f64,
     seed: u64,
+    members: usize,
 ) -> Result<LearnedModel, LearnedError> {
     if data.len() < 200 {
         return Err(LearnedError::Data(format!(
@@ -288,9 +320,63 @@ fn train(
     };
     let (xt, yt) = (normalised(&tr, true)?, normalised(&tr, false)?);
     let (xv, yv) = (normalised(&val, true)?, normalised(&val, false)?);
+    // Each member trains alone (its own variables, optimiser and shuffling); the ensemble's
+    // variables are then named m0.*, m1.*, ... in one map.
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let (mut nets, mut loss_sum, mut epochs) = (Vec::with_capacity(members), 0.0, 0);
+    for i in 0..members.max(1) {
+        let member = VarMap::new();
+        let (weights, best, n) =
+            train_member(&member, n_in, &tr, &xt, &yt, &xv, &yv, seed + i as u64)?;
+        let net = Mlp::new(vb.pp(format!("m{i}")), n_in, 3)?;
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| LearnedError::Data("weights lock poisoned".into()))?;
+        for (k, t) in &weights {
+            if let Some(var) = data.get(&format!("m{i}.{k}")) {
+                var.set(t)?;
+            }
+        }
+        nets.push(net);
+        loss_sum += best;
+        epochs += n;
+    }
+    Ok(LearnedModel {
+        varmap,
+        validation_loss: loss_sum / nets.len() as f32,
+        nets,
+        n_in,
+        x_mean,
+        x_std,
+        y_mean,
+        y_std,
+        epochs,
+        samples: tr.len(),
+    })
+}
+
+/// Named weight tensors of one network.
+type Weights = Vec<(String, Tensor)>;
+
+/// Trains one network in `varmap` from the seed: returns its best epoch's weights, that
+/// epoch's validation loss and the epochs run.
+#[allow(clippy::too_many_arguments)]
+fn train_member<T>(
+    varmap: &VarMap,
+    n_in: usize,
+    tr: &[T],
+    xt: &Tensor,
+    yt: &Tensor,
+    xv: &Tensor,
+    yv: &Tensor,
+    seed: u64,
+) -> Result<(Weights, f32, usize), LearnedError> {
+    let vb = VarBuilder::from_varmap(varmap, DType::F32, &Device::Cpu);
     let net = Mlp::new(vb, n_in, 3)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    seed_weights(varmap, &mut rng)?;
     let mut opt = candle_nn::AdamW::new(
         varmap.all_vars(),
         candle_nn::ParamsAdamW {
@@ -299,10 +385,9 @@ fn train(
             ..Default::default()
         },
     )?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut order: Vec<u32> = (0..tr.len() as u32).collect();
     let (mut best, mut since) = (f32::INFINITY, 0);
-    let mut best_weights: Vec<(String, Tensor)> = Vec::new();
+    let mut best_weights: Weights = Vec::new();
     let mut epochs = 0;
     for epoch in 0..MAX_EPOCHS {
         epochs = epoch + 1;
@@ -314,7 +399,7 @@ fn train(
             let l = loss::mse(&net.forward(&xb)?, &yb)?;
             opt.backward_step(&l)?;
         }
-        let v = loss::mse(&net.forward(&xv)?, &yv)?.to_scalar::<f32>()?;
+        let v = loss::mse(&net.forward(xv)?, yv)?.to_scalar::<f32>()?;
         if v < best {
             best = v;
             since = 0;
@@ -332,29 +417,7 @@ fn train(
             }
         }
     }
-    {
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| LearnedError::Data("weights lock poisoned".into()))?;
-        for (k, t) in &best_weights {
-            if let Some(var) = data.get(k) {
-                var.set(t)?;
-            }
-        }
-    }
-    Ok(LearnedModel {
-        varmap,
-        net,
-        n_in,
-        x_mean,
-        x_std,
-        y_mean,
-        y_std,
-        validation_loss: best,
-        epochs,
-        samples: tr.len(),
-    })
+    Ok((best_weights, best, epochs))
 }
 
 impl LearnedModel {
@@ -373,8 +436,21 @@ impl LearnedModel {
                     .collect()
             })
             .collect();
-        let out = self.net.forward(&tensor(&norm, self.n_in)?)?;
-        let v: Vec<Vec<f32>> = out.to_vec2()?;
+        let x = tensor(&norm, self.n_in)?;
+        let mut sum: Option<Tensor> = None;
+        for net in &self.nets {
+            let y = net.forward(&x)?;
+            sum = Some(match sum {
+                None => y,
+                Some(s) => (s + y)?,
+            });
+        }
+        let Some(sum) = sum else {
+            return Err(LearnedError::Data(
+                "a learned model without networks".into(),
+            ));
+        };
+        let v: Vec<Vec<f32>> = (sum / self.nets.len() as f64)?.to_vec2()?;
         Ok(v.into_iter()
             .map(|r| {
                 [
@@ -395,7 +471,7 @@ impl LearnedModel {
         self.varmap.save(&tmp)?;
         std::fs::rename(&tmp, path).map_err(|e| io(path, e))?;
         let norm = serde_json::json!({
-            "n_in": self.n_in, "x_mean": self.x_mean, "x_std": self.x_std,
+            "n_in": self.n_in, "members": self.nets.len(), "x_mean": self.x_mean, "x_std": self.x_std,
             "y_mean": self.y_mean, "y_std": self.y_std,
             "validation_loss": self.validation_loss, "epochs": self.epochs, "samples": self.samples,
         });
@@ -431,13 +507,19 @@ impl LearnedModel {
                 .collect()
         };
         let n_in = v["n_in"].as_u64().ok_or_else(|| bad("no n_in".into()))? as usize;
+        let members = v["members"]
+            .as_u64()
+            .filter(|&m| (1..=16).contains(&m))
+            .ok_or_else(|| bad("no member count (1-16) in the normalisation file".into()))?;
         let mut varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-        let net = Mlp::new(vb, n_in, 3)?;
+        let nets = (0..members)
+            .map(|i| Mlp::new(vb.pp(format!("m{i}")), n_in, 3))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         varmap.load(path)?;
         Ok(LearnedModel {
             varmap,
-            net,
+            nets,
             n_in,
             x_mean: floats("x_mean")?,
             x_std: floats("x_std")?,
@@ -551,7 +633,7 @@ pub fn recover_parts(
         offset_frames += p.rec.frames();
     }
     let rate = parts.first().map_or(1.0, |p| p.rec.rate_hz());
-    let net = train(&data, rate, seed)?;
+    let net = train(&data, rate, seed, model.params.learned.ensemble)?;
     let training_s = t0.elapsed().as_secs_f64();
     // Inputs on the target side, mirrored into the training side's frame when mirroring.
     let predict_at =
@@ -673,40 +755,52 @@ pub fn recover_from_donors(
     model: &MarkerModel,
     seed: u64,
 ) -> Result<(Estimates, LearnedReport), LearnedError> {
+    let (mut est, report) =
+        recover_parts_from_donors(std::slice::from_ref(target), donors, map, model, seed)?;
+    Ok((est.pop().unwrap_or_default(), report))
+}
+
+/// The rotation turning the frame-body axes of `from` onto those of `to` (each recording's
+/// body frame comes from its own template, with its own arbitrary axes).
+fn turn_between(from: &[BodyPoses], to: &[BodyPoses], body: usize) -> Option<UnitQuaternion<f64>> {
+    let (a, b): (Vec<Point3<f64>>, Vec<Point3<f64>>) = from[body]
+        .template
+        .markers_in_body
+        .iter()
+        .zip(&to[body].template.markers_in_body)
+        .filter_map(|(a, b)| Some(((*a)?, (*b)?)))
+        .unzip();
+    Some(super::rigid::fit_rigid(&a, &b)?.world_from_body.rotation)
+}
+
+/// [`recover_from_donors`] for the blocks of one person: one network, trained in the axes
+/// and at the size of the longest block, applied to every block (each turned onto it).
+pub fn recover_parts_from_donors(
+    targets: &[Part],
+    donors: &Donors,
+    map: &MirrorMap,
+    model: &MarkerModel,
+    seed: u64,
+) -> Result<(Vec<Estimates>, LearnedReport), LearnedError> {
     let t0 = std::time::Instant::now();
     let keep = model.params.learned.keep_percentile;
+    let reference = (0..targets.len())
+        .max_by_key(|&i| targets[i].rec.frames())
+        .ok_or_else(|| LearnedError::Data(format!("{}: no recording to fill", map.name)))?;
+    let target = &targets[reference];
     let size = side_size_mm(target.rec, target.poses, map).ok_or_else(|| {
         LearnedError::Data(format!("{}: no frame gives the person's size", map.name))
     })?;
     let mut data = Vec::new();
     let mut offset_frames = 0;
     for (rec, poses) in donors.recs.iter().zip(&donors.poses) {
-        let d = Part {
-            rec,
-            poses,
-            train: &(0..rec.frames()).collect::<Vec<_>>(),
-            calibrate: &[],
-            frames: &[],
-        };
-        let Some(donor_size) = side_size_mm(d.rec, d.poses, map) else {
+        let train: Vec<usize> = (0..rec.frames()).collect();
+        let Some(donor_size) = side_size_mm(rec, poses, map) else {
             continue;
         };
-        // Each recording's body frame comes from its own template, so the donor's axes are
-        // turned onto this person's by fitting the two frame-body templates.
-        let (tb, tt) = (
-            &d.poses[map.frame_body].template,
-            &target.poses[map.frame_body].template,
-        );
-        let (from, to): (Vec<Point3<f64>>, Vec<Point3<f64>>) = tb
-            .markers_in_body
-            .iter()
-            .zip(&tt.markers_in_body)
-            .filter_map(|(a, b)| Some(((*a)?, (*b)?)))
-            .unzip();
-        let Some(fit) = super::rigid::fit_rigid(&from, &to) else {
+        let Some(turn) = turn_between(poses, target.poses, map.frame_body) else {
             continue;
         };
-        let turn = fit.world_from_body.rotation;
         let scale = size / donor_size;
         let map_vec = |v: &[f32]| -> Vec<f32> {
             v.chunks(3)
@@ -716,50 +810,64 @@ pub fn recover_from_donors(
                 })
                 .collect()
         };
-        let geo = Geometry {
-            rec: d.rec,
-            poses: d.poses,
-            map,
-        };
+        let geo = Geometry { rec, poses, map };
         data.extend(
-            samples(&geo, Side::Target, d.train, keep)
+            samples(&geo, Side::Target, &train, keep)
                 .into_iter()
                 .map(|(f, x, y)| {
                     let y2 = map_vec(&y);
                     (f + offset_frames, map_vec(&x), [y2[0], y2[1], y2[2]])
                 }),
         );
-        offset_frames += d.rec.frames();
+        offset_frames += rec.frames();
     }
-    let net = train(&data, target.rec.rate_hz(), seed)?;
+    let net = train(
+        &data,
+        target.rec.rate_hz(),
+        seed,
+        model.params.learned.ensemble,
+    )?;
     let training_s = t0.elapsed().as_secs_f64();
-    let geo = Geometry {
-        rec: target.rec,
-        poses: target.poses,
-        map,
-    };
-    let rows: Vec<(usize, Vec<f32>)> = target
-        .frames
-        .iter()
-        .enumerate()
-        .filter_map(|(i, &f)| {
-            let x = geo.inputs(f, Side::Target)?;
-            Some((
-                i,
-                x.iter()
-                    .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
-                    .collect(),
-            ))
-        })
-        .collect();
-    let preds = net.predict(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>())?;
-    let mut out: Estimates = vec![None; target.frames.len()];
-    for ((i, _), p) in rows.iter().zip(preds) {
-        out[*i] = geo.to_world(
-            target.frames[*i],
-            Side::Target,
-            Vector3::new(p[0], p[1], p[2]),
-        );
+    let mut out = Vec::with_capacity(targets.len());
+    for part in targets {
+        let geo = Geometry {
+            rec: part.rec,
+            poses: part.poses,
+            map,
+        };
+        // This block's axes turned onto the reference block's, where the network lives.
+        let turn = turn_between(part.poses, target.poses, map.frame_body);
+        let rows: Vec<(usize, Vec<f32>)> = part
+            .frames
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &f)| {
+                let x = geo.inputs(f, Side::Target)?;
+                Some((
+                    i,
+                    x.iter()
+                        .flat_map(|v| {
+                            let v = turn? * v;
+                            Some([v.x as f32, v.y as f32, v.z as f32])
+                        })
+                        .flatten()
+                        .collect::<Vec<f32>>(),
+                ))
+            })
+            .filter(|(_, x)| x.len() == 3 * map.inputs.len())
+            .collect();
+        let preds = net.predict(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>())?;
+        let mut est: Estimates = vec![None; part.frames.len()];
+        if let Some(turn) = turn {
+            for ((i, _), p) in rows.iter().zip(preds) {
+                est[*i] = geo.to_world(
+                    part.frames[*i],
+                    Side::Target,
+                    turn.inverse() * Vector3::new(p[0], p[1], p[2]),
+                );
+            }
+        }
+        out.push(est);
     }
     Ok((
         out,
@@ -876,7 +984,9 @@ pub fn correct_learned_study(
         })
     };
     for (si, blocks) in subjects.iter().enumerate() {
-        let (mut recs, mut rs) = correct_learned(blocks, model, save_as(si).as_deref())?;
+        // The maps this subject learns from other people (its target dead in every block, and
+        // seen in some other subject); the others mirror from its own other side.
+        let mut from_others: Vec<(&MirrorMap, Vec<&Recording>)> = Vec::new();
         if model.params.learned.from_other_subjects {
             for map in &model.mirrors {
                 let target = map.target.1;
@@ -892,52 +1002,58 @@ pub fn correct_learned_study(
                     .filter(|(j, d)| *j != si && seen_in(d, target))
                     .flat_map(|(_, d)| d.iter())
                     .collect();
-                if !dead_everywhere || donors.is_empty() {
-                    continue;
+                if dead_everywhere && !donors.is_empty() {
+                    from_others.push((map, donors));
                 }
-                let donors = Donors::new(donors, model);
-                // Replace the mirrored fills of this map by the learned-from-others ones.
-                rs.retain(|r| r.map != map.name);
-                let mut report: Option<LearnedReport> = None;
-                for (bi, block) in blocks.iter().enumerate() {
-                    let poses = all_body_poses(block, model);
-                    let frames: Vec<usize> = (0..block.frames())
-                        .filter(|&f| !block.is_valid(f, target))
-                        .collect();
-                    let part = Part {
-                        rec: block,
-                        poses: &poses,
-                        train: &[],
-                        calibrate: &[],
-                        frames: &frames,
-                    };
-                    let (est, mut r) = recover_from_donors(&part, &donors, map, model, 1)?;
-                    let mut rec = recs[bi].clone();
-                    for (&f, p) in frames.iter().zip(est) {
-                        match p {
-                            Some(p) => {
-                                rec.set(
-                                    f,
-                                    target,
-                                    [p.x as f32, p.y as f32, p.z as f32],
-                                    Provenance::filled(Stage::Learned),
-                                );
-                                r.filled += 1;
-                            }
-                            None => rec.set_missing(f, target),
-                        }
-                    }
-                    recs[bi] = rec;
-                    report = Some(match report.take() {
-                        None => r,
-                        Some(mut acc) => {
-                            acc.filled += r.filled;
-                            acc
-                        }
-                    });
-                }
-                rs.extend(report);
             }
+        }
+        let mut own = model.clone();
+        own.mirrors
+            .retain(|m| !from_others.iter().any(|(o, _)| o.name == m.name));
+        let (mut recs, mut rs) = correct_learned(blocks, &own, save_as(si).as_deref())?;
+        for (map, donors) in from_others {
+            let target = map.target.1;
+            let donors = Donors::new(donors, model);
+            let poses: Vec<Vec<BodyPoses>> =
+                blocks.iter().map(|b| all_body_poses(b, model)).collect();
+            let frames: Vec<Vec<usize>> = blocks
+                .iter()
+                .map(|b| {
+                    (0..b.frames())
+                        .filter(|&f| !b.is_valid(f, target))
+                        .collect()
+                })
+                .collect();
+            let parts: Vec<Part> = blocks
+                .iter()
+                .zip(&poses)
+                .zip(&frames)
+                .map(|((rec, poses), frames)| Part {
+                    rec,
+                    poses,
+                    train: &[],
+                    calibrate: &[],
+                    frames,
+                })
+                .collect();
+            let (est, mut report) = recover_parts_from_donors(&parts, &donors, map, model, 1)?;
+            for ((rec, fs), est) in recs.iter_mut().zip(&frames).zip(est) {
+                for (&f, p) in fs.iter().zip(est) {
+                    match p {
+                        Some(p) => {
+                            rec.set(
+                                f,
+                                target,
+                                [p.x as f32, p.y as f32, p.z as f32],
+                                Provenance::filled(Stage::Learned),
+                            );
+                            report.filled += 1;
+                        }
+                        None => rec.set_missing(f, target),
+                    }
+                }
+            }
+            rs.push(report);
         }
         out.push(recs);
         reports.push(rs);
@@ -990,6 +1106,38 @@ mod tests {
             r.training_s
         );
         assert!(med < 40.0, "median {med:.1} mm");
+    }
+
+    #[test]
+    fn training_is_reproducible_for_a_seed() {
+        let demo = generate(&DemoConfig {
+            seconds: 30.0,
+            seed: 8,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let poses = all_body_poses(&demo.truth, &model);
+        let all: Vec<usize> = (0..demo.truth.frames()).collect();
+        let run = |seed| {
+            recover(
+                &demo.truth,
+                &poses,
+                &model.mirrors[0],
+                &model,
+                Recovery::Mirrored,
+                &all,
+                &[],
+                &all[..10],
+                seed,
+            )
+            .unwrap()
+            .2
+        };
+        let rows = vec![vec![10.0f32; 12], vec![-50.0f32; 12], vec![120.0f32; 12]];
+        let (a, b, c) = (run(1), run(1), run(2));
+        assert_eq!(a.predict(&rows).unwrap(), b.predict(&rows).unwrap());
+        assert_eq!(a.epochs, b.epochs);
+        assert_ne!(a.predict(&rows).unwrap(), c.predict(&rows).unwrap());
     }
 
     #[test]

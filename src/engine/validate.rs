@@ -207,6 +207,8 @@ pub struct Row {
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct Validation {
     pub rows: Vec<Row>,
+    /// What was asked for but could not be measured, and why.
+    pub skipped: Vec<String>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -280,6 +282,7 @@ fn validate_learned(
     model: &MarkerModel,
     methods: &[Method],
     seed: u64,
+    skipped: &mut Vec<String>,
 ) -> Vec<Row> {
     use super::learned::{Recovery, recover};
     let mut rows = Vec::new();
@@ -290,7 +293,13 @@ fn validate_learned(
             .filter(|&f| rec.provenance(f, target).is_measured())
             .collect();
         if measured.len() < n / 2 {
-            continue; // No truth to compare with.
+            skipped.push(format!(
+                "{}: {} is measured in {} of {n} frames (less than half): no truth to compare with",
+                map.name,
+                model.label(target),
+                measured.len()
+            ));
+            continue;
         }
         for &method in methods {
             // (training frames, calibration frames, frames hidden and scored) per fold.
@@ -747,8 +756,8 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
         )
     });
     if !learned.is_empty() {
-        out.rows
-            .extend(validate_learned(rec, model, &learned, opts.seed));
+        let rows = validate_learned(rec, model, &learned, opts.seed, &mut out.skipped);
+        out.rows.extend(rows);
     }
     out
 }

@@ -208,6 +208,9 @@ pub struct LearnedParams {
     /// subjects' intact target side (scaled to its size) instead of mirroring its own other
     /// side. Off by default: across labs and people it measured worse (README).
     pub from_other_subjects: bool,
+    /// Networks trained from different seeds whose predictions are averaged (1-16): on the
+    /// real trials one network's median error varied by up to a factor of two with its seed.
+    pub ensemble: usize,
 }
 
 impl Default for LearnedParams {
@@ -215,6 +218,7 @@ impl Default for LearnedParams {
         LearnedParams {
             keep_percentile: 90.0,
             from_other_subjects: false,
+            ensemble: 3,
         }
     }
 }
@@ -299,6 +303,9 @@ impl Params {
             return bad("posture.exclude_window_s", "must be >= 0".into());
         }
         percentile("learned.keep_percentile", self.learned.keep_percentile)?;
+        if !(1..=16).contains(&self.learned.ensemble) {
+            return bad("learned.ensemble", "must be 1 to 16 networks".into());
+        }
         Ok(())
     }
 }
