@@ -13,3 +13,4 @@ pub mod engine;
 pub mod io;
 pub mod model;
 pub mod pipeline;
+pub mod render;

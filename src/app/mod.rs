@@ -1,25 +1,34 @@
 //! The egui desktop application.
 //!
-//! This app is a first window: it opens the built-in demo (or the given files, loaded
-//! off the UI thread), shows the recording's summary and a simple orthographic marker view
-//! painted with egui, and plays it back. The wgpu 3D viewport, the timeline with coverage
-//! strip and the stage panels replace the marker view in later work.
-//!
-//! Structure as in rerun: time state ([`TimeControl`]) lives outside the panels, and every
-//! user action is a [`Command`] queued during the frame and handled once at its end.
+//! Structure as in rerun: time state ([`TimeControl`]) lives outside the timeline widget,
+//! every user action is a [`Command`] queued during the frame and handled once at its end,
+//! the 3D scene is drawn by `crate::render` (which knows nothing of egui), and every
+//! algorithm is the engine's: the app loads, runs stages in a background [`jobs::Job`], and
+//! shows what they did.
 
-mod view;
+mod document;
+mod jobs;
+mod panels;
+pub mod time;
+mod timeline;
+mod viewport;
+
+pub use document::{Document, Step};
+pub use time::TimeControl;
 
 use crate::demo::{DemoConfig, generate};
-use crate::io::{self, LoadOptions, Opened};
-use crate::model::stats::{dead_markers, missing_fraction};
-use crate::model::{MarkerIndex, MarkerModel};
+use crate::io::{self, LoadOptions, SaveOptions};
+use crate::model::{MarkerIndex, MarkerModel, Params};
+use crate::pipeline::{self, CorrectionStage};
+use crate::render::OrbitCamera;
+use crate::render::scene::{self, Layer, SceneOptions};
 use eframe::egui;
+use jobs::{Job, Poll};
 use std::path::PathBuf;
 use std::sync::mpsc;
 
 /// Seconds of demo recording the app opens with.
-const DEMO_SECONDS: f64 = 60.0;
+pub const DEMO_SECONDS: f64 = 60.0;
 
 /// Opens the app window; returns when it is closed.
 pub fn run(files: Vec<PathBuf>) -> anyhow::Result<()> {
@@ -27,58 +36,27 @@ pub fn run(files: Vec<PathBuf>) -> anyhow::Result<()> {
         renderer: eframe::Renderer::Wgpu,
         viewport: egui::ViewportBuilder::default()
             .with_title("mocapfix")
-            .with_inner_size([1280.0, 800.0]),
+            .with_inner_size([1280.0, 800.0])
+            .with_drag_and_drop(true),
         ..Default::default()
     };
     eframe::run_native(
         "mocapfix",
         options,
-        Box::new(move |_cc| Ok(Box::new(MocapApp::new(files)))),
+        Box::new(move |cc| Ok(Box::new(MocapApp::new(cc, files)))),
     )
     .map_err(|e| anyhow::anyhow!("could not open the app window: {e}"))
 }
 
-/// Playback position and speed.
-#[derive(Clone, Debug, PartialEq)]
-pub struct TimeControl {
-    pub frame: usize,
-    pub playing: bool,
-    pub speed: f64,
-    /// Fractional frames carried between UI frames while playing.
-    carry: f64,
-}
-
-impl Default for TimeControl {
-    fn default() -> Self {
-        TimeControl {
-            frame: 0,
-            playing: true,
-            speed: 1.0,
-            carry: 0.0,
-        }
-    }
-}
-
-impl TimeControl {
-    /// Advances playback by `dt_s` of wall time, looping at the end.
-    pub fn tick(&mut self, dt_s: f64, rate_hz: f64, frames: usize) {
-        if !self.playing || frames == 0 {
-            return;
-        }
-        self.carry += dt_s * self.speed * rate_hz;
-        let whole = self.carry.floor();
-        self.carry -= whole;
-        self.frame = (self.frame + whole as usize) % frames;
-    }
-
-    pub fn step(&mut self, delta: i64, frames: usize) {
-        if frames == 0 {
-            return;
-        }
-        let f = (self.frame as i64 + delta).clamp(0, frames as i64 - 1);
-        self.frame = f as usize;
-        self.carry = 0.0;
-    }
+/// How the viewport shows the two compared steps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum ViewMode {
+    /// The `after` step alone.
+    After,
+    /// `after` drawn over a ghost of `before`.
+    Overlay,
+    /// `before` left, `after` right, one camera.
+    Split,
 }
 
 /// Everything a user can ask for, handled once per frame.
@@ -88,59 +66,183 @@ pub enum Command {
     Step(i64),
     SetFrame(usize),
     SetSpeed(f64),
+    SetLoop(Option<(usize, usize)>),
     OpenDialog,
     Open(Vec<PathBuf>),
     OpenDemo,
+    /// A model marker (0-based), or none.
+    Select(Option<usize>),
+    OrbitCamera(f32, f32),
+    PanCamera(f32, f32),
+    ZoomCamera(f32),
+    ResetCamera,
+    /// The camera follows the person (the centroid of the markers) or stays put.
+    ToggleFollow,
+    SetViewMode(ViewMode),
+    SetCompare(usize, usize),
+    RunStages(Vec<CorrectionStage>),
+    CancelJob,
+    Undo,
+    SetBodyMarkers(usize, Vec<MarkerIndex>),
+    /// While editing a body: a click on a marker adds it to the body or takes it out.
+    SetEditingBody(Option<usize>),
+    SetParams(Box<Params>),
+    LoadModelDialog,
+    SaveModelDialog,
+    LoadModel(PathBuf),
+    SaveModel(PathBuf),
+    StoreCorrected,
+    ExportDialog,
+    Export(PathBuf),
+    ToggleHelp,
+    DismissNotifications,
 }
 
-enum Loading {
-    Idle,
-    Busy(String, mpsc::Receiver<Result<Opened, String>>),
+/// What the background job will give.
+enum Work {
+    Load(Job<Document>),
+    Stages(Job<Vec<Step>>),
+}
+
+/// A message in the notification area.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Notification {
+    pub text: String,
+    pub error: bool,
+}
+
+/// What is remembered between runs (eframe persistence).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct Settings {
+    pub recent: Vec<PathBuf>,
+    pub view_mode: ViewMode,
+    pub speed: f64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            recent: Vec::new(),
+            view_mode: ViewMode::Overlay,
+            speed: 1.0,
+        }
+    }
 }
 
 pub struct MocapApp {
-    opened: Option<Opened>,
-    time: TimeControl,
-    view: view::ViewState,
-    loading: Loading,
-    dialog: Option<mpsc::Receiver<Vec<PathBuf>>>,
-    notifications: Vec<String>,
+    pub doc: Option<Document>,
+    pub time: TimeControl,
+    pub camera: OrbitCamera,
+    pub follow: bool,
+    pub selected: Option<MarkerIndex>,
+    pub settings: Settings,
+    pub notifications: Vec<Notification>,
+    work: Option<Work>,
+    dialog: Option<(DialogKind, mpsc::Receiver<Option<PathBuf>>)>,
     commands: Vec<Command>,
+    panels: panels::PanelState,
+    timeline: timeline::TimelineState,
+    gpu: bool,
+    show_help: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum DialogKind {
+    Open,
+    LoadModel,
+    SaveModel,
+    Export,
 }
 
 impl MocapApp {
-    pub fn new(files: Vec<PathBuf>) -> Self {
+    pub fn new(cc: &eframe::CreationContext<'_>, files: Vec<PathBuf>) -> Self {
+        let gpu = viewport::install_renderer(cc);
+        let settings: Settings = cc
+            .storage
+            .and_then(|s| eframe::get_value(s, eframe::APP_KEY))
+            .unwrap_or_default();
         let mut app = MocapApp {
-            opened: None,
-            time: TimeControl::default(),
-            view: view::ViewState::default(),
-            loading: Loading::Idle,
-            dialog: None,
+            doc: None,
+            time: TimeControl::at_speed(settings.speed),
+            camera: OrbitCamera::default(),
+            follow: true,
+            selected: None,
+            settings,
             notifications: Vec::new(),
+            work: None,
+            dialog: None,
             commands: Vec::new(),
+            panels: panels::PanelState::default(),
+            timeline: timeline::TimelineState::default(),
+            gpu,
+            show_help: false,
         };
-        if files.is_empty() {
-            app.commands.push(Command::OpenDemo);
-        } else {
-            app.commands.push(Command::Open(files));
+        if !gpu {
+            app.notify_error("no wgpu renderer: the 3D view is off".into());
         }
+        app.commands.push(if files.is_empty() {
+            Command::OpenDemo
+        } else {
+            Command::Open(files)
+        });
         app
     }
 
-    fn start_loading(
-        &mut self,
-        label: String,
-        job: impl FnOnce() -> Result<Opened, String> + Send + 'static,
-    ) {
+    /// Whether a job (loading or a stage run) is under way.
+    pub fn busy(&self) -> bool {
+        self.work.is_some()
+    }
+
+    /// Queues a command as a click would (tests drive the app this way too).
+    pub fn push(&mut self, cmd: Command) {
+        self.commands.push(cmd);
+    }
+
+    fn notify(&mut self, text: String) {
+        self.notifications.push(Notification { text, error: false });
+    }
+
+    fn notify_error(&mut self, text: String) {
+        self.notifications.push(Notification { text, error: true });
+    }
+
+    fn frames(&self) -> usize {
+        self.doc.as_ref().map_or(0, |d| d.latest().rec.frames())
+    }
+
+    fn open_dialog(&mut self, kind: DialogKind) {
         let (tx, rx) = mpsc::channel();
         std::thread::spawn(move || {
-            let _ = tx.send(job());
+            let d = rfd::AsyncFileDialog::new();
+            let picked = match kind {
+                DialogKind::Open => pollster::block_on(
+                    d.add_filter("motion capture", &["set", "c3d", "trc", "csv", "tsv"])
+                        .pick_file(),
+                ),
+                DialogKind::LoadModel => {
+                    pollster::block_on(d.add_filter("marker model", &["toml"]).pick_file())
+                }
+                DialogKind::SaveModel => pollster::block_on(
+                    d.add_filter("marker model", &["toml"])
+                        .set_file_name("model.toml")
+                        .save_file(),
+                ),
+                DialogKind::Export => pollster::block_on(
+                    d.add_filter("C3D", &["c3d"])
+                        .add_filter("CSV", &["csv"])
+                        .add_filter("TRC", &["trc"])
+                        .set_file_name("corrected.c3d")
+                        .save_file(),
+                ),
+            };
+            let _ = tx.send(picked.map(|f| f.path().to_owned()));
         });
-        self.loading = Loading::Busy(label, rx);
+        self.dialog = Some((kind, rx));
     }
 
     fn handle(&mut self, cmd: Command) {
-        let frames = self.opened.as_ref().map_or(0, |o| o.recording.frames());
+        let frames = self.frames();
         match cmd {
             Command::TogglePlay => self.time.playing = !self.time.playing,
             Command::Step(d) => {
@@ -148,89 +250,403 @@ impl MocapApp {
                 self.time.step(d, frames);
             }
             Command::SetFrame(f) => self.time.frame = f.min(frames.saturating_sub(1)),
-            Command::SetSpeed(s) => self.time.speed = s.clamp(0.1, 4.0),
-            Command::OpenDemo => self.start_loading("demo recording".into(), || {
-                let demo = generate(&DemoConfig {
-                    seconds: DEMO_SECONDS,
-                    ..DemoConfig::default()
-                });
-                io::bind(demo.recording, Some(MarkerModel::audiomaze32()))
-                    .map_err(|e| e.to_string())
-            }),
+            Command::SetSpeed(s) => {
+                self.time.set_speed(s);
+                self.settings.speed = self.time.speed;
+            }
+            Command::SetLoop(r) => self.time.loop_range = r,
+            Command::OpenDemo => {
+                self.work = Some(Work::Load(Job::spawn("demo recording", |p| {
+                    p.set(0.1, "generating");
+                    let demo = generate(&DemoConfig {
+                        seconds: DEMO_SECONDS,
+                        ..DemoConfig::default()
+                    });
+                    let model = MarkerModel::audiomaze32();
+                    let opened =
+                        io::bind(demo.recording, Some(model.clone())).map_err(|e| e.to_string())?;
+                    p.set(0.6, "preparing views");
+                    Ok(Document::new(None, None, model, opened.recording))
+                })));
+            }
             Command::Open(files) => {
                 if files.len() > 1 {
-                    self.notifications.push(format!(
-                        "{} files given; this version shows the first",
-                        files.len()
+                    self.notify(format!(
+                        "{} files given; this version opens one at a time: {}",
+                        files.len(),
+                        files[0].display()
                     ));
                 }
                 if let Some(path) = files.into_iter().next() {
+                    self.settings.recent.retain(|p| p != &path);
+                    self.settings.recent.insert(0, path.clone());
+                    self.settings.recent.truncate(8);
                     let label = path.display().to_string();
-                    self.start_loading(label, move || {
-                        io::open(&path, &LoadOptions::default(), None).map_err(|e| e.to_string())
-                    });
+                    self.work = Some(Work::Load(Job::spawn(label, move |p| {
+                        p.set(0.1, "reading");
+                        let (block, model) =
+                            pipeline::load_block_with(&path, &LoadOptions::default(), None)
+                                .map_err(|e| e.to_string())?;
+                        p.set(0.6, "preparing views");
+                        let rec = block.recording.clone();
+                        Ok(Document::new(Some(path), Some(block), model, rec))
+                    })));
                 }
             }
-            Command::OpenDialog => {
-                let (tx, rx) = mpsc::channel();
-                std::thread::spawn(move || {
-                    let picked = pollster::block_on(
-                        rfd::AsyncFileDialog::new()
-                            .add_filter("motion capture", &["set", "c3d", "trc", "csv", "tsv"])
-                            .pick_file(),
-                    );
-                    let _ = tx.send(
-                        picked
-                            .map(|f| vec![f.path().to_owned()])
-                            .unwrap_or_default(),
-                    );
-                });
-                self.dialog = Some(rx);
+            Command::OpenDialog => self.open_dialog(DialogKind::Open),
+            Command::LoadModelDialog => self.open_dialog(DialogKind::LoadModel),
+            Command::SaveModelDialog => self.open_dialog(DialogKind::SaveModel),
+            Command::ExportDialog => self.open_dialog(DialogKind::Export),
+            Command::Select(m) => {
+                let m = m.map(MarkerIndex);
+                if let (Some(bi), Some(mk), Some(doc)) =
+                    (self.panels.editing_body, m, self.doc.as_ref())
+                    && let Some(body) = doc.model.rigid_bodies.get(bi)
+                {
+                    let mut markers = body.markers.clone();
+                    match markers.iter().position(|&x| x == mk) {
+                        Some(i) => {
+                            markers.remove(i);
+                        }
+                        None => markers.push(mk),
+                    }
+                    self.commands.push(Command::SetBodyMarkers(bi, markers));
+                }
+                self.selected = m;
+            }
+            Command::OrbitCamera(dy, dp) => self.camera.orbit(dy, dp),
+            Command::PanCamera(dx, dy) => {
+                self.follow = false;
+                self.camera.pan(dx, dy);
+            }
+            Command::ToggleFollow => {
+                self.follow = !self.follow;
+                self.reset_camera();
+            }
+            Command::ZoomCamera(f) => self.camera.zoom(f),
+            Command::ResetCamera => self.reset_camera(),
+            Command::SetViewMode(v) => self.settings.view_mode = v,
+            Command::SetCompare(a, b) => {
+                if let Some(doc) = &mut self.doc {
+                    let last = doc.history.len() - 1;
+                    doc.before = a.min(last);
+                    doc.after = b.min(last);
+                }
+            }
+            Command::RunStages(stages) => self.run_stages(stages),
+            Command::CancelJob => {
+                if let Some(w) = self.work.take() {
+                    let label = match &w {
+                        Work::Load(j) => {
+                            j.progress.cancel();
+                            j.label.clone()
+                        }
+                        Work::Stages(j) => {
+                            j.progress.cancel();
+                            j.label.clone()
+                        }
+                    };
+                    self.notify(format!("cancelled: {label}"));
+                }
+            }
+            Command::Undo => {
+                if let Some(doc) = &mut self.doc
+                    && let Some(label) = doc.undo()
+                {
+                    self.notify(format!("undone: {label}"));
+                }
+            }
+            Command::SetBodyMarkers(bi, markers) => self.set_body_markers(bi, markers),
+            Command::SetEditingBody(b) => self.panels.editing_body = b,
+            Command::SetParams(p) => {
+                if let Some(doc) = &mut self.doc {
+                    let mut candidate = doc.model.clone();
+                    candidate.params = *p;
+                    match MarkerModel::from_toml(&candidate.to_toml()) {
+                        Ok(m) => {
+                            doc.model = m;
+                            self.panels.params_error = None;
+                        }
+                        Err(e) => self.panels.params_error = Some(e.to_string()),
+                    }
+                }
+            }
+            Command::LoadModel(path) => match std::fs::read_to_string(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|t| MarkerModel::from_toml(&t).map_err(|e| e.to_string()))
+            {
+                Ok(m) => {
+                    let markers = self.doc.as_ref().map(|d| d.latest().rec.markers());
+                    match (markers, &mut self.doc) {
+                        (Some(n), Some(doc)) if n == m.marker_count => {
+                            doc.model = m;
+                            self.panels.reset_texts();
+                            self.notify(format!("model loaded from {}", path.display()));
+                        }
+                        (Some(n), _) => self.notify_error(format!(
+                            "{}: the model has {} markers, the recording {n}",
+                            path.display(),
+                            m.marker_count
+                        )),
+                        _ => {}
+                    }
+                }
+                Err(e) => self.notify_error(format!("{}: {e}", path.display())),
+            },
+            Command::SaveModel(path) => {
+                if let Some(doc) = &self.doc {
+                    let text = doc.model.to_toml();
+                    match write_atomic(&path, text.as_bytes()) {
+                        Ok(()) => self.notify(format!("model saved to {}", path.display())),
+                        Err(e) => self.notify_error(format!("{}: {e}", path.display())),
+                    }
+                }
+            }
+            Command::StoreCorrected => self.store_corrected(),
+            Command::Export(path) => {
+                if let Some(doc) = &self.doc {
+                    let step = &doc.history[doc.after];
+                    let opts = SaveOptions {
+                        units: step.rec.source.units,
+                        backup: true,
+                    };
+                    match io::save(&step.rec, &path, &opts) {
+                        Ok(()) => {
+                            self.notify(format!("{} written to {}", step.label, path.display()))
+                        }
+                        Err(e) => self.notify_error(e.to_string()),
+                    }
+                }
+            }
+            Command::ToggleHelp => self.show_help = !self.show_help,
+            Command::DismissNotifications => self.notifications.clear(),
+        }
+    }
+
+    fn reset_camera(&mut self) {
+        self.camera = match (
+            self.follow,
+            self.person_centre(),
+            self.doc.as_ref().and_then(|d| d.room_mm),
+        ) {
+            (true, Some(c), _) => OrbitCamera {
+                target_mm: c,
+                ..OrbitCamera::default()
+            },
+            (_, _, Some((lo, hi))) => OrbitCamera::framing(lo, hi),
+            _ => OrbitCamera::default(),
+        };
+    }
+
+    /// The centroid of the shown markers in this frame (z-up, mm).
+    fn person_centre(&self) -> Option<glam::Vec3> {
+        let doc = self.doc.as_ref()?;
+        let rec = &doc.history[doc.after].rec;
+        let f = self.time.frame.min(rec.frames().checked_sub(1)?);
+        let ps: Vec<glam::Vec3> = (0..rec.markers())
+            .filter_map(|m| rec.position_mm(f, MarkerIndex(m)))
+            .map(|p| scene::to_z_up(p, doc.up))
+            .collect();
+        (!ps.is_empty()).then(|| ps.iter().copied().sum::<glam::Vec3>() / ps.len() as f32)
+    }
+
+    fn set_body_markers(&mut self, bi: usize, markers: Vec<MarkerIndex>) {
+        let Some(doc) = &mut self.doc else { return };
+        let mut candidate = doc.model.clone();
+        let Some(body) = candidate.rigid_bodies.get_mut(bi) else {
+            return;
+        };
+        body.markers = markers;
+        match MarkerModel::from_toml(&candidate.to_toml()) {
+            Ok(m) => {
+                doc.model = m;
+                self.panels.body_errors.remove(&bi);
+                self.panels.reset_texts();
+            }
+            Err(e) => {
+                self.panels.body_errors.insert(bi, e.to_string());
             }
         }
     }
 
-    fn poll_background(&mut self) {
-        if let Loading::Busy(_, rx) = &self.loading {
-            match rx.try_recv() {
-                Ok(Ok(opened)) => {
-                    self.opened = Some(opened);
-                    self.time = TimeControl::default();
-                    self.view = view::ViewState::default();
-                    self.loading = Loading::Idle;
-                }
-                Ok(Err(e)) => {
-                    self.notifications.push(e);
-                    self.loading = Loading::Idle;
-                }
-                Err(mpsc::TryRecvError::Empty) => {}
-                Err(mpsc::TryRecvError::Disconnected) => {
-                    self.notifications
-                        .push("loading stopped unexpectedly".into());
-                    self.loading = Loading::Idle;
-                }
-            }
+    fn run_stages(&mut self, stages: Vec<CorrectionStage>) {
+        if self.work.is_some() {
+            self.notify("a job is running; wait for it or cancel it".into());
+            return;
         }
-        if let Some(rx) = &self.dialog
-            && let Ok(files) = rx.try_recv()
+        let Some(doc) = &self.doc else { return };
+        let start = doc.latest().rec.clone();
+        let model = doc.model.clone();
+        let label = match stages.as_slice() {
+            [one] => format!("stage {}", one.name()),
+            _ => "all stages".into(),
+        };
+        self.work = Some(Work::Stages(Job::spawn(label, move |p| {
+            let mut rec = (*start).clone();
+            let mut steps = Vec::new();
+            for (i, &stage) in stages.iter().enumerate() {
+                if p.is_cancelled() {
+                    return Err("cancelled".into());
+                }
+                p.set(i as f64 / stages.len() as f64, stage.name());
+                let t = std::time::Instant::now();
+                let mut subjects = vec![vec![rec]];
+                let report = pipeline::run_stages(&mut subjects, &model, &[stage], None)
+                    .map_err(|e| format!("{}: {e}", stage.name()))?;
+                rec = subjects.remove(0).remove(0);
+                steps.push(Step::new(
+                    stage.name().to_owned(),
+                    Some(stage),
+                    rec.clone(),
+                    Some(report),
+                    t.elapsed().as_secs_f64(),
+                ));
+            }
+            p.set(1.0, "done");
+            Ok(steps)
+        })));
+    }
+
+    fn store_corrected(&mut self) {
+        let Some(doc) = &mut self.doc else { return };
+        if doc.history.len() < 2 {
+            self.notifications.push(Notification {
+                text: "nothing to store: run a stage first".into(),
+                error: true,
+            });
+            return;
+        }
+        let Some(block) = doc.block.as_mut() else {
+            self.notifications.push(Notification {
+                text: "the demo has no file to store into: use Export…".into(),
+                error: true,
+            });
+            return;
+        };
+        let step = &doc.history[doc.history.len() - 1];
+        let stages: Vec<String> = doc
+            .history
+            .iter()
+            .filter_map(|s| s.stage.map(|st| st.name().to_owned()))
+            .collect();
+        let info = io::eeglab::CorrectionInfo {
+            model_toml: doc.model.to_toml(),
+            params_toml: doc.model.params.to_toml(),
+            stages,
+        };
+        let text = match pipeline::store_block(
+            block,
+            &step.rec,
+            &pipeline::Output::InPlace,
+            &info,
+            true,
+        ) {
+            Ok((path, note)) => Notification {
+                text: format!(
+                    "stored into {} (backup kept){}",
+                    path.display(),
+                    note.map(|n| format!("; {n}")).unwrap_or_default()
+                ),
+                error: false,
+            },
+            Err(e) => Notification {
+                text: e.to_string(),
+                error: true,
+            },
+        };
+        self.notifications.push(text);
+    }
+
+    fn poll_background(&mut self) {
+        match self.work.as_ref() {
+            Some(Work::Load(job)) => match job.poll() {
+                Poll::Running => {}
+                Poll::Done(r) => {
+                    self.work = None;
+                    match r {
+                        Ok(doc) => {
+                            self.doc = Some(doc);
+                            self.time = TimeControl::at_speed(self.settings.speed);
+                            self.selected = None;
+                            self.panels = panels::PanelState::default();
+                            self.reset_camera();
+                        }
+                        Err(e) => self.notify_error(e),
+                    }
+                }
+            },
+            Some(Work::Stages(job)) => match job.poll() {
+                Poll::Running => {}
+                Poll::Done(r) => {
+                    self.work = None;
+                    match r {
+                        Ok(steps) => {
+                            let summary: Vec<String> = steps
+                                .iter()
+                                .map(|s| format!("{} {:.1} s", s.label, s.seconds))
+                                .collect();
+                            if let Some(doc) = &mut self.doc {
+                                doc.push(steps);
+                            }
+                            self.notify(format!("ran {}", summary.join(", ")));
+                        }
+                        Err(e) => self.notify_error(e),
+                    }
+                }
+            },
+            None => {}
+        }
+        if let Some((kind, rx)) = &self.dialog
+            && let Ok(picked) = rx.try_recv()
         {
+            let kind = *kind;
             self.dialog = None;
-            if !files.is_empty() {
-                self.commands.push(Command::Open(files));
+            if let Some(path) = picked {
+                self.commands.push(match kind {
+                    DialogKind::Open => Command::Open(vec![path]),
+                    DialogKind::LoadModel => Command::LoadModel(path),
+                    DialogKind::SaveModel => Command::SaveModel(path),
+                    DialogKind::Export => Command::Export(path),
+                });
             }
         }
     }
 
     fn keyboard(&mut self, ctx: &egui::Context) {
+        if ctx.egui_wants_keyboard_input() {
+            return;
+        }
         ctx.input(|i| {
-            if i.key_pressed(egui::Key::Space) {
-                self.commands.push(Command::TogglePlay);
+            let shift = i.modifiers.shift;
+            for (key, cmd) in [
+                (egui::Key::Space, Command::TogglePlay),
+                (
+                    egui::Key::ArrowRight,
+                    Command::Step(if shift { 10 } else { 1 }),
+                ),
+                (
+                    egui::Key::ArrowLeft,
+                    Command::Step(if shift { -10 } else { -1 }),
+                ),
+                (egui::Key::Home, Command::SetFrame(0)),
+                (egui::Key::End, Command::SetFrame(usize::MAX)),
+                (egui::Key::R, Command::ResetCamera),
+                (egui::Key::F, Command::ToggleFollow),
+                (egui::Key::F1, Command::ToggleHelp),
+                (egui::Key::Num1, Command::SetViewMode(ViewMode::After)),
+                (egui::Key::Num2, Command::SetViewMode(ViewMode::Overlay)),
+                (egui::Key::Num3, Command::SetViewMode(ViewMode::Split)),
+                (egui::Key::Escape, Command::Select(None)),
+            ] {
+                if i.key_pressed(key) {
+                    self.commands.push(cmd);
+                }
             }
-            if i.key_pressed(egui::Key::ArrowRight) {
-                self.commands.push(Command::Step(1));
+            if i.modifiers.command && i.key_pressed(egui::Key::Z) {
+                self.commands.push(Command::Undo);
             }
-            if i.key_pressed(egui::Key::ArrowLeft) {
-                self.commands.push(Command::Step(-1));
+            if i.modifiers.command && i.key_pressed(egui::Key::O) {
+                self.commands.push(Command::OpenDialog);
             }
         });
         let dropped: Vec<PathBuf> = ctx.input(|i| {
@@ -247,132 +663,275 @@ impl MocapApp {
     }
 
     fn top_bar_ui(&mut self, ui: &mut egui::Ui) {
-        ui.horizontal(|ui| {
-            if ui.button("Open…").clicked() {
-                self.commands.push(Command::OpenDialog);
-            }
-            if ui
-                .button("Demo")
-                .on_hover_text("Open the built-in demo recording")
-                .clicked()
-            {
-                self.commands.push(Command::OpenDemo);
+        egui::MenuBar::new().ui(ui, |ui| {
+            ui.menu_button("File", |ui| {
+                if ui.button("Open…").clicked() {
+                    self.commands.push(Command::OpenDialog);
+                    ui.close();
+                }
+                if ui.button("Open the demo").clicked() {
+                    self.commands.push(Command::OpenDemo);
+                    ui.close();
+                }
+                ui.menu_button("Recent", |ui| {
+                    if self.settings.recent.is_empty() {
+                        ui.label("none yet");
+                    }
+                    for p in self.settings.recent.clone() {
+                        if ui.button(p.display().to_string()).clicked() {
+                            self.commands.push(Command::Open(vec![p]));
+                            ui.close();
+                        }
+                    }
+                });
+                ui.separator();
+                if ui
+                    .button("Store the correction into the file")
+                    .on_hover_text("A .set gains phaseSpaceCorrected, everything else kept; other formats are rewritten; a .bak is kept")
+                    .clicked()
+                {
+                    self.commands.push(Command::StoreCorrected);
+                    ui.close();
+                }
+                if ui.button("Export…").clicked() {
+                    self.commands.push(Command::ExportDialog);
+                    ui.close();
+                }
+            });
+            ui.menu_button("View", |ui| {
+                for (mode, label) in [
+                    (ViewMode::After, "corrected only (1)"),
+                    (ViewMode::Overlay, "overlay: before ghosted (2)"),
+                    (ViewMode::Split, "side by side (3)"),
+                ] {
+                    if ui.radio(self.settings.view_mode == mode, label).clicked() {
+                        self.commands.push(Command::SetViewMode(mode));
+                        ui.close();
+                    }
+                }
+                ui.separator();
+                if ui.checkbox(&mut self.follow.clone(), "follow the person (F)").clicked() {
+                    self.commands.push(Command::ToggleFollow);
+                    ui.close();
+                }
+                if ui.button("Reset camera (R)").clicked() {
+                    self.commands.push(Command::ResetCamera);
+                    ui.close();
+                }
+            });
+            if ui.button("Help (F1)").clicked() {
+                self.commands.push(Command::ToggleHelp);
             }
             ui.separator();
-            if let Loading::Busy(label, _) = &self.loading {
-                ui.spinner();
-                ui.label(format!("loading {label}"));
-            } else if let Some(o) = &self.opened {
-                let name = o
-                    .recording
-                    .source
-                    .path
-                    .as_ref()
-                    .map(|p| p.display().to_string())
-                    .unwrap_or_else(|| "built-in demo".into());
-                ui.label(name);
+            match &self.work {
+                Some(Work::Load(j)) => {
+                    ui.spinner();
+                    ui.label(format!("loading {}: {}", j.label, j.progress.message()));
+                    if ui.button("Cancel").clicked() {
+                        self.commands.push(Command::CancelJob);
+                    }
+                }
+                Some(Work::Stages(j)) => {
+                    ui.spinner();
+                    ui.add(
+                        egui::ProgressBar::new(j.progress.fraction())
+                            .desired_width(160.0)
+                            .text(format!("{}: {}", j.label, j.progress.message())),
+                    );
+                    if ui.button("Cancel").clicked() {
+                        self.commands.push(Command::CancelJob);
+                    }
+                }
+                None => {
+                    if let Some(d) = &self.doc {
+                        ui.label(d.name());
+                    }
+                }
             }
         });
     }
 
-    fn summary_ui(&self, ui: &mut egui::Ui) {
-        let Some(o) = &self.opened else {
-            ui.label("no recording");
+    fn notifications_ui(&mut self, ui: &mut egui::Ui) {
+        if self.notifications.is_empty() {
             return;
-        };
-        let rec = &o.recording;
-        let all: Vec<MarkerIndex> = (0..rec.markers()).map(MarkerIndex).collect();
-        egui::Grid::new("summary").num_columns(2).show(ui, |ui| {
-            ui.label("frames");
-            ui.label(format!("{} at {} Hz", rec.frames(), rec.rate_hz()));
-            ui.end_row();
-            ui.label("duration");
-            ui.label(format!("{:.1} s", rec.duration_s()));
-            ui.end_row();
-            ui.label("markers");
-            ui.label(rec.markers().to_string());
-            ui.end_row();
-            ui.label("model");
-            ui.label(o.model.as_ref().map_or("none".into(), |m| m.name.clone()));
-            ui.end_row();
-            ui.label("source units");
-            ui.label(rec.source.units.symbol());
-            ui.end_row();
-            ui.label("up axis");
-            ui.label(rec.source.up.map_or("unknown".into(), |u| u.up.to_string()));
-            ui.end_row();
-            ui.label("missing");
-            ui.label(format!("{:.1} %", 100.0 * missing_fraction(rec, &all)));
-            ui.end_row();
-            let dead: Vec<String> = dead_markers(rec).iter().map(|m| m.to_string()).collect();
-            ui.label("dead markers");
-            ui.label(if dead.is_empty() {
-                "none".into()
-            } else {
-                dead.join(", ")
-            });
-            ui.end_row();
+        }
+        ui.horizontal_wrapped(|ui| {
+            if let Some(n) = self.notifications.last() {
+                let colour = if n.error {
+                    egui::Color32::from_rgb(240, 120, 100)
+                } else {
+                    egui::Color32::from_rgb(150, 210, 150)
+                };
+                ui.colored_label(colour, &n.text);
+            }
+            if self.notifications.len() > 1 {
+                ui.label(format!("(+{} earlier)", self.notifications.len() - 1))
+                    .on_hover_text(
+                        self.notifications
+                            .iter()
+                            .map(|n| n.text.as_str())
+                            .collect::<Vec<_>>()
+                            .join("\n"),
+                    );
+            }
+            if ui.small_button("Dismiss").clicked() {
+                self.commands.push(Command::DismissNotifications);
+            }
         });
-        ui.separator();
-        ui.label(format!(
-            "frame {} ({:.3} s)",
-            self.time.frame + 1,
-            self.time.frame as f64 / rec.rate_hz()
-        ));
-        if let Some(model) = &o.model {
-            ui.separator();
-            egui::ScrollArea::vertical().show(ui, |ui| {
-                for (bi, body) in model.rigid_bodies.iter().enumerate() {
-                    let present = body
-                        .markers
-                        .iter()
-                        .filter(|&&m| rec.is_valid(self.time.frame, m))
-                        .count();
-                    ui.horizontal(|ui| {
-                        let (dot, _) =
-                            ui.allocate_exact_size(egui::vec2(12.0, 12.0), egui::Sense::hover());
-                        ui.painter()
-                            .circle_filled(dot.center(), 5.0, view::body_colour(bi));
-                        ui.label(format!(
-                            "{}: {present} of {} markers",
-                            body.name,
-                            body.markers.len()
-                        ));
+    }
+
+    fn help_ui(&mut self, ctx: &egui::Context) {
+        let mut open = self.show_help;
+        egui::Window::new("Keyboard and mouse")
+            .open(&mut open)
+            .resizable(false)
+            .show(ctx, |ui| {
+                egui::Grid::new("help")
+                    .num_columns(2)
+                    .striped(true)
+                    .show(ui, |ui| {
+                        for (k, what) in [
+                            ("Space", "play / pause"),
+                            ("Left / Right", "one frame back / on (Shift: 10)"),
+                            ("Home / End", "first / last frame"),
+                            ("drag", "turn the camera"),
+                            ("Shift+drag, right drag", "pan"),
+                            ("wheel", "zoom"),
+                            ("double-click, R", "reset the camera"),
+                            (
+                                "F",
+                                "follow the person or stay put (panning stops following)",
+                            ),
+                            (
+                                "click a marker",
+                                "select it (or, editing a body, add or remove it)",
+                            ),
+                            ("Esc", "clear the selection"),
+                            ("1 / 2 / 3", "corrected only / overlay / side by side"),
+                            ("Ctrl+Z", "undo the last stage"),
+                            ("Ctrl+O", "open a file"),
+                            ("F1", "this help"),
+                        ] {
+                            ui.monospace(k);
+                            ui.label(what);
+                            ui.end_row();
+                        }
                     });
-                }
             });
+        if open != self.show_help {
+            self.commands.push(Command::ToggleHelp);
         }
     }
 
-    fn timeline_ui(&mut self, ui: &mut egui::Ui) {
-        let frames = self.opened.as_ref().map_or(0, |o| o.recording.frames());
-        ui.horizontal(|ui| {
-            let label = if self.time.playing { "Pause" } else { "Play" };
-            if ui.button(label).clicked() {
-                self.commands.push(Command::TogglePlay);
+    fn central_ui(&mut self, ui: &mut egui::Ui) {
+        let Some(doc) = &self.doc else {
+            ui.centered_and_justified(|ui| {
+                ui.label(if self.busy() {
+                    "loading…"
+                } else {
+                    "open a recording (EEGLAB .set, C3D, TRC, CSV) or drop one here"
+                })
+            });
+            return;
+        };
+        let frame = self.time.frame;
+        let opts = SceneOptions {
+            up: doc.up,
+            room_mm: doc.room_mm,
+            selected: self.selected,
+            ..Default::default()
+        };
+        let (before, after) = (&doc.history[doc.before], &doc.history[doc.after]);
+        let poses_after = doc
+            .fitter
+            .poses(&after.rec, frame.min(after.rec.frames().saturating_sub(1)));
+        let pickable = |rec: &crate::model::Recording| -> Vec<(usize, glam::Vec3)> {
+            (0..rec.markers())
+                .filter_map(|m| {
+                    let p =
+                        rec.position_mm(frame.min(rec.frames().saturating_sub(1)), MarkerIndex(m))?;
+                    Some((m, scene::to_z_up(p, doc.up)))
+                })
+                .collect()
+        };
+        let mut cmds = Vec::new();
+        match self.settings.view_mode {
+            ViewMode::After | ViewMode::Overlay => {
+                let mut layers = Vec::new();
+                if self.settings.view_mode == ViewMode::Overlay && doc.before != doc.after {
+                    layers.push(Layer {
+                        rec: &before.rec,
+                        world_from_body: &[],
+                        ghost: true,
+                    });
+                }
+                layers.push(Layer {
+                    rec: &after.rec,
+                    world_from_body: &poses_after,
+                    ghost: false,
+                });
+                let s = scene::build(&layers, Some(&doc.model), frame, &opts);
+                let title = if layers.len() == 2 {
+                    format!("{} over {} (ghost)", after.label, before.label)
+                } else {
+                    after.label.clone()
+                };
+                cmds.extend(viewport::viewport_ui(
+                    ui,
+                    0,
+                    s,
+                    &self.camera,
+                    &pickable(&after.rec),
+                    Some(&title),
+                    self.gpu,
+                ));
             }
-            let mut speed = self.time.speed;
-            if ui
-                .add(
-                    egui::Slider::new(&mut speed, 0.1..=4.0)
-                        .logarithmic(true)
-                        .text("speed"),
-                )
-                .changed()
-            {
-                self.commands.push(Command::SetSpeed(speed));
+            ViewMode::Split => {
+                let poses_before = doc.fitter.poses(
+                    &before.rec,
+                    frame.min(before.rec.frames().saturating_sub(1)),
+                );
+                let half = egui::vec2((ui.available_width() - 4.0) / 2.0, ui.available_height());
+                ui.horizontal(|ui| {
+                    for (view, step, poses) in
+                        [(1u64, before, &poses_before), (2u64, after, &poses_after)]
+                    {
+                        ui.allocate_ui(half, |ui| {
+                            let layers = [Layer {
+                                rec: &step.rec,
+                                world_from_body: poses,
+                                ghost: false,
+                            }];
+                            let s = scene::build(&layers, Some(&doc.model), frame, &opts);
+                            cmds.extend(viewport::viewport_ui(
+                                ui,
+                                view,
+                                s,
+                                &self.camera,
+                                &pickable(&step.rec),
+                                Some(&step.label),
+                                self.gpu,
+                            ));
+                        });
+                    }
+                });
             }
-            let mut frame = self.time.frame;
-            ui.spacing_mut().slider_width = (ui.available_width() - 20.0).max(100.0);
-            if frames > 0
-                && ui
-                    .add(egui::Slider::new(&mut frame, 0..=frames - 1).show_value(false))
-                    .changed()
-            {
-                self.commands.push(Command::SetFrame(frame));
-            }
-        });
+        }
+        self.commands.extend(cmds);
     }
+}
+
+/// Writes beside the target and renames it into place.
+fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir)?;
+    std::io::Write::write_all(&mut tmp, bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    Ok(())
 }
 
 impl eframe::App for MocapApp {
@@ -381,70 +940,60 @@ impl eframe::App for MocapApp {
         self.poll_background();
         self.keyboard(&ctx);
         let dt = ctx.input(|i| i.stable_dt) as f64;
-        if let Some(o) = &self.opened {
-            self.time
-                .tick(dt, o.recording.rate_hz(), o.recording.frames());
+        if let Some(d) = &self.doc {
+            let rec = &d.latest().rec;
+            self.time.tick(dt.min(0.25), rec.rate_hz(), rec.frames());
+        }
+        if self.follow
+            && let Some(c) = self.person_centre()
+        {
+            self.camera.target_mm = self.camera.target_mm.lerp(c, 0.2);
         }
 
-        egui::Panel::top("top").show(ui, |ui| self.top_bar_ui(ui));
-        egui::Panel::bottom("timeline").show(ui, |ui| self.timeline_ui(ui));
-        egui::Panel::left("summary")
-            .default_size(260.0)
-            .show(ui, |ui| {
-                self.summary_ui(ui);
-                if !self.notifications.is_empty() {
-                    ui.separator();
-                    let mut dismiss = false;
-                    for n in &self.notifications {
-                        ui.colored_label(egui::Color32::from_rgb(230, 120, 90), n);
-                    }
-                    if ui.button("Dismiss").clicked() {
-                        dismiss = true;
-                    }
-                    if dismiss {
-                        self.notifications.clear();
-                    }
-                }
-            });
-        egui::CentralPanel::default().show(ui, |ui| match &self.opened {
-            Some(o) => view::markers_ui(ui, &mut self.view, o, self.time.frame),
-            None => {
-                ui.centered_and_justified(|ui| {
-                    ui.label("open a recording (EEGLAB .set, C3D, TRC, CSV) or drop one here")
-                });
-            }
+        egui::Panel::top("top").show(ui, |ui| {
+            self.top_bar_ui(ui);
+            self.notifications_ui(ui);
         });
+        egui::Panel::bottom("timeline")
+            .resizable(true)
+            .default_size(230.0)
+            .show(ui, |ui| {
+                let cmds = timeline::timeline_ui(
+                    ui,
+                    &mut self.timeline,
+                    &self.time,
+                    self.doc.as_ref(),
+                    self.selected,
+                );
+                self.commands.extend(cmds);
+            });
+        let busy = self.busy();
+        egui::Panel::left("panels")
+            .resizable(true)
+            .default_size(320.0)
+            .show(ui, |ui| {
+                let cmds = panels::panels_ui(
+                    ui,
+                    &mut self.panels,
+                    self.doc.as_ref(),
+                    &self.time,
+                    self.selected,
+                    busy,
+                );
+                self.commands.extend(cmds);
+            });
+        egui::CentralPanel::default().show(ui, |ui| self.central_ui(ui));
+        self.help_ui(&ctx);
 
         for cmd in std::mem::take(&mut self.commands) {
             self.handle(cmd);
         }
-        if self.time.playing || !matches!(self.loading, Loading::Idle) || self.dialog.is_some() {
+        if self.time.playing || self.work.is_some() || self.dialog.is_some() {
             ctx.request_repaint();
         }
     }
-}
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn time_control_plays_loops_and_steps() {
-        let mut t = TimeControl::default();
-        t.tick(0.5, 100.0, 1000);
-        assert_eq!(t.frame, 50);
-        t.speed = 2.0;
-        // 5 s at 2x is 1000 frames: a whole loop brings it back to frame 50.
-        t.tick(5.0, 100.0, 1000);
-        assert_eq!(t.frame, 50);
-        t.tick(0.25, 100.0, 1000);
-        assert_eq!(t.frame, 100);
-        t.step(-100, 1000);
-        assert_eq!(t.frame, 0);
-        t.step(5000, 1000);
-        assert_eq!(t.frame, 999);
-        t.playing = false;
-        t.tick(1.0, 100.0, 1000);
-        assert_eq!(t.frame, 999);
+    fn save(&mut self, storage: &mut dyn eframe::Storage) {
+        eframe::set_value(storage, eframe::APP_KEY, &self.settings);
     }
 }

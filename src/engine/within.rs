@@ -237,6 +237,47 @@ pub fn fit_frame(
     }
 }
 
+/// Every rigid body's template, ready to fit single frames: the viewport's axes triads.
+pub struct BodyFitter {
+    bodies: Vec<(Vec<MarkerIndex>, Template, SpreadTable)>,
+    params: RigidParams,
+}
+
+impl BodyFitter {
+    /// Templates from at most 2000 evenly spaced frames of `rec` (model order).
+    pub fn new(rec: &Recording, model: &MarkerModel) -> BodyFitter {
+        let p = &model.params.rigid;
+        let bodies = model
+            .rigid_bodies
+            .iter()
+            .map(|b| {
+                let t = body_template_from(rec, &b.markers, p, &|_| false, 2000);
+                let s = SpreadTable::new(&t);
+                (b.markers.clone(), t, s)
+            })
+            .collect();
+        BodyFitter {
+            bodies,
+            params: p.clone(),
+        }
+    }
+
+    /// Each body's pose in frame `f` (None where it cannot be fitted).
+    pub fn poses(&self, rec: &Recording, f: usize) -> Vec<Option<Isometry3<f64>>> {
+        self.bodies
+            .iter()
+            .map(
+                |(ms, t, s)| match fit_frame(&observed(rec, ms, f), t, s, &self.params) {
+                    FrameFit::Fitted {
+                        world_from_body, ..
+                    } => Some(world_from_body),
+                    _ => None,
+                },
+            )
+            .collect()
+    }
+}
+
 /// One change to one sample of a body (marker body-local).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Edit {

@@ -118,6 +118,98 @@ pub fn median(values: &mut [f64]) -> Option<f64> {
     Some(values[mid])
 }
 
+/// The state of a marker over a span of frames, worst first: what the coverage strip shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum Coverage {
+    Measured = 0,
+    Filled = 1,
+    /// Removed as an outlier (and not filled again).
+    Outlier = 2,
+    Missing = 3,
+}
+
+/// Coverage reduced to `columns` spans of frames per marker (row-major, marker by marker):
+/// each cell is the worst state of any sample in its span, so a one-frame gap in an hour
+/// still shows. One pass over the provenance array.
+pub fn coverage(rec: &Recording, columns: usize) -> Vec<Coverage> {
+    use super::ProvenanceKind;
+    let (frames, markers) = (rec.frames(), rec.markers());
+    let columns = columns.max(1);
+    let mut out = vec![Coverage::Measured; markers * columns];
+    if frames == 0 {
+        return out;
+    }
+    for f in 0..frames {
+        let c = (f * columns / frames).min(columns - 1);
+        for (m, p) in rec.frame_provenance(f).iter().enumerate() {
+            let state = match p.kind() {
+                ProvenanceKind::Measured => Coverage::Measured,
+                ProvenanceKind::Filled(_) | ProvenanceKind::Replaced(_) => Coverage::Filled,
+                ProvenanceKind::Removed(_) => Coverage::Outlier,
+                ProvenanceKind::Missing => Coverage::Missing,
+            };
+            let cell = &mut out[m * columns + c];
+            if state > *cell {
+                *cell = state;
+            }
+        }
+    }
+    out
+}
+
+/// A marker's coordinate `axis` (0-2, mm) over `frames`, reduced for drawing to at most two
+/// points (the minimum and the maximum, in time order) per bucket of `buckets`; None ends a
+/// run of valid samples (a gap). Plots of an hour stay a few thousand points.
+pub fn envelope(
+    rec: &Recording,
+    marker: MarkerIndex,
+    axis: usize,
+    frames: std::ops::Range<usize>,
+    buckets: usize,
+) -> Vec<Option<(usize, f32)>> {
+    let (lo, hi) = (frames.start.min(rec.frames()), frames.end.min(rec.frames()));
+    let mut out = Vec::new();
+    if lo >= hi || axis > 2 {
+        return out;
+    }
+    let per = (hi - lo).div_ceil(buckets.max(1)).max(1);
+    let mut gap = true;
+    for start in (lo..hi).step_by(per) {
+        let end = (start + per).min(hi);
+        let mut min: Option<(usize, f32)> = None;
+        let mut max: Option<(usize, f32)> = None;
+        for f in start..end {
+            if let Some(p) = rec.position_mm(f, marker) {
+                let v = p[axis];
+                if min.is_none_or(|(_, m)| v < m) {
+                    min = Some((f, v));
+                }
+                if max.is_none_or(|(_, m)| v > m) {
+                    max = Some((f, v));
+                }
+            }
+        }
+        match (min, max) {
+            (Some(a), Some(b)) => {
+                let (first, second) = if a.0 <= b.0 { (a, b) } else { (b, a) };
+                out.push(Some(first));
+                if second.0 != first.0 {
+                    out.push(Some(second));
+                }
+                gap = false;
+            }
+            _ => {
+                if !gap {
+                    out.push(None);
+                    gap = true;
+                }
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,5 +244,46 @@ mod tests {
     fn extent() {
         let pos = vec![[0.0, 0.0, 0.1], [0.3, 0.2, 1.8], [0.0, 0.0, 0.0]];
         assert!((median_frame_extent(&pos, 3) - 1.7).abs() < 1e-6);
+    }
+
+    #[test]
+    fn coverage_keeps_the_worst_state_and_envelope_the_extremes_and_gaps() {
+        use crate::model::{Provenance, Stage};
+        let n = f32::NAN;
+        let xs = [1.0, 5.0, n, 2.0, 9.0, 3.0, 4.0, 0.0];
+        let pos = xs.iter().map(|&x| [x, 0.0, 0.0]).collect();
+        let mut rec = Recording::from_positions_mm(
+            100.0,
+            vec!["a".into()],
+            pos,
+            SourceInfo::new("test", LengthUnit::Millimetres),
+        )
+        .unwrap();
+        rec.set(
+            5,
+            MarkerIndex(0),
+            [3.0, 0.0, 0.0],
+            Provenance::filled(Stage::SamePosture),
+        );
+        // Two columns of four frames: a missing sample in the first, a filled in the second.
+        assert_eq!(coverage(&rec, 2), vec![Coverage::Missing, Coverage::Filled]);
+        assert_eq!(coverage(&rec, 8)[0], Coverage::Measured);
+        // Buckets of four: min and max in time order.
+        let e = envelope(&rec, MarkerIndex(0), 0, 0..8, 2);
+        assert_eq!(
+            e,
+            vec![
+                Some((0, 1.0)),
+                Some((1, 5.0)),
+                Some((4, 9.0)),
+                Some((7, 0.0))
+            ]
+        );
+        // One sample per bucket: the gap breaks the line.
+        let e = envelope(&rec, MarkerIndex(0), 0, 0..4, 100);
+        assert_eq!(
+            e,
+            vec![Some((0, 1.0)), Some((1, 5.0)), None, Some((3, 2.0))]
+        );
     }
 }

@@ -1,0 +1,116 @@
+//! An open recording and its correction history: the original and the result of each stage
+//! run, any two of which the views compare.
+
+use crate::engine::within::BodyFitter;
+use crate::model::stats::{Coverage, coverage};
+use crate::model::{MarkerModel, Recording, SignedAxis};
+use crate::pipeline::{Block, CorrectionReport, CorrectionStage};
+use glam::Vec3;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// Columns of the coverage strip (frames reduced per column, worst state kept).
+pub const COVERAGE_COLUMNS: usize = 2048;
+
+/// One state of the recording: the original, or after a stage.
+pub struct Step {
+    pub label: String,
+    pub stage: Option<CorrectionStage>,
+    pub rec: Arc<Recording>,
+    pub report: Option<CorrectionReport>,
+    pub coverage: Arc<Vec<Coverage>>,
+    pub seconds: f64,
+}
+
+impl Step {
+    pub fn new(
+        label: String,
+        stage: Option<CorrectionStage>,
+        rec: Recording,
+        report: Option<CorrectionReport>,
+        seconds: f64,
+    ) -> Step {
+        let coverage = Arc::new(coverage(&rec, COVERAGE_COLUMNS));
+        Step {
+            label,
+            stage,
+            rec: Arc::new(rec),
+            report,
+            coverage,
+            seconds,
+        }
+    }
+}
+
+pub struct Document {
+    /// None for the built-in demo.
+    pub path: Option<PathBuf>,
+    /// The file as loaded, for storing the correction back (a .set keeps all its other
+    /// variables).
+    pub block: Option<Block>,
+    pub model: MarkerModel,
+    pub history: Vec<Step>,
+    /// The steps the views compare: `before` ghosted or on the left, `after` on top or on
+    /// the right.
+    pub before: usize,
+    pub after: usize,
+    pub up: SignedAxis,
+    pub room_mm: Option<(Vec3, Vec3)>,
+    pub fitter: Arc<BodyFitter>,
+}
+
+impl Document {
+    /// Built off the UI thread (coverage and templates take a pass over the recording).
+    pub fn new(
+        path: Option<PathBuf>,
+        block: Option<Block>,
+        model: MarkerModel,
+        rec: Recording,
+    ) -> Document {
+        let up = rec.source.up_axis().unwrap_or(SignedAxis::PLUS_Z);
+        let room_mm = crate::render::scene::extent_mm(&rec, up);
+        let fitter = Arc::new(BodyFitter::new(&rec, &model));
+        let original = Step::new("original".into(), None, rec, None, 0.0);
+        Document {
+            path,
+            block,
+            model,
+            history: vec![original],
+            before: 0,
+            after: 0,
+            up,
+            room_mm,
+            fitter,
+        }
+    }
+
+    pub fn latest(&self) -> &Step {
+        &self.history[self.history.len() - 1]
+    }
+
+    pub fn name(&self) -> String {
+        self.path
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|| "built-in demo".into())
+    }
+
+    /// Appends the steps of a stage run; the views then compare the original with the last.
+    pub fn push(&mut self, steps: Vec<Step>) {
+        self.history.extend(steps);
+        self.before = 0;
+        self.after = self.history.len() - 1;
+    }
+
+    /// Drops the last stage's result (never the original).
+    pub fn undo(&mut self) -> Option<String> {
+        if self.history.len() <= 1 {
+            return None;
+        }
+        let step = self.history.pop()?;
+        let last = self.history.len() - 1;
+        self.before = self.before.min(last);
+        self.after = self.after.min(last);
+        Some(step.label)
+    }
+}

@@ -1,0 +1,291 @@
+//! The timeline: transport (play, speed, stepping, loop range), the coverage strip (markers
+//! x time, reduced per column when the document is built, so an hour draws as fast as a
+//! minute) which is also the scrub bar, and the plot of the selected marker before and
+//! after with level of detail.
+
+use super::time::{MAX_SPEED, MIN_SPEED, TimeControl};
+use super::{Command, Document};
+use crate::model::MarkerIndex;
+use crate::model::stats::{Coverage, envelope};
+use eframe::egui;
+use egui_plot::{Legend, Line, Plot, PlotPoints, Span, VLine};
+use std::sync::Arc;
+
+/// Points per line in the plot at most (two per bucket).
+const PLOT_BUCKETS: usize = 1200;
+
+#[derive(Default)]
+pub struct TimelineState {
+    /// The coverage texture and the coverage it shows.
+    texture: Option<(usize, egui::TextureHandle)>,
+    /// The plot's visible time range (s), from its last frame.
+    plot_range_s: Option<(f64, f64)>,
+}
+
+pub fn coverage_colour(c: Coverage) -> egui::Color32 {
+    match c {
+        Coverage::Measured => egui::Color32::from_rgb(52, 74, 60),
+        Coverage::Filled => egui::Color32::from_rgb(80, 150, 240),
+        Coverage::Outlier => egui::Color32::from_rgb(240, 160, 60),
+        Coverage::Missing => egui::Color32::from_rgb(200, 60, 60),
+    }
+}
+
+pub fn timeline_ui(
+    ui: &mut egui::Ui,
+    state: &mut TimelineState,
+    time: &TimeControl,
+    doc: Option<&Document>,
+    selected: Option<MarkerIndex>,
+) -> Vec<Command> {
+    let mut cmds = Vec::new();
+    let Some(doc) = doc else {
+        return cmds;
+    };
+    let after = &doc.history[doc.after];
+    let (frames, rate) = (after.rec.frames(), after.rec.rate_hz());
+    transport_ui(ui, time, frames, rate, &mut cmds);
+    coverage_ui(ui, state, time, doc, &mut cmds);
+    plot_ui(ui, state, time, doc, selected, &mut cmds);
+    cmds
+}
+
+fn transport_ui(
+    ui: &mut egui::Ui,
+    time: &TimeControl,
+    frames: usize,
+    rate: f64,
+    cmds: &mut Vec<Command>,
+) {
+    ui.horizontal(|ui| {
+        if ui
+            .button(if time.playing { "Pause" } else { "Play" })
+            .on_hover_text("Space")
+            .clicked()
+        {
+            cmds.push(Command::TogglePlay);
+        }
+        if ui
+            .button("<")
+            .on_hover_text("one frame back (Left)")
+            .clicked()
+        {
+            cmds.push(Command::Step(-1));
+        }
+        if ui
+            .button(">")
+            .on_hover_text("one frame on (Right)")
+            .clicked()
+        {
+            cmds.push(Command::Step(1));
+        }
+        let mut speed = time.speed;
+        if ui
+            .add(
+                egui::Slider::new(&mut speed, MIN_SPEED..=MAX_SPEED)
+                    .logarithmic(true)
+                    .text("speed")
+                    .fixed_decimals(1),
+            )
+            .changed()
+        {
+            cmds.push(Command::SetSpeed(speed));
+        }
+        ui.separator();
+        ui.monospace(format!(
+            "frame {} / {}   {:.3} s",
+            time.frame + 1,
+            frames,
+            time.frame as f64 / rate
+        ));
+        ui.separator();
+        let (a, b) = time.loop_range.unwrap_or((0, frames.saturating_sub(1)));
+        if ui.button("loop from here").clicked() {
+            cmds.push(Command::SetLoop(Some((time.frame, b.max(time.frame + 1)))));
+        }
+        if ui.button("loop to here").clicked() {
+            cmds.push(Command::SetLoop(Some((
+                a.min(time.frame.saturating_sub(1)),
+                time.frame,
+            ))));
+        }
+        if time.loop_range.is_some() {
+            ui.label(format!(
+                "loop {:.2}-{:.2} s",
+                a as f64 / rate,
+                b as f64 / rate
+            ));
+            if ui.button("no loop").clicked() {
+                cmds.push(Command::SetLoop(None));
+            }
+        }
+    });
+}
+
+fn coverage_ui(
+    ui: &mut egui::Ui,
+    state: &mut TimelineState,
+    time: &TimeControl,
+    doc: &Document,
+    cmds: &mut Vec<Command>,
+) {
+    let step = &doc.history[doc.after];
+    let key = Arc::as_ptr(&step.coverage) as usize;
+    let markers = step.rec.markers().max(1);
+    let columns = step.coverage.len() / markers;
+    if state.texture.as_ref().is_none_or(|(k, _)| *k != key) && columns > 0 {
+        let pixels: Vec<egui::Color32> = (0..markers)
+            .flat_map(|m| (0..columns).map(move |c| (m, c)))
+            .map(|(m, c)| coverage_colour(step.coverage[m * columns + c]))
+            .collect();
+        let image = egui::ColorImage::new([columns, markers], pixels);
+        let tex = ui
+            .ctx()
+            .load_texture("coverage", image, egui::TextureOptions::NEAREST);
+        state.texture = Some((key, tex));
+    }
+    let height = (markers as f32 * 3.0).clamp(48.0, 110.0);
+    let (rect, response) = ui.allocate_exact_size(
+        egui::vec2(ui.available_width(), height),
+        egui::Sense::click_and_drag(),
+    );
+    if let Some((_, tex)) = &state.texture {
+        ui.painter().image(
+            tex.id(),
+            rect,
+            egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)),
+            egui::Color32::WHITE,
+        );
+    }
+    let frames = step.rec.frames().max(1);
+    let x_of = |f: usize| rect.left() + rect.width() * f as f32 / frames as f32;
+    if let Some((a, b)) = time.loop_range {
+        let r = egui::Rect::from_x_y_ranges(x_of(a)..=x_of(b + 1), rect.y_range());
+        ui.painter().rect_stroke(
+            r,
+            0.0,
+            egui::Stroke::new(1.0, egui::Color32::from_gray(230)),
+            egui::StrokeKind::Inside,
+        );
+    }
+    let x = x_of(time.frame);
+    ui.painter().line_segment(
+        [egui::pos2(x, rect.top()), egui::pos2(x, rect.bottom())],
+        egui::Stroke::new(2.0, egui::Color32::WHITE),
+    );
+    if (response.dragged() || response.clicked())
+        && let Some(p) = response.interact_pointer_pos()
+    {
+        let f =
+            ((p.x - rect.left()) / rect.width() * frames as f32).clamp(0.0, frames as f32 - 1.0);
+        cmds.push(Command::SetFrame(f as usize));
+    }
+    response.on_hover_text(format!(
+        "coverage of {}: markers top (1) to bottom ({}); green measured, blue filled, orange outlier, red missing; click or drag to scrub",
+        step.label, markers
+    ));
+}
+
+fn plot_ui(
+    ui: &mut egui::Ui,
+    state: &mut TimelineState,
+    time: &TimeControl,
+    doc: &Document,
+    selected: Option<MarkerIndex>,
+    cmds: &mut Vec<Command>,
+) {
+    let Some(m) = selected else {
+        ui.label("select a marker to plot its x, y, z before and after");
+        return;
+    };
+    let (before, after) = (&doc.history[doc.before], &doc.history[doc.after]);
+    let rate = after.rec.rate_hz();
+    let frames = after.rec.frames();
+    let (t0, t1) = state.plot_range_s.unwrap_or((0.0, frames as f64 / rate));
+    let lo = ((t0 * rate).floor().max(0.0) as usize).min(frames);
+    let hi = (((t1 * rate).ceil().max(0.0) as usize) + 1).min(frames);
+    let lines = |rec: &crate::model::Recording, axis: usize| -> Vec<Vec<[f64; 2]>> {
+        let mut runs = vec![Vec::new()];
+        for p in envelope(rec, m, axis, lo..hi, PLOT_BUCKETS) {
+            match p {
+                Some((f, v)) => runs
+                    .last_mut()
+                    .map(|r| r.push([f as f64 / rate, v as f64]))
+                    .unwrap_or(()),
+                None => runs.push(Vec::new()),
+            }
+        }
+        runs.retain(|r| !r.is_empty());
+        runs
+    };
+    // Samples a stage filled in the shown step, as shaded spans (merged per plot bucket).
+    let mut spans = Vec::new();
+    let per = (hi.saturating_sub(lo)).div_ceil(PLOT_BUCKETS).max(1);
+    let mut run: Option<(usize, usize)> = None;
+    for start in (lo..hi).step_by(per) {
+        let filled = (start..(start + per).min(hi)).any(|f| {
+            matches!(
+                after.rec.provenance(f, m).kind(),
+                crate::model::ProvenanceKind::Filled(_) | crate::model::ProvenanceKind::Replaced(_)
+            )
+        });
+        run = match (run, filled) {
+            (None, true) => Some((start, start + per)),
+            (Some((a, _)), true) => Some((a, start + per)),
+            (Some(r), false) => {
+                spans.push(r);
+                None
+            }
+            (None, false) => None,
+        };
+    }
+    spans.extend(run);
+    let axes = [
+        ("x", egui::Color32::from_rgb(230, 90, 90)),
+        ("y", egui::Color32::from_rgb(90, 200, 90)),
+        ("z", egui::Color32::from_rgb(100, 140, 240)),
+    ];
+    let compare = doc.before != doc.after;
+    let response = Plot::new("marker plot")
+        .legend(Legend::default())
+        .height(ui.available_height().max(80.0))
+        .x_axis_label("s")
+        .y_axis_label("mm")
+        .show(ui, |plot| {
+            for (a, b) in spans.iter().take(500) {
+                plot.span(
+                    Span::new("filled", (*a as f64 / rate)..=(*b as f64 / rate))
+                        .fill(egui::Color32::from_rgba_unmultiplied(80, 150, 240, 40)),
+                );
+            }
+            for (axis, (name, colour)) in axes.iter().enumerate() {
+                if compare {
+                    for r in lines(&before.rec, axis) {
+                        plot.line(
+                            Line::new(format!("{name} {}", before.label), PlotPoints::from(r))
+                                .color(colour.gamma_multiply(0.45))
+                                .width(1.0),
+                        );
+                    }
+                }
+                for r in lines(&after.rec, axis) {
+                    plot.line(
+                        Line::new(format!("{name} {}", after.label), PlotPoints::from(r))
+                            .color(*colour)
+                            .width(1.5),
+                    );
+                }
+            }
+            plot.vline(VLine::new("now", time.frame as f64 / rate).color(egui::Color32::WHITE));
+            let b = plot.plot_bounds();
+            (b.min()[0], b.max()[0])
+        });
+    let (a, b) = response.inner;
+    if a.is_finite() && b.is_finite() && b > a {
+        state.plot_range_s = Some((a, b));
+    }
+    if response.response.double_clicked() {
+        state.plot_range_s = None;
+    }
+    let _ = cmds;
+}
