@@ -19,7 +19,7 @@ fn close(a: [u8; 4], b: [u8; 3], tol: i32) -> bool {
 fn a_marker_is_drawn_where_the_camera_projects_it_and_depth_hides_the_far_one() {
     let (device, queue, adapter) = headless().expect("a wgpu adapter (mesa-vulkan-drivers)");
     eprintln!("adapter: {adapter}");
-    let mut renderer = SceneRenderer::new(&device, None);
+    let mut renderer = SceneRenderer::new(&device, None, 4);
     let camera = OrbitCamera::default();
     let (w, h) = (320, 240);
     let mut s = Scene {
@@ -98,7 +98,7 @@ fn the_demo_scene_renders_its_bodies_in_their_colours() {
     camera.target_mm = c;
     camera.distance_mm = 3000.0;
     let (w, h) = (480, 360);
-    let mut renderer = SceneRenderer::new(&device, None);
+    let mut renderer = SceneRenderer::new(&device, None, 4);
     let img = render_to_rgba(&mut renderer, &device, &queue, &s, &camera, w, h).unwrap();
     if let Ok(dir) = std::env::var("MOCAPFIX_RENDER_OUT") {
         let png = mocapfix::render::encode_png(w, h, &img).unwrap();

@@ -57,6 +57,10 @@ pub struct Document {
     pub up: SignedAxis,
     pub room_mm: Option<(Vec3, Vec3)>,
     pub fitter: Arc<BodyFitter>,
+    /// The original's share of missing samples and its dead markers (computed once: each is
+    /// a pass over the whole recording).
+    pub missing_share: f64,
+    pub dead: Vec<crate::model::MarkerIndex>,
 }
 
 impl Document {
@@ -70,6 +74,10 @@ impl Document {
         let up = rec.source.up_axis().unwrap_or(SignedAxis::PLUS_Z);
         let room_mm = crate::render::scene::extent_mm(&rec, up);
         let fitter = Arc::new(BodyFitter::new(&rec, &model));
+        let all: Vec<crate::model::MarkerIndex> =
+            (0..rec.markers()).map(crate::model::MarkerIndex).collect();
+        let missing_share = crate::model::stats::missing_fraction(&rec, &all);
+        let dead = crate::model::stats::dead_markers(&rec);
         let original = Step::new("original".into(), None, rec, None, 0.0);
         Document {
             path,
@@ -81,6 +89,8 @@ impl Document {
             up,
             room_mm,
             fitter,
+            missing_share,
+            dead,
         }
     }
 

@@ -38,8 +38,12 @@ pub fn run(files: Vec<PathBuf>) -> anyhow::Result<()> {
             .with_title("mocapfix")
             .with_inner_size([1280.0, 800.0])
             .with_drag_and_drop(true),
+        // Dithering costs a noise evaluation per pixel of every egui draw: on a software
+        // renderer a measurable part of the frame; the UI's flat colours do not band.
+        dithering: false,
         ..Default::default()
     };
+
     eframe::run_native(
         "mocapfix",
         options,
@@ -144,7 +148,16 @@ pub struct MocapApp {
     panels: panels::PanelState,
     timeline: timeline::TimelineState,
     gpu: bool,
+    /// The 3D view's resolution relative to the screen: halved while playing when frames
+    /// take longer than 1/30 s (a software renderer), full again when they are fast or
+    /// playback stops.
+    render_scale: f32,
+    /// Smoothed wall time between UI frames while playing, s.
+    frame_dt_s: f64,
     show_help: bool,
+    /// `MOCAPFIX_FRAME_STATS=1`: frames per second written to stderr every 5 s (how the
+    /// README's responsiveness number is measured).
+    frame_stats: Option<(std::time::Instant, u32, f64)>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -176,7 +189,11 @@ impl MocapApp {
             panels: panels::PanelState::default(),
             timeline: timeline::TimelineState::default(),
             gpu,
+            render_scale: 1.0,
+            frame_dt_s: 0.0,
             show_help: false,
+            frame_stats: std::env::var_os("MOCAPFIX_FRAME_STATS")
+                .map(|_| (std::time::Instant::now(), 0, 0.0)),
         };
         if !gpu {
             app.notify_error("no wgpu renderer: the 3D view is off".into());
@@ -883,7 +900,7 @@ impl MocapApp {
                     &self.camera,
                     &pickable(&after.rec),
                     Some(&title),
-                    self.gpu,
+                    self.gpu.then_some(self.render_scale),
                 ));
             }
             ViewMode::Split => {
@@ -910,7 +927,7 @@ impl MocapApp {
                                 &self.camera,
                                 &pickable(&step.rec),
                                 Some(&step.label),
-                                self.gpu,
+                                self.gpu.then_some(self.render_scale),
                             ));
                         });
                     }
@@ -937,9 +954,36 @@ fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
 impl eframe::App for MocapApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
         let ctx = ui.ctx().clone();
+        let (frames_loaded, playing) = (self.frames(), self.time.playing);
+        let ui_start = std::time::Instant::now();
+        if let Some((since, n, ui_s)) = &mut self.frame_stats {
+            *n += 1;
+            let s = since.elapsed().as_secs_f64();
+            if s >= 5.0 {
+                eprintln!(
+                    "frame stats: {:.1} frames per second over {s:.1} s, {:.1} ms per frame in the app's UI code ({frames_loaded} frames loaded, playing: {playing})",
+                    *n as f64 / s,
+                    1000.0 * *ui_s / *n as f64,
+                );
+                *since = std::time::Instant::now();
+                *n = 0;
+                *ui_s = 0.0;
+            }
+        }
         self.poll_background();
         self.keyboard(&ctx);
         let dt = ctx.input(|i| i.stable_dt) as f64;
+        let wall_dt = ctx.input(|i| i.unstable_dt) as f64;
+        if self.time.playing {
+            self.frame_dt_s = 0.9 * self.frame_dt_s + 0.1 * wall_dt;
+            if self.frame_dt_s > 1.0 / 30.0 {
+                self.render_scale = 0.5;
+            } else if self.frame_dt_s < 1.0 / 60.0 {
+                self.render_scale = 1.0;
+            }
+        } else {
+            self.render_scale = 1.0;
+        }
         if let Some(d) = &self.doc {
             let rec = &d.latest().rec;
             self.time.tick(dt.min(0.25), rec.rate_hz(), rec.frames());
@@ -956,7 +1000,7 @@ impl eframe::App for MocapApp {
         });
         egui::Panel::bottom("timeline")
             .resizable(true)
-            .default_size(230.0)
+            .default_size(320.0)
             .show(ui, |ui| {
                 let cmds = timeline::timeline_ui(
                     ui,
@@ -990,6 +1034,9 @@ impl eframe::App for MocapApp {
         }
         if self.time.playing || self.work.is_some() || self.dialog.is_some() {
             ctx.request_repaint();
+        }
+        if let Some((_, _, ui_s)) = &mut self.frame_stats {
+            *ui_s += ui_start.elapsed().as_secs_f64();
         }
     }
 

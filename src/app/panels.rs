@@ -8,7 +8,6 @@ use super::{Command, Document};
 use crate::model::MarkerIndex;
 use crate::model::index::{format_list, parse_list};
 use crate::model::marker_model::GapMethod;
-use crate::model::stats::{dead_markers, missing_fraction};
 use crate::pipeline::{CorrectionReport, CorrectionStage};
 use crate::render::scene::body_colour;
 use eframe::egui;
@@ -73,7 +72,6 @@ pub fn panels_ui(
 
 fn recording_ui(ui: &mut egui::Ui, doc: &Document) {
     let rec = &doc.history[0].rec;
-    let all: Vec<MarkerIndex> = (0..rec.markers()).map(MarkerIndex).collect();
     egui::Grid::new("recording").num_columns(2).show(ui, |ui| {
         for (k, v) in [
             ("file", doc.name()),
@@ -87,10 +85,11 @@ fn recording_ui(ui: &mut egui::Ui, doc: &Document) {
             ("up axis", doc.up.to_string()),
             (
                 "missing",
-                format!("{:.1} % of samples", 100.0 * missing_fraction(rec, &all)),
+                format!("{:.1} % of samples", 100.0 * doc.missing_share),
             ),
             ("dead", {
-                let d: Vec<String> = dead_markers(rec)
+                let d: Vec<String> = doc
+                    .dead
                     .iter()
                     .map(|m| format!("{m} {}", doc.model.label(*m)))
                     .collect();
@@ -232,7 +231,7 @@ pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport) {
                 for (bi, b) in w.bodies.iter().enumerate() {
                     ui.colored_label(colour(body_colour(bi)), &b.name);
                     ui.label(format!(
-                        "{:.1} → {:.1} %",
+                        "{:.1} -> {:.1} %",
                         100.0 * b.complete_before,
                         100.0 * b.complete_after
                     ));
@@ -271,7 +270,7 @@ pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport) {
                 ui.end_row();
                 for m in &n.markers {
                     ui.label(format!("{} {}", m.marker, m.label));
-                    ui.label(format!("{} → {}", m.missing_before, m.missing_after));
+                    ui.label(format!("{} -> {}", m.missing_before, m.missing_after));
                     ui.label(m.distance_outliers.to_string());
                     ui.label(m.spline_filled.to_string());
                     ui.label(format!("{} (bad {})", m.posture_filled, m.posture_bad));
@@ -308,7 +307,9 @@ fn model_ui(ui: &mut egui::Ui, state: &mut PanelState, doc: &Document, cmds: &mu
     ui.label("rigid bodies: 1-based marker lists (\"8-11, 21, 27\")");
     for (bi, body) in doc.model.rigid_bodies.iter().enumerate() {
         ui.horizontal(|ui| {
-            ui.colored_label(colour(body_colour(bi)), "●");
+            let (dot, _) = ui.allocate_exact_size(egui::vec2(12.0, 12.0), egui::Sense::hover());
+            ui.painter()
+                .circle_filled(dot.center(), 5.0, colour(body_colour(bi)));
             ui.label(&body.name);
             let text = state
                 .body_texts

@@ -20,6 +20,25 @@ pub struct TimelineState {
     texture: Option<(usize, egui::TextureHandle)>,
     /// The plot's visible time range (s), from its last frame.
     plot_range_s: Option<(f64, f64)>,
+    /// The plotted lines and filled spans, kept until the steps, marker or range change
+    /// (recomputing them walks every frame in the range).
+    plot_cache: Option<(PlotKey, PlotData)>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct PlotKey {
+    before: usize,
+    after: usize,
+    marker: MarkerIndex,
+    lo: usize,
+    hi: usize,
+}
+
+/// Per axis: runs of points before and after; and the filled spans (frames).
+struct PlotData {
+    before: [Vec<Vec<[f64; 2]>>; 3],
+    after: [Vec<Vec<[f64; 2]>>; 3],
+    spans: Vec<(usize, usize)>,
 }
 
 pub fn coverage_colour(c: Coverage) -> egui::Color32 {
@@ -144,11 +163,12 @@ fn coverage_ui(
             .load_texture("coverage", image, egui::TextureOptions::NEAREST);
         state.texture = Some((key, tex));
     }
-    let height = (markers as f32 * 3.0).clamp(48.0, 110.0);
+    let height = (markers as f32 * 2.0).clamp(40.0, 80.0);
     let (rect, response) = ui.allocate_exact_size(
         egui::vec2(ui.available_width(), height),
         egui::Sense::click_and_drag(),
     );
+    response.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Slider, true, "coverage strip"));
     if let Some((_, tex)) = &state.texture {
         ui.painter().image(
             tex.id(),
@@ -204,6 +224,84 @@ fn plot_ui(
     let (t0, t1) = state.plot_range_s.unwrap_or((0.0, frames as f64 / rate));
     let lo = ((t0 * rate).floor().max(0.0) as usize).min(frames);
     let hi = (((t1 * rate).ceil().max(0.0) as usize) + 1).min(frames);
+    let key = PlotKey {
+        before: Arc::as_ptr(&before.rec) as usize,
+        after: Arc::as_ptr(&after.rec) as usize,
+        marker: m,
+        lo,
+        hi,
+    };
+    if state.plot_cache.as_ref().is_none_or(|(k, _)| *k != key) {
+        state.plot_cache = Some((key, plot_data(before, after, m, lo, hi, rate)));
+    }
+    let Some((_, data)) = &state.plot_cache else {
+        return;
+    };
+    let axes = [
+        ("x", egui::Color32::from_rgb(230, 90, 90)),
+        ("y", egui::Color32::from_rgb(90, 200, 90)),
+        ("z", egui::Color32::from_rgb(100, 140, 240)),
+    ];
+    let compare = doc.before != doc.after;
+    let response = Plot::new("marker plot")
+        .legend(Legend::default().position(egui_plot::Corner::LeftTop))
+        .height(ui.available_height().max(80.0))
+        .x_axis_label("s")
+        .y_axis_label("mm")
+        .show(ui, |plot| {
+            for (a, b) in data.spans.iter().take(500) {
+                plot.span(
+                    Span::new("", (*a as f64 / rate)..=(*b as f64 / rate))
+                        .fill(egui::Color32::from_rgba_unmultiplied(80, 150, 240, 40)),
+                );
+            }
+            for (axis, (name, colour)) in axes.iter().enumerate() {
+                if compare {
+                    for r in &data.before[axis] {
+                        plot.line(
+                            Line::new(
+                                format!("{name} {}", before.label),
+                                PlotPoints::from(r.clone()),
+                            )
+                            .color(colour.gamma_multiply(0.45))
+                            .width(1.0),
+                        );
+                    }
+                }
+                for r in &data.after[axis] {
+                    plot.line(
+                        Line::new(
+                            format!("{name} {}", after.label),
+                            PlotPoints::from(r.clone()),
+                        )
+                        .color(*colour)
+                        .width(1.5),
+                    );
+                }
+            }
+            plot.vline(VLine::new("", time.frame as f64 / rate).color(egui::Color32::WHITE));
+            let b = plot.plot_bounds();
+            (b.min()[0], b.max()[0])
+        });
+    let (a, b) = response.inner;
+    if a.is_finite() && b.is_finite() && b > a {
+        state.plot_range_s = Some((a, b));
+    }
+    if response.response.double_clicked() {
+        state.plot_range_s = None;
+    }
+    let _ = cmds;
+}
+
+/// The plot's lines (level of detail: min and max per bucket) and filled spans.
+fn plot_data(
+    before: &super::Step,
+    after: &super::Step,
+    m: MarkerIndex,
+    lo: usize,
+    hi: usize,
+    rate: f64,
+) -> PlotData {
     let lines = |rec: &crate::model::Recording, axis: usize| -> Vec<Vec<[f64; 2]>> {
         let mut runs = vec![Vec::new()];
         for p in envelope(rec, m, axis, lo..hi, PLOT_BUCKETS) {
@@ -240,52 +338,9 @@ fn plot_ui(
         };
     }
     spans.extend(run);
-    let axes = [
-        ("x", egui::Color32::from_rgb(230, 90, 90)),
-        ("y", egui::Color32::from_rgb(90, 200, 90)),
-        ("z", egui::Color32::from_rgb(100, 140, 240)),
-    ];
-    let compare = doc.before != doc.after;
-    let response = Plot::new("marker plot")
-        .legend(Legend::default())
-        .height(ui.available_height().max(80.0))
-        .x_axis_label("s")
-        .y_axis_label("mm")
-        .show(ui, |plot| {
-            for (a, b) in spans.iter().take(500) {
-                plot.span(
-                    Span::new("filled", (*a as f64 / rate)..=(*b as f64 / rate))
-                        .fill(egui::Color32::from_rgba_unmultiplied(80, 150, 240, 40)),
-                );
-            }
-            for (axis, (name, colour)) in axes.iter().enumerate() {
-                if compare {
-                    for r in lines(&before.rec, axis) {
-                        plot.line(
-                            Line::new(format!("{name} {}", before.label), PlotPoints::from(r))
-                                .color(colour.gamma_multiply(0.45))
-                                .width(1.0),
-                        );
-                    }
-                }
-                for r in lines(&after.rec, axis) {
-                    plot.line(
-                        Line::new(format!("{name} {}", after.label), PlotPoints::from(r))
-                            .color(*colour)
-                            .width(1.5),
-                    );
-                }
-            }
-            plot.vline(VLine::new("now", time.frame as f64 / rate).color(egui::Color32::WHITE));
-            let b = plot.plot_bounds();
-            (b.min()[0], b.max()[0])
-        });
-    let (a, b) = response.inner;
-    if a.is_finite() && b.is_finite() && b > a {
-        state.plot_range_s = Some((a, b));
+    PlotData {
+        before: [0, 1, 2].map(|a| lines(&before.rec, a)),
+        after: [0, 1, 2].map(|a| lines(&after.rec, a)),
+        spans,
     }
-    if response.response.double_clicked() {
-        state.plot_range_s = None;
-    }
-    let _ = cmds;
 }

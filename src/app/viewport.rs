@@ -13,7 +13,9 @@ pub fn install_renderer(cc: &eframe::CreationContext<'_>) -> bool {
     let Some(state) = cc.wgpu_render_state.as_ref() else {
         return false;
     };
-    let renderer = SceneRenderer::new(&state.device, Some(state.target_format));
+    // No multisampling in the interactive view: on a software renderer 4x costs a third of
+    // the frame rate. Exports render with 4x.
+    let renderer = SceneRenderer::new(&state.device, Some(state.target_format), 1);
     state.renderer.write().callback_resources.insert(renderer);
     true
 }
@@ -61,6 +63,7 @@ impl egui_wgpu::CallbackTrait for SceneCallback {
 
 /// Draws one view of `scene` into the space given; returns the commands its input asks for.
 /// `markers` are the pickable marker positions (z-up world, mm) by model index.
+/// `render_scale`: the 3D texture's resolution relative to the screen's (None: no GPU).
 pub fn viewport_ui(
     ui: &mut egui::Ui,
     view: u64,
@@ -68,11 +71,13 @@ pub fn viewport_ui(
     camera: &OrbitCamera,
     markers: &[(usize, glam::Vec3)],
     title: Option<&str>,
-    gpu: bool,
+    render_scale: Option<f32>,
 ) -> Vec<Command> {
     let mut commands = Vec::new();
     let (rect, response) =
         ui.allocate_exact_size(ui.available_size(), egui::Sense::click_and_drag());
+    let label = format!("3D view: {}", title.unwrap_or("scene"));
+    response.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Image, true, &label));
     let (w, h) = (rect.width().max(1.0), rect.height().max(1.0));
     if response.dragged_by(egui::PointerButton::Primary) {
         let d = response.drag_delta();
@@ -112,8 +117,8 @@ pub fn viewport_ui(
             nearest.filter(|&(_, d)| d < 14.0).map(|(m, _)| m),
         ));
     }
-    if gpu {
-        let ppp = ui.ctx().pixels_per_point();
+    if let Some(scale) = render_scale {
+        let ppp = ui.ctx().pixels_per_point() * scale.clamp(0.25, 1.0);
         let size_px = [
             (w * ppp).round().max(1.0) as u32,
             (h * ppp).round().max(1.0) as u32,

@@ -1,5 +1,5 @@
 //! The GPU side of the scene renderer (wgpu): markers as instanced sphere impostors, lines,
-//! a depth buffer and 4x multisampling, rendered into a texture of its own. The viewport
+//! a depth buffer and optional 4x multisampling, rendered into a texture of its own. The viewport
 //! copies that texture into egui's pass ([`SceneRenderer::blit`]); frame export and tests
 //! read it back ([`render_to_rgba`]). Nothing here knows of egui.
 
@@ -13,7 +13,6 @@ use wgpu::util::DeviceExt;
 /// The scene texture's format (sRGB: shaders write linear colour).
 pub const COLOUR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8UnormSrgb;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
-const SAMPLES: u32 = 4;
 /// Largest texture side (export up to 3840 x 2160).
 pub const MAX_SIDE: u32 = 4096;
 
@@ -38,7 +37,8 @@ struct CameraUniform {
 /// One view's render target (the viewport, each half of a split view, an export).
 struct Target {
     size: [u32; 2],
-    msaa_view: wgpu::TextureView,
+    /// The multisampled colour, resolved into `resolved`; None without multisampling.
+    msaa_view: Option<wgpu::TextureView>,
     resolved: wgpu::Texture,
     resolved_view: wgpu::TextureView,
     depth_view: wgpu::TextureView,
@@ -46,6 +46,7 @@ struct Target {
 }
 
 pub struct SceneRenderer {
+    samples: u32,
     camera_layout: wgpu::BindGroupLayout,
     point_pipeline: wgpu::RenderPipeline,
     line_pipeline: wgpu::RenderPipeline,
@@ -57,8 +58,13 @@ pub struct SceneRenderer {
 
 impl SceneRenderer {
     /// Pipelines for the scene; with `blit_format`, also the copy into a pass of that format
-    /// (egui's).
-    pub fn new(device: &wgpu::Device, blit_format: Option<wgpu::TextureFormat>) -> Self {
+    /// (egui's). `samples`: 1 (no antialiasing, fastest on a software renderer) or 4.
+    pub fn new(
+        device: &wgpu::Device,
+        blit_format: Option<wgpu::TextureFormat>,
+        samples: u32,
+    ) -> Self {
+        let samples = if samples >= 4 { 4 } else { 1 };
         let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("mocapfix scene"),
             source: wgpu::ShaderSource::Wgsl(include_str!("scene.wgsl").into()),
@@ -94,7 +100,7 @@ impl SceneRenderer {
             write_mask: wgpu::ColorWrites::ALL,
         })];
         let multisample = wgpu::MultisampleState {
-            count: SAMPLES,
+            count: samples,
             ..Default::default()
         };
         let point_attrs =
@@ -155,6 +161,7 @@ impl SceneRenderer {
         });
         let blit = blit_format.map(|format| blit_pipeline(device, format));
         SceneRenderer {
+            samples,
             camera_layout,
             point_pipeline,
             line_pipeline,
@@ -167,7 +174,7 @@ impl SceneRenderer {
     fn target(&mut self, device: &wgpu::Device, view: u64, size: [u32; 2]) -> &Target {
         let stale = self.targets.get(&view).is_none_or(|t| t.size != size);
         if stale {
-            let target = make_target(device, size, self.blit.as_ref());
+            let target = make_target(device, size, self.samples, self.blit.as_ref());
             self.targets.insert(view, target);
         }
         &self.targets[&view]
@@ -224,13 +231,24 @@ impl SceneRenderer {
         {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("scene"),
-                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: &target.msaa_view,
-                    depth_slice: None,
-                    resolve_target: Some(&target.resolved_view),
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a }),
-                        store: wgpu::StoreOp::Discard,
+                color_attachments: &[Some(match &target.msaa_view {
+                    Some(msaa) => wgpu::RenderPassColorAttachment {
+                        view: msaa,
+                        depth_slice: None,
+                        resolve_target: Some(&target.resolved_view),
+                        ops: wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a }),
+                            store: wgpu::StoreOp::Discard,
+                        },
+                    },
+                    None => wgpu::RenderPassColorAttachment {
+                        view: &target.resolved_view,
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a }),
+                            store: wgpu::StoreOp::Store,
+                        },
                     },
                 })],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
@@ -351,6 +369,7 @@ fn blit_pipeline(
 fn make_target(
     device: &wgpu::Device,
     size: [u32; 2],
+    samples: u32,
     blit: Option<&(wgpu::RenderPipeline, wgpu::BindGroupLayout, wgpu::Sampler)>,
 ) -> Target {
     let extent = wgpu::Extent3d {
@@ -370,12 +389,14 @@ fn make_target(
             view_formats: &[],
         })
     };
-    let msaa = texture(
-        "scene msaa",
-        COLOUR_FORMAT,
-        SAMPLES,
-        wgpu::TextureUsages::RENDER_ATTACHMENT,
-    );
+    let msaa = (samples > 1).then(|| {
+        texture(
+            "scene msaa",
+            COLOUR_FORMAT,
+            samples,
+            wgpu::TextureUsages::RENDER_ATTACHMENT,
+        )
+    });
     let resolved = texture(
         "scene",
         COLOUR_FORMAT,
@@ -387,7 +408,7 @@ fn make_target(
     let depth = texture(
         "scene depth",
         DEPTH_FORMAT,
-        SAMPLES,
+        samples,
         wgpu::TextureUsages::RENDER_ATTACHMENT,
     );
     let resolved_view = resolved.create_view(&Default::default());
@@ -409,7 +430,7 @@ fn make_target(
     });
     Target {
         size,
-        msaa_view: msaa.create_view(&Default::default()),
+        msaa_view: msaa.map(|t| t.create_view(&Default::default())),
         resolved,
         resolved_view,
         depth_view: depth.create_view(&Default::default()),

@@ -1,0 +1,227 @@
+//! The app driven as a user would, through egui_kittest with the wgpu renderer (the 3D view
+//! included): open the demo, play, pause, step, scrub, select a marker, edit a rigid body,
+//! run a stage and read its report.
+
+use eframe::egui;
+use egui_kittest::Harness;
+use egui_kittest::kittest::Queryable;
+use mocapfix::app::{Command, MocapApp, ViewMode};
+use mocapfix::model::MarkerIndex;
+use mocapfix::render::scene::to_z_up;
+use std::time::{Duration, Instant};
+
+fn harness() -> Harness<'static, MocapApp> {
+    Harness::builder()
+        .with_size(egui::vec2(1280.0, 800.0))
+        .wgpu()
+        .build_eframe(|cc| MocapApp::new(cc, Vec::new()))
+}
+
+/// Steps the app until `done` holds (background jobs run on their own threads).
+fn wait_for(h: &mut Harness<'static, MocapApp>, what: &str, done: impl Fn(&MocapApp) -> bool) {
+    let t = Instant::now();
+    while !done(h.state()) {
+        assert!(
+            t.elapsed() < Duration::from_secs(300),
+            "timed out waiting for {what}"
+        );
+        h.run_steps(1);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    h.run_steps(2);
+}
+
+fn click_at(h: &mut Harness<'static, MocapApp>, pos: egui::Pos2) {
+    h.hover_at(pos);
+    h.run_steps(1);
+    h.drag_at(pos);
+    h.run_steps(1);
+    h.drop_at(pos);
+    h.run_steps(2);
+}
+
+#[test]
+fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
+    let mut h = harness();
+    wait_for(&mut h, "the demo", |a| a.doc.is_some());
+    let frames = h.state().doc.as_ref().unwrap().latest().rec.frames();
+    assert_eq!(frames, 28_800, "60 s at 480 Hz");
+
+    // It plays on its own, and pauses on the button.
+    let f0 = h.state().time.frame;
+    h.run_steps(10);
+    assert!(h.state().time.frame > f0, "playback advances");
+    h.get_by_label("Pause").click();
+    h.run_steps(2);
+    assert!(!h.state().time.playing);
+
+    // Arrow keys step one frame.
+    let f = h.state().time.frame;
+    h.key_press(egui::Key::ArrowRight);
+    h.run_steps(1);
+    assert_eq!(h.state().time.frame, f + 1);
+    h.key_press(egui::Key::ArrowLeft);
+    h.run_steps(1);
+    assert_eq!(h.state().time.frame, f);
+
+    // Scrub: a click three quarters along the coverage strip.
+    let strip = h.get_by_label("coverage strip").rect();
+    click_at(
+        &mut h,
+        egui::pos2(strip.left() + 0.75 * strip.width(), strip.center().y),
+    );
+    let scrubbed = h.state().time.frame as f64 / frames as f64;
+    assert!((scrubbed - 0.75).abs() < 0.01, "scrubbed to {scrubbed:.3}");
+
+    // Select the marker drawn farthest from the others (so the click is unambiguous).
+    // (The camera follows the person: let it settle after the scrub.)
+    h.state_mut().push(Command::SetViewMode(ViewMode::After));
+    h.run_steps(60);
+    let view = h.get_by_label_contains("3D view: ").rect();
+    let target = {
+        let a = h.state();
+        let doc = a.doc.as_ref().unwrap();
+        let rec = &doc.latest().rec;
+        let f = a.time.frame;
+        let shown: Vec<(usize, egui::Pos2)> = (0..rec.markers())
+            .filter_map(|m| {
+                let p = to_z_up(rec.position_mm(f, MarkerIndex(m))?, doc.up);
+                let [x, y] = a.camera.project(p, view.width(), view.height())?;
+                Some((m, view.min + egui::vec2(x, y)))
+            })
+            .filter(|(_, p)| view.shrink(20.0).contains(*p))
+            .collect();
+        let lonely = shown
+            .iter()
+            .map(|&(m, p)| {
+                let d = shown
+                    .iter()
+                    .filter(|(n, _)| *n != m)
+                    .map(|(_, q)| q.distance(p))
+                    .fold(f32::INFINITY, f32::min);
+                (m, p, d)
+            })
+            .max_by(|a, b| a.2.total_cmp(&b.2))
+            .expect("markers on screen");
+        assert!(
+            lonely.2 > 15.0,
+            "markers too close to click apart: {lonely:?}"
+        );
+        lonely
+    };
+    click_at(&mut h, target.1);
+    assert_eq!(h.state().selected, Some(MarkerIndex(target.0)));
+    let label = h
+        .state()
+        .doc
+        .as_ref()
+        .unwrap()
+        .model
+        .label(MarkerIndex(target.0));
+    h.get_by_label(&format!("{} {label}", target.0 + 1));
+
+    // Edit a rigid body: the head loses marker 7 by typing its 1-based list.
+    h.get_by_label("Marker model").click();
+    h.run_steps(2);
+    h.get_all_by_value("1-7").next().unwrap().focus();
+    h.run_steps(1);
+    h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::A);
+    h.run_steps(1);
+    h.get_all_by_value("1-7").next().unwrap().type_text("1-6");
+    h.run_steps(1);
+    h.key_press(egui::Key::Enter);
+    h.run_steps(3);
+    let head = h.state().doc.as_ref().unwrap().model.rigid_bodies[0].clone();
+    assert_eq!(head.name, "Head");
+    assert_eq!(head.markers, (0..6).map(MarkerIndex).collect::<Vec<_>>());
+    // A bad list is refused with the reason shown, the model unchanged.
+    h.get_all_by_value("1-6").next().unwrap().focus();
+    h.run_steps(1);
+    h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::A);
+    h.get_all_by_value("1-6").next().unwrap().type_text("1-x");
+    h.key_press(egui::Key::Enter);
+    h.run_steps(3);
+    h.get_by_label_contains("'x' is not a marker number");
+    assert_eq!(
+        h.state().doc.as_ref().unwrap().model.rigid_bodies[0]
+            .markers
+            .len(),
+        6
+    );
+
+    // Run the within-block stage in the background, then read its report.
+    h.get_by_label("within").click();
+    h.run_steps(1);
+    assert!(h.state().busy(), "the stage runs in a background job");
+    wait_for(&mut h, "the within stage", |a| {
+        !a.busy() && a.doc.as_ref().is_some_and(|d| d.history.len() == 2)
+    });
+    let doc = h.state().doc.as_ref().unwrap();
+    let report = doc.history[1].report.as_ref().expect("a report");
+    let w = &report.within[0][0];
+    assert_eq!(
+        w.bodies[0].markers,
+        vec![1, 2, 3, 4, 5, 6],
+        "the edited head was used"
+    );
+    for b in &w.bodies {
+        assert!(b.complete_after >= b.complete_before, "{}", b.name);
+    }
+    assert!(w.bodies.iter().map(|b| b.filled).sum::<usize>() > 1000);
+    assert_eq!(
+        (doc.before, doc.after),
+        (0, 1),
+        "the views compare original and within"
+    );
+    // The report is on screen: the torso's complete share, before -> after.
+    let torso = &w.bodies[1];
+    h.get_by_label(&format!(
+        "{:.1} -> {:.1} %",
+        100.0 * torso.complete_before,
+        100.0 * torso.complete_after
+    ));
+
+    // What the user sees, as snapshots (tests/snapshots; UPDATE_SNAPSHOTS=1 rewrites them).
+    // Timings differ between runs: dismissed or masked.
+    let opts = egui_kittest::SnapshotOptions::default().threshold(1.0);
+    h.state_mut().push(Command::DismissNotifications);
+    h.state_mut().push(Command::SetViewMode(ViewMode::Overlay));
+    h.run_steps(3);
+    let secs = h.state().doc.as_ref().unwrap().history[1].seconds;
+    let mask_timings = |h: &mut Harness<'static, MocapApp>| {
+        for label in [format!("{secs:.2} s"), format!("within ({secs:.2} s)")] {
+            let r = h.get_by_label(&label).rect();
+            h.mask(r);
+        }
+    };
+    mask_timings(&mut h);
+    h.snapshot_options("overlay_after_within", &opts);
+    h.state_mut().push(Command::SetViewMode(ViewMode::Split));
+    h.run_steps(3);
+    mask_timings(&mut h);
+    h.snapshot_options("split_after_within", &opts);
+
+    // Undo brings back the original alone.
+    h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::Z);
+    h.run_steps(2);
+    assert_eq!(h.state().doc.as_ref().unwrap().history.len(), 1);
+    assert!(
+        h.state().notifications.iter().all(|n| !n.error),
+        "{:?}",
+        h.state().notifications
+    );
+}
+
+#[test]
+fn a_missing_file_is_a_notification_not_a_panic() {
+    let mut h = Harness::builder()
+        .with_size(egui::vec2(1280.0, 800.0))
+        .wgpu()
+        .build_eframe(|cc| MocapApp::new(cc, vec!["/nonexistent/walk.c3d".into()]));
+    wait_for(&mut h, "the load to fail", |a| {
+        !a.busy() && !a.notifications.is_empty()
+    });
+    let n = &h.state().notifications[0];
+    assert!(n.error && n.text.contains("/nonexistent/walk.c3d"), "{n:?}");
+    assert!(h.state().doc.is_none());
+}
