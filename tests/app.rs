@@ -121,7 +121,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     h.get_by_label(&format!("{} {label}", target.0 + 1));
 
     // Edit a rigid body: the head loses marker 7 by typing its 1-based list.
-    h.get_by_label("Marker model").click();
+    h.get_by_label("Model and parameters").click();
     h.run_steps(2);
     h.get_all_by_value("1-7").next().unwrap().focus();
     h.run_steps(1);
@@ -150,6 +150,8 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     );
 
     // Run the within-block stage in the background, then read its report.
+    h.get_by_label("Correct").click();
+    h.run_steps(2);
     h.get_by_label("within").click();
     h.run_steps(1);
     assert!(h.state().busy(), "the stage runs in a background job");
@@ -182,8 +184,16 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     ));
 
     // What the user sees, as snapshots (tests/snapshots; UPDATE_SNAPSHOTS=1 rewrites them).
+    assert!(
+        !h.state().time.playing,
+        "still paused: Enter in a text field is not a click"
+    );
     // Timings differ between runs: dismissed or masked.
-    let opts = egui_kittest::SnapshotOptions::default().threshold(1.0);
+    // Up to 0.8 % of the pixels may differ: other rasterisers (GL, a real GPU) draw the 3D
+    // lines a little differently; a changed layout or a missing view differs far more.
+    let opts = egui_kittest::SnapshotOptions::default()
+        .threshold(1.0)
+        .max_failed_pixels(8000);
     h.state_mut().push(Command::DismissNotifications);
     h.state_mut().push(Command::SetViewMode(ViewMode::Overlay));
     h.run_steps(3);

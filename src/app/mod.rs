@@ -1000,7 +1000,8 @@ impl eframe::App for MocapApp {
         });
         egui::Panel::bottom("timeline")
             .resizable(true)
-            .default_size(320.0)
+            .default_size(300.0)
+            .min_size(240.0)
             .show(ui, |ui| {
                 let cmds = timeline::timeline_ui(
                     ui,
@@ -1014,7 +1015,8 @@ impl eframe::App for MocapApp {
         let busy = self.busy();
         egui::Panel::left("panels")
             .resizable(true)
-            .default_size(320.0)
+            .default_size(330.0)
+            .max_size(460.0)
             .show(ui, |ui| {
                 let cmds = panels::panels_ui(
                     ui,

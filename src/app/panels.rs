@@ -13,8 +13,19 @@ use crate::render::scene::body_colour;
 use eframe::egui;
 use std::collections::HashMap;
 
+/// The side panel's pages.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Page {
+    /// The recording, the selected marker, running stages and their reports.
+    #[default]
+    Correct,
+    /// The marker model and the stage parameters.
+    Model,
+}
+
 #[derive(Default)]
 pub struct PanelState {
+    pub page: Page,
     /// The rigid body whose markers a click in the viewport adds or removes.
     pub editing_body: Option<usize>,
     /// Text being typed per body (1-based list); absent = show the model's.
@@ -47,25 +58,34 @@ pub fn panels_ui(
         ui.label("no recording");
         return cmds;
     };
-    egui::ScrollArea::vertical().show(ui, |ui| {
-        egui::CollapsingHeader::new("Recording")
-            .default_open(true)
-            .show(ui, |ui| recording_ui(ui, doc));
-        egui::CollapsingHeader::new("Selected marker")
-            .default_open(true)
-            .show(ui, |ui| selection_ui(ui, doc, time.frame, selected));
-        egui::CollapsingHeader::new("Stages")
-            .default_open(true)
-            .show(ui, |ui| stages_ui(ui, doc, busy, &mut cmds));
-        egui::CollapsingHeader::new("Report")
-            .default_open(true)
-            .show(ui, |ui| report_ui(ui, doc));
-        egui::CollapsingHeader::new("Marker model")
-            .default_open(false)
-            .show(ui, |ui| model_ui(ui, state, doc, &mut cmds));
-        egui::CollapsingHeader::new("Parameters")
-            .default_open(false)
-            .show(ui, |ui| params_ui(ui, state, doc, &mut cmds));
+    ui.horizontal(|ui| {
+        ui.selectable_value(&mut state.page, Page::Correct, "Correct");
+        ui.selectable_value(&mut state.page, Page::Model, "Model and parameters");
+    });
+    ui.separator();
+    egui::ScrollArea::vertical().show(ui, |ui| match state.page {
+        Page::Correct => {
+            egui::CollapsingHeader::new("Recording")
+                .default_open(true)
+                .show(ui, |ui| recording_ui(ui, doc));
+            egui::CollapsingHeader::new("Selected marker")
+                .default_open(true)
+                .show(ui, |ui| selection_ui(ui, doc, time.frame, selected));
+            egui::CollapsingHeader::new("Stages")
+                .default_open(true)
+                .show(ui, |ui| stages_ui(ui, doc, busy, &mut cmds));
+            egui::CollapsingHeader::new("Report")
+                .default_open(true)
+                .show(ui, |ui| report_ui(ui, doc));
+        }
+        Page::Model => {
+            egui::CollapsingHeader::new("Marker model")
+                .default_open(true)
+                .show(ui, |ui| model_ui(ui, state, doc, &mut cmds));
+            egui::CollapsingHeader::new("Parameters")
+                .default_open(true)
+                .show(ui, |ui| params_ui(ui, state, doc, &mut cmds));
+        }
     });
     cmds
 }
@@ -139,8 +159,11 @@ fn selection_ui(ui: &mut egui::Ui, doc: &Document, frame: usize, selected: Optio
                 .rec
                 .position_mm(f, m)
                 .map(|p| format!("{:.1}, {:.1}, {:.1} mm", p[0], p[1], p[2]))
-                .unwrap_or_else(|| "missing".into());
-            ui.label(format!("{value}; {}", s.rec.provenance(f, m)));
+                .unwrap_or_else(|| "no position".into());
+            ui.label(value);
+            ui.end_row();
+            ui.label("");
+            ui.label(s.rec.provenance(f, m).to_string());
             ui.end_row();
         }
     });

@@ -20,6 +20,7 @@ pub struct TimelineState {
     texture: Option<(usize, egui::TextureHandle)>,
     /// The plot's visible time range (s), from its last frame.
     plot_range_s: Option<(f64, f64)>,
+    plot_marker: Option<MarkerIndex>,
     /// The plotted lines and filled spans, kept until the steps, marker or range change
     /// (recomputing them walks every frame in the range).
     plot_cache: Option<(PlotKey, PlotData)>,
@@ -77,27 +78,25 @@ fn transport_ui(
     cmds: &mut Vec<Command>,
 ) {
     ui.horizontal(|ui| {
-        if ui
+        // The transport buttons give the keyboard focus back at once: a focused button
+        // would also take Space and Enter, and Space already toggles playback.
+        let play = ui
             .button(if time.playing { "Pause" } else { "Play" })
-            .on_hover_text("Space")
-            .clicked()
-        {
+            .on_hover_text("Space");
+        if play.clicked() {
             cmds.push(Command::TogglePlay);
         }
-        if ui
-            .button("<")
-            .on_hover_text("one frame back (Left)")
-            .clicked()
-        {
+        play.surrender_focus();
+        let back = ui.button("<").on_hover_text("one frame back (Left)");
+        if back.clicked() {
             cmds.push(Command::Step(-1));
         }
-        if ui
-            .button(">")
-            .on_hover_text("one frame on (Right)")
-            .clicked()
-        {
+        back.surrender_focus();
+        let on = ui.button(">").on_hover_text("one frame on (Right)");
+        if on.clicked() {
             cmds.push(Command::Step(1));
         }
+        on.surrender_focus();
         let mut speed = time.speed;
         if ui
             .add(
@@ -218,6 +217,10 @@ fn plot_ui(
         ui.label("select a marker to plot its x, y, z before and after");
         return;
     };
+    if state.plot_marker != Some(m) {
+        state.plot_marker = Some(m);
+        state.plot_range_s = None;
+    }
     let (before, after) = (&doc.history[doc.before], &doc.history[doc.after]);
     let rate = after.rec.rate_hz();
     let frames = after.rec.frames();
@@ -283,8 +286,14 @@ fn plot_ui(
             let b = plot.plot_bounds();
             (b.min()[0], b.max()[0])
         });
+    // The detail follows the visible range only once the user zooms or pans: the plot's
+    // automatic bounds come from the data, and taking them back as the data's range would
+    // feed back on itself.
     let (a, b) = response.inner;
-    if a.is_finite() && b.is_finite() && b > a {
+    let interacted = response.response.dragged()
+        || (response.response.hovered()
+            && ui.input(|i| i.smooth_scroll_delta != egui::Vec2::ZERO || i.zoom_delta() != 1.0));
+    if interacted && a.is_finite() && b.is_finite() && b > a {
         state.plot_range_s = Some((a, b));
     }
     if response.response.double_clicked() {
