@@ -6,7 +6,9 @@ use eframe::egui;
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
 use mocapfix::app::{Command, MocapApp, ViewMode};
+use mocapfix::io::eeglab::SetFile;
 use mocapfix::model::MarkerIndex;
+use mocapfix::pipeline::CorrectionStage;
 use mocapfix::render::scene::to_z_up;
 use std::time::{Duration, Instant};
 
@@ -234,4 +236,62 @@ fn a_missing_file_is_a_notification_not_a_panic() {
     let n = &h.state().notifications[0];
     assert!(n.error && n.text.contains("/nonexistent/walk.c3d"), "{n:?}");
     assert!(h.state().doc.is_none());
+}
+
+#[test]
+fn a_set_file_opened_corrected_and_stored_keeps_its_raw_data_and_a_backup() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("block.set");
+    assert_cmd::Command::cargo_bin("mocapfix")
+        .unwrap()
+        .args(["demo", "--seconds", "10"])
+        .arg(&set)
+        .assert()
+        .success();
+    let before = std::fs::read(&set).unwrap();
+    let path = set.clone();
+    let mut h = Harness::builder()
+        .with_size(egui::vec2(1280.0, 800.0))
+        .wgpu()
+        .build_eframe(move |cc| MocapApp::new(cc, vec![path]));
+    wait_for(&mut h, "the .set file", |a| a.doc.is_some());
+    // Storing before any stage ran is refused, and the file is untouched.
+    h.state_mut().push(Command::StoreCorrected);
+    h.run_steps(2);
+    assert!(h.state().notifications.last().is_some_and(|n| n.error));
+    assert_eq!(std::fs::read(&set).unwrap(), before);
+
+    h.state_mut()
+        .push(Command::RunStages(vec![CorrectionStage::Within]));
+    wait_for(&mut h, "the within stage", |a| {
+        !a.busy() && a.doc.as_ref().is_some_and(|d| d.history.len() == 2)
+    });
+    h.state_mut().push(Command::StoreCorrected);
+    h.run_steps(2);
+    let n = h.state().notifications.last().unwrap().clone();
+    assert!(!n.error && n.text.contains("block.set"), "{n:?}");
+    // The backup is the original byte for byte; the raw data is unchanged and the
+    // correction stored beside it.
+    let bak = dir.path().join("block.set.bak");
+    assert_eq!(std::fs::read(&bak).unwrap(), before);
+    let (old, new) = (SetFile::read(&bak).unwrap(), SetFile::read(&set).unwrap());
+    assert!(
+        old.audiomaze("phaseSpaceData")
+            .unwrap()
+            .same_value(new.audiomaze("phaseSpaceData").unwrap())
+    );
+    assert!(new.audiomaze("phaseSpaceCorrected").is_some());
+    assert!(new.audiomaze("phaseSpaceCorrectionInfo").is_some());
+
+    // Export writes the compared step as C3D; the file reads back with the filled samples.
+    let c3d = dir.path().join("out.c3d");
+    h.state_mut().push(Command::Export(c3d.clone()));
+    h.run_steps(2);
+    let back = mocapfix::io::load(&c3d, &mocapfix::io::LoadOptions::default()).unwrap();
+    let doc = h.state().doc.as_ref().unwrap();
+    let (raw, fixed) = (&doc.history[0].rec, &doc.history[1].rec);
+    assert_eq!(back.frames(), fixed.frames());
+    let missing = |r: &mocapfix::model::Recording| mocapfix::model::stats::missing_samples(r);
+    assert_eq!(missing(&back), missing(fixed));
+    assert!(missing(fixed) < missing(raw));
 }
