@@ -45,8 +45,8 @@ fn click_at(h: &mut Harness<'static, MocapApp>, pos: egui::Pos2) {
 #[test]
 fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     let mut h = harness();
-    wait_for(&mut h, "the demo", |a| a.doc.is_some());
-    let frames = h.state().doc.as_ref().unwrap().latest().rec.frames();
+    wait_for(&mut h, "the demo", |a| a.doc().is_some());
+    let frames = h.state().doc().unwrap().latest().rec.frames();
     assert_eq!(frames, 28_800, "60 s at 480 Hz");
 
     // It plays on its own, and pauses on the button.
@@ -82,7 +82,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     let view = h.get_by_label_contains("3D view: ").rect();
     let target = {
         let a = h.state();
-        let doc = a.doc.as_ref().unwrap();
+        let doc = a.doc().unwrap();
         let rec = &doc.latest().rec;
         let f = a.time.frame;
         let shown: Vec<(usize, egui::Pos2)> = (0..rec.markers())
@@ -113,13 +113,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     };
     click_at(&mut h, target.1);
     assert_eq!(h.state().selected, Some(MarkerIndex(target.0)));
-    let label = h
-        .state()
-        .doc
-        .as_ref()
-        .unwrap()
-        .model
-        .label(MarkerIndex(target.0));
+    let label = h.state().doc().unwrap().model.label(MarkerIndex(target.0));
     h.get_by_label(&format!("{} {label}", target.0 + 1));
 
     // Edit a rigid body: the head loses marker 7 by typing its 1-based list.
@@ -133,7 +127,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     h.run_steps(1);
     h.key_press(egui::Key::Enter);
     h.run_steps(3);
-    let head = h.state().doc.as_ref().unwrap().model.rigid_bodies[0].clone();
+    let head = h.state().doc().unwrap().model.rigid_bodies[0].clone();
     assert_eq!(head.name, "Head");
     assert_eq!(head.markers, (0..6).map(MarkerIndex).collect::<Vec<_>>());
     // A bad list is refused with the reason shown, the model unchanged.
@@ -145,9 +139,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     h.run_steps(3);
     h.get_by_label_contains("'x' is not a marker number");
     assert_eq!(
-        h.state().doc.as_ref().unwrap().model.rigid_bodies[0]
-            .markers
-            .len(),
+        h.state().doc().unwrap().model.rigid_bodies[0].markers.len(),
         6
     );
 
@@ -158,10 +150,11 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     h.run_steps(1);
     assert!(h.state().busy(), "the stage runs in a background job");
     wait_for(&mut h, "the within stage", |a| {
-        !a.busy() && a.doc.as_ref().is_some_and(|d| d.history.len() == 2)
+        !a.busy() && a.doc().is_some_and(|d| d.history.len() == 2)
     });
-    let doc = h.state().doc.as_ref().unwrap();
-    let report = doc.history[1].report.as_ref().expect("a report");
+    let doc = h.state().doc().unwrap();
+    let (report, at) = doc.history[1].report.as_ref().expect("a report");
+    assert_eq!(*at, (0, 0), "the one block is subject 0, block 0");
     let w = &report.within[0][0];
     assert_eq!(
         w.bodies[0].markers,
@@ -199,7 +192,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     h.state_mut().push(Command::DismissNotifications);
     h.state_mut().push(Command::SetViewMode(ViewMode::Overlay));
     h.run_steps(3);
-    let secs = h.state().doc.as_ref().unwrap().history[1].seconds;
+    let secs = h.state().doc().unwrap().history[1].seconds;
     let mask_timings = |h: &mut Harness<'static, MocapApp>| {
         for label in [format!("{secs:.2} s"), format!("within ({secs:.2} s)")] {
             let r = h.get_by_label(&label).rect();
@@ -216,7 +209,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     // Undo brings back the original alone.
     h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::Z);
     h.run_steps(2);
-    assert_eq!(h.state().doc.as_ref().unwrap().history.len(), 1);
+    assert_eq!(h.state().doc().unwrap().history.len(), 1);
     assert!(
         h.state().notifications.iter().all(|n| !n.error),
         "{:?}",
@@ -235,7 +228,7 @@ fn a_missing_file_is_a_notification_not_a_panic() {
     });
     let n = &h.state().notifications[0];
     assert!(n.error && n.text.contains("/nonexistent/walk.c3d"), "{n:?}");
-    assert!(h.state().doc.is_none());
+    assert!(h.state().doc().is_none());
 }
 
 #[test]
@@ -254,7 +247,7 @@ fn a_set_file_opened_corrected_and_stored_keeps_its_raw_data_and_a_backup() {
         .with_size(egui::vec2(1280.0, 800.0))
         .wgpu()
         .build_eframe(move |cc| MocapApp::new(cc, vec![path]));
-    wait_for(&mut h, "the .set file", |a| a.doc.is_some());
+    wait_for(&mut h, "the .set file", |a| a.doc().is_some());
     // Storing before any stage ran is refused, and the file is untouched.
     h.state_mut().push(Command::StoreCorrected);
     h.run_steps(2);
@@ -264,7 +257,7 @@ fn a_set_file_opened_corrected_and_stored_keeps_its_raw_data_and_a_backup() {
     h.state_mut()
         .push(Command::RunStages(vec![CorrectionStage::Within]));
     wait_for(&mut h, "the within stage", |a| {
-        !a.busy() && a.doc.as_ref().is_some_and(|d| d.history.len() == 2)
+        !a.busy() && a.doc().is_some_and(|d| d.history.len() == 2)
     });
     h.state_mut().push(Command::StoreCorrected);
     h.run_steps(2);
@@ -288,10 +281,89 @@ fn a_set_file_opened_corrected_and_stored_keeps_its_raw_data_and_a_backup() {
     h.state_mut().push(Command::Export(c3d.clone()));
     h.run_steps(2);
     let back = mocapfix::io::load(&c3d, &mocapfix::io::LoadOptions::default()).unwrap();
-    let doc = h.state().doc.as_ref().unwrap();
+    let doc = h.state().doc().unwrap();
     let (raw, fixed) = (&doc.history[0].rec, &doc.history[1].rec);
     assert_eq!(back.frames(), fixed.frames());
     let missing = |r: &mocapfix::model::Recording| mocapfix::model::stats::missing_samples(r);
     assert_eq!(missing(&back), missing(fixed));
     assert!(missing(fixed) < missing(raw));
+}
+
+#[test]
+fn blocks_of_two_subjects_open_together_and_a_dead_marker_is_filled_between_blocks() {
+    let dir = tempfile::tempdir().unwrap();
+    let (s1, s2) = (dir.path().join("s1"), dir.path().join("s2"));
+    std::fs::create_dir_all(&s1).unwrap();
+    std::fs::create_dir_all(&s2).unwrap();
+    for (path, seed) in [
+        (s1.join("a.c3d"), 1),
+        (s1.join("b.c3d"), 2),
+        (s2.join("a.c3d"), 3),
+    ] {
+        assert_cmd::Command::cargo_bin("mocapfix")
+            .unwrap()
+            .args(["demo", "--seconds", "8", "--seed", &seed.to_string()])
+            .arg(&path)
+            .assert()
+            .success();
+    }
+    // Marker 3 (head) dead in block b of subject 1: block a knows where it sits.
+    let b = s1.join("b.c3d");
+    let mut rec = mocapfix::io::load(&b, &mocapfix::io::LoadOptions::default()).unwrap();
+    for f in 0..rec.frames() {
+        rec.set_missing(f, MarkerIndex(2));
+    }
+    let opts = mocapfix::io::SaveOptions {
+        units: rec.source.units,
+        backup: false,
+    };
+    mocapfix::io::save(&rec, &b, &opts).unwrap();
+
+    let folders = vec![s1.clone(), s2.clone()];
+    let mut h = Harness::builder()
+        .with_size(egui::vec2(1280.0, 800.0))
+        .wgpu()
+        .build_eframe(move |cc| MocapApp::new(cc, folders));
+    wait_for(&mut h, "three blocks", |a| a.blocks().len() == 3);
+    let subjects: Vec<String> = h
+        .state()
+        .blocks()
+        .iter()
+        .map(|d| d.subject.clone())
+        .collect();
+    assert_eq!(subjects, ["s1", "s1", "s2"]);
+    h.get_by_label("3 blocks of 2 subjects");
+
+    h.state_mut().push(Command::RunStages(vec![
+        CorrectionStage::Within,
+        CorrectionStage::Between,
+    ]));
+    wait_for(&mut h, "the stages", |a| {
+        !a.busy() && a.blocks().iter().all(|d| d.history.len() == 3)
+    });
+    let dead = &h.state().blocks()[1];
+    let share = |r: &mocapfix::model::Recording| {
+        (0..r.frames())
+            .filter(|&f| r.is_valid(f, MarkerIndex(2)))
+            .count() as f64
+            / r.frames() as f64
+    };
+    assert_eq!(share(&dead.history[0].rec), 0.0);
+    assert!(
+        share(&dead.latest().rec) > 0.85,
+        "{}",
+        share(&dead.latest().rec)
+    );
+    let (report, at) = dead.latest().report.as_ref().unwrap();
+    assert_eq!(*at, (0, 1));
+    assert!(
+        report.between[0]
+            .fills
+            .iter()
+            .any(|f| f.block == 1 && f.marker == 3)
+    );
+    // Showing the second block puts its report on screen.
+    h.state_mut().push(Command::SetActive(1));
+    h.run_steps(3);
+    h.get_by_label_contains("marker 3 HeadC3");
 }

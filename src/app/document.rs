@@ -17,7 +17,9 @@ pub struct Step {
     pub label: String,
     pub stage: Option<CorrectionStage>,
     pub rec: Arc<Recording>,
-    pub report: Option<CorrectionReport>,
+    /// The stage's report over every open block, and where this block is in it (subject,
+    /// block within the subject).
+    pub report: Option<(Arc<CorrectionReport>, (usize, usize))>,
     pub coverage: Arc<Vec<Coverage>>,
     pub seconds: f64,
 }
@@ -27,7 +29,7 @@ impl Step {
         label: String,
         stage: Option<CorrectionStage>,
         rec: Recording,
-        report: Option<CorrectionReport>,
+        report: Option<(Arc<CorrectionReport>, (usize, usize))>,
         seconds: f64,
     ) -> Step {
         let coverage = Arc::new(coverage(&rec, COVERAGE_COLUMNS));
@@ -45,6 +47,9 @@ impl Step {
 pub struct Document {
     /// None for the built-in demo.
     pub path: Option<PathBuf>,
+    /// The subject this block belongs to: its folder's name (blocks of one subject are
+    /// corrected together by the between-block stage).
+    pub subject: String,
     /// The file as loaded, for storing the correction back (a .set keeps all its other
     /// variables).
     pub block: Option<Block>,
@@ -79,8 +84,15 @@ impl Document {
         let missing_share = crate::model::stats::missing_fraction(&rec, &all);
         let dead = crate::model::stats::dead_markers(&rec);
         let original = Step::new("original".into(), None, rec, None, 0.0);
+        let subject = path
+            .as_ref()
+            .and_then(|p| p.parent())
+            .and_then(|d| d.file_name())
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "demo".into());
         Document {
             path,
+            subject,
             block,
             model,
             history: vec![original],
@@ -103,6 +115,14 @@ impl Document {
             .as_ref()
             .map(|p| p.display().to_string())
             .unwrap_or_else(|| "built-in demo".into())
+    }
+
+    /// "subject / file" for the block selector.
+    pub fn short_name(&self) -> String {
+        match self.path.as_ref().and_then(|p| p.file_name()) {
+            Some(f) => format!("{} / {}", self.subject, f.to_string_lossy()),
+            None => "built-in demo".into(),
+        }
     }
 
     /// Appends the steps of a stage run; the views then compare the original with the last.

@@ -74,6 +74,8 @@ pub enum Command {
     OpenDialog,
     Open(Vec<PathBuf>),
     OpenDemo,
+    /// Shows another open block.
+    SetActive(usize),
     /// A model marker (0-based), or none.
     Select(Option<usize>),
     OrbitCamera(f32, f32),
@@ -104,8 +106,9 @@ pub enum Command {
 
 /// What the background job will give.
 enum Work {
-    Load(Job<Document>),
-    Stages(Job<Vec<Step>>),
+    Load(Job<Vec<Document>>),
+    /// Per open block (in order), the steps of the run.
+    Stages(Job<Vec<Vec<Step>>>),
 }
 
 /// A message in the notification area.
@@ -135,7 +138,9 @@ impl Default for Settings {
 }
 
 pub struct MocapApp {
-    pub doc: Option<Document>,
+    /// The open blocks (several files of one or more subjects), and the one shown.
+    docs: Vec<Document>,
+    active: usize,
     pub time: TimeControl,
     pub camera: OrbitCamera,
     pub follow: bool,
@@ -176,7 +181,8 @@ impl MocapApp {
             .and_then(|s| eframe::get_value(s, eframe::APP_KEY))
             .unwrap_or_default();
         let mut app = MocapApp {
-            doc: None,
+            docs: Vec::new(),
+            active: 0,
             time: TimeControl::at_speed(settings.speed),
             camera: OrbitCamera::default(),
             follow: true,
@@ -206,6 +212,16 @@ impl MocapApp {
         app
     }
 
+    /// The block shown.
+    pub fn doc(&self) -> Option<&Document> {
+        self.docs.get(self.active)
+    }
+
+    /// Every open block.
+    pub fn blocks(&self) -> &[Document] {
+        &self.docs
+    }
+
     /// Whether a job (loading or a stage run) is under way.
     pub fn busy(&self) -> bool {
         self.work.is_some()
@@ -225,7 +241,7 @@ impl MocapApp {
     }
 
     fn frames(&self) -> usize {
-        self.doc.as_ref().map_or(0, |d| d.latest().rec.frames())
+        self.doc().map_or(0, |d| d.latest().rec.frames())
     }
 
     fn open_dialog(&mut self, kind: DialogKind) {
@@ -283,31 +299,59 @@ impl MocapApp {
                     let opened =
                         io::bind(demo.recording, Some(model.clone())).map_err(|e| e.to_string())?;
                     p.set(0.6, "preparing views");
-                    Ok(Document::new(None, None, model, opened.recording))
+                    Ok(vec![Document::new(None, None, model, opened.recording)])
                 })));
             }
             Command::Open(files) => {
-                if files.len() > 1 {
-                    self.notify(format!(
-                        "{} files given; this version opens one at a time: {}",
-                        files.len(),
-                        files[0].display()
-                    ));
+                let files = expand_folders(files);
+                if files.is_empty() {
+                    self.notify_error("no recordings to open there".into());
+                    return;
                 }
-                if let Some(path) = files.into_iter().next() {
-                    self.settings.recent.retain(|p| p != &path);
+                for path in files.iter().rev() {
+                    self.settings.recent.retain(|p| p != path);
                     self.settings.recent.insert(0, path.clone());
-                    self.settings.recent.truncate(8);
-                    let label = path.display().to_string();
-                    self.work = Some(Work::Load(Job::spawn(label, move |p| {
-                        p.set(0.1, "reading");
-                        let (block, model) =
-                            pipeline::load_block_with(&path, &LoadOptions::default(), None)
-                                .map_err(|e| e.to_string())?;
-                        p.set(0.6, "preparing views");
+                }
+                self.settings.recent.truncate(8);
+                let label = match files.as_slice() {
+                    [one] => one.display().to_string(),
+                    many => format!("{} files", many.len()),
+                };
+                self.work = Some(Work::Load(Job::spawn(label, move |p| {
+                    // The first file picks the model; the others are read with it.
+                    let mut model: Option<MarkerModel> = None;
+                    let mut docs = Vec::with_capacity(files.len());
+                    for (i, path) in files.iter().enumerate() {
+                        if p.is_cancelled() {
+                            return Err("cancelled".into());
+                        }
+                        p.set(
+                            i as f64 / files.len() as f64,
+                            &format!("reading {}", path.display()),
+                        );
+                        let (block, m) = pipeline::load_block_with(
+                            path,
+                            &LoadOptions::default(),
+                            model.as_ref(),
+                        )
+                        .map_err(|e| e.to_string())?;
                         let rec = block.recording.clone();
-                        Ok(Document::new(Some(path), Some(block), model, rec))
-                    })));
+                        docs.push(Document::new(
+                            Some(path.clone()),
+                            Some(block),
+                            m.clone(),
+                            rec,
+                        ));
+                        model = Some(m);
+                    }
+                    Ok(docs)
+                })));
+            }
+            Command::SetActive(i) => {
+                if i < self.docs.len() {
+                    self.active = i;
+                    self.selected = None;
+                    self.time.frame = self.time.frame.min(self.frames().saturating_sub(1));
                 }
             }
             Command::OpenDialog => self.open_dialog(DialogKind::Open),
@@ -316,8 +360,7 @@ impl MocapApp {
             Command::ExportDialog => self.open_dialog(DialogKind::Export),
             Command::Select(m) => {
                 let m = m.map(MarkerIndex);
-                if let (Some(bi), Some(mk), Some(doc)) =
-                    (self.panels.editing_body, m, self.doc.as_ref())
+                if let (Some(bi), Some(mk), Some(doc)) = (self.panels.editing_body, m, self.doc())
                     && let Some(body) = doc.model.rigid_bodies.get(bi)
                 {
                     let mut markers = body.markers.clone();
@@ -344,7 +387,8 @@ impl MocapApp {
             Command::ResetCamera => self.reset_camera(),
             Command::SetViewMode(v) => self.settings.view_mode = v,
             Command::SetCompare(a, b) => {
-                if let Some(doc) = &mut self.doc {
+                // Every block has the same history (stages run over all of them).
+                for doc in &mut self.docs {
                     let last = doc.history.len() - 1;
                     doc.before = a.min(last);
                     doc.after = b.min(last);
@@ -367,21 +411,20 @@ impl MocapApp {
                 }
             }
             Command::Undo => {
-                if let Some(doc) = &mut self.doc
-                    && let Some(label) = doc.undo()
-                {
+                let labels: Vec<String> = self.docs.iter_mut().filter_map(|d| d.undo()).collect();
+                if let Some(label) = labels.first() {
                     self.notify(format!("undone: {label}"));
                 }
             }
             Command::SetBodyMarkers(bi, markers) => self.set_body_markers(bi, markers),
             Command::SetEditingBody(b) => self.panels.editing_body = b,
             Command::SetParams(p) => {
-                if let Some(doc) = &mut self.doc {
+                if let Some(doc) = self.doc() {
                     let mut candidate = doc.model.clone();
                     candidate.params = *p;
                     match MarkerModel::from_toml(&candidate.to_toml()) {
                         Ok(m) => {
-                            doc.model = m;
+                            self.set_model(m);
                             self.panels.params_error = None;
                         }
                         Err(e) => self.panels.params_error = Some(e.to_string()),
@@ -392,26 +435,23 @@ impl MocapApp {
                 .map_err(|e| e.to_string())
                 .and_then(|t| MarkerModel::from_toml(&t).map_err(|e| e.to_string()))
             {
-                Ok(m) => {
-                    let markers = self.doc.as_ref().map(|d| d.latest().rec.markers());
-                    match (markers, &mut self.doc) {
-                        (Some(n), Some(doc)) if n == m.marker_count => {
-                            doc.model = m;
-                            self.panels.reset_texts();
-                            self.notify(format!("model loaded from {}", path.display()));
-                        }
-                        (Some(n), _) => self.notify_error(format!(
-                            "{}: the model has {} markers, the recording {n}",
-                            path.display(),
-                            m.marker_count
-                        )),
-                        _ => {}
+                Ok(m) => match self.doc().map(|d| d.latest().rec.markers()) {
+                    Some(n) if n == m.marker_count => {
+                        self.set_model(m);
+                        self.panels.reset_texts();
+                        self.notify(format!("model loaded from {}", path.display()));
                     }
-                }
+                    Some(n) => self.notify_error(format!(
+                        "{}: the model has {} markers, the recording {n}",
+                        path.display(),
+                        m.marker_count
+                    )),
+                    None => {}
+                },
                 Err(e) => self.notify_error(format!("{}: {e}", path.display())),
             },
             Command::SaveModel(path) => {
-                if let Some(doc) = &self.doc {
+                if let Some(doc) = self.doc() {
                     let text = doc.model.to_toml();
                     match write_atomic(&path, text.as_bytes()) {
                         Ok(()) => self.notify(format!("model saved to {}", path.display())),
@@ -421,7 +461,7 @@ impl MocapApp {
             }
             Command::StoreCorrected => self.store_corrected(),
             Command::Export(path) => {
-                if let Some(doc) = &self.doc {
+                if let Some(doc) = self.doc() {
                     let step = &doc.history[doc.after];
                     let opts = SaveOptions {
                         units: step.rec.source.units,
@@ -440,11 +480,18 @@ impl MocapApp {
         }
     }
 
+    /// The marker model of every open block (they are corrected together).
+    fn set_model(&mut self, m: MarkerModel) {
+        for doc in &mut self.docs {
+            doc.model = m.clone();
+        }
+    }
+
     fn reset_camera(&mut self) {
         self.camera = match (
             self.follow,
             self.person_centre(),
-            self.doc.as_ref().and_then(|d| d.room_mm),
+            self.doc().and_then(|d| d.room_mm),
         ) {
             (true, Some(c), _) => OrbitCamera {
                 target_mm: c,
@@ -457,7 +504,7 @@ impl MocapApp {
 
     /// The centroid of the shown markers in this frame (z-up, mm).
     fn person_centre(&self) -> Option<glam::Vec3> {
-        let doc = self.doc.as_ref()?;
+        let doc = self.doc()?;
         let rec = &doc.history[doc.after].rec;
         let f = self.time.frame.min(rec.frames().checked_sub(1)?);
         let ps: Vec<glam::Vec3> = (0..rec.markers())
@@ -468,7 +515,7 @@ impl MocapApp {
     }
 
     fn set_body_markers(&mut self, bi: usize, markers: Vec<MarkerIndex>) {
-        let Some(doc) = &mut self.doc else { return };
+        let Some(doc) = self.doc() else { return };
         let mut candidate = doc.model.clone();
         let Some(body) = candidate.rigid_bodies.get_mut(bi) else {
             return;
@@ -476,7 +523,7 @@ impl MocapApp {
         body.markers = markers;
         match MarkerModel::from_toml(&candidate.to_toml()) {
             Ok(m) => {
-                doc.model = m;
+                self.set_model(m);
                 self.panels.body_errors.remove(&bi);
                 self.panels.reset_texts();
             }
@@ -486,92 +533,111 @@ impl MocapApp {
         }
     }
 
+    /// Runs stages over every open block, grouped into subjects by folder (the between-block
+    /// stage needs a subject's blocks together, the across-subject stage the subjects).
     fn run_stages(&mut self, stages: Vec<CorrectionStage>) {
         if self.work.is_some() {
             self.notify("a job is running; wait for it or cancel it".into());
             return;
         }
-        let Some(doc) = &self.doc else { return };
-        let start = doc.latest().rec.clone();
-        let model = doc.model.clone();
+        let Some(model) = self.doc().map(|d| d.model.clone()) else {
+            return;
+        };
+        // (subject, block within it) of each open block, in order.
+        let mut names: Vec<String> = Vec::new();
+        let mut at = Vec::with_capacity(self.docs.len());
+        let mut subjects: Vec<Vec<std::sync::Arc<crate::model::Recording>>> = Vec::new();
+        for doc in &self.docs {
+            let s = match names.iter().position(|n| *n == doc.subject) {
+                Some(s) => s,
+                None => {
+                    names.push(doc.subject.clone());
+                    subjects.push(Vec::new());
+                    names.len() - 1
+                }
+            };
+            at.push((s, subjects[s].len()));
+            subjects[s].push(doc.latest().rec.clone());
+        }
         let label = match stages.as_slice() {
             [one] => format!("stage {}", one.name()),
             _ => "all stages".into(),
         };
         self.work = Some(Work::Stages(Job::spawn(label, move |p| {
-            let mut rec = (*start).clone();
-            let mut steps = Vec::new();
+            let mut recs: Vec<Vec<crate::model::Recording>> = subjects
+                .iter()
+                .map(|s| s.iter().map(|r| (**r).clone()).collect())
+                .collect();
+            let mut steps: Vec<Vec<Step>> = at.iter().map(|_| Vec::new()).collect();
             for (i, &stage) in stages.iter().enumerate() {
                 if p.is_cancelled() {
                     return Err("cancelled".into());
                 }
                 p.set(i as f64 / stages.len() as f64, stage.name());
                 let t = std::time::Instant::now();
-                let mut subjects = vec![vec![rec]];
-                let report = pipeline::run_stages(&mut subjects, &model, &[stage], None)
+                let report = pipeline::run_stages(&mut recs, &model, &[stage], None)
                     .map_err(|e| format!("{}: {e}", stage.name()))?;
-                rec = subjects.remove(0).remove(0);
-                steps.push(Step::new(
-                    stage.name().to_owned(),
-                    Some(stage),
-                    rec.clone(),
-                    Some(report),
-                    t.elapsed().as_secs_f64(),
-                ));
+                let seconds = t.elapsed().as_secs_f64();
+                let report = std::sync::Arc::new(report);
+                for (d, &(s, b)) in at.iter().enumerate() {
+                    steps[d].push(Step::new(
+                        stage.name().to_owned(),
+                        Some(stage),
+                        recs[s][b].clone(),
+                        Some((report.clone(), (s, b))),
+                        seconds,
+                    ));
+                }
             }
             p.set(1.0, "done");
             Ok(steps)
         })));
     }
 
+    /// Stores the last step of every open block into the file it came from.
     fn store_corrected(&mut self) {
-        let Some(doc) = &mut self.doc else { return };
-        if doc.history.len() < 2 {
-            self.notifications.push(Notification {
-                text: "nothing to store: run a stage first".into(),
-                error: true,
-            });
+        if self.docs.first().is_none_or(|d| d.history.len() < 2) {
+            self.notify_error("nothing to store: run a stage first".into());
             return;
         }
-        let Some(block) = doc.block.as_mut() else {
-            self.notifications.push(Notification {
-                text: "the demo has no file to store into: use Export…".into(),
-                error: true,
-            });
-            return;
-        };
-        let step = &doc.history[doc.history.len() - 1];
-        let stages: Vec<String> = doc
-            .history
-            .iter()
-            .filter_map(|s| s.stage.map(|st| st.name().to_owned()))
-            .collect();
-        let info = io::eeglab::CorrectionInfo {
-            model_toml: doc.model.to_toml(),
-            params_toml: doc.model.params.to_toml(),
-            stages,
-        };
-        let text = match pipeline::store_block(
-            block,
-            &step.rec,
-            &pipeline::Output::InPlace,
-            &info,
-            true,
-        ) {
-            Ok((path, note)) => Notification {
-                text: format!(
-                    "stored into {} (backup kept){}",
-                    path.display(),
-                    note.map(|n| format!("; {n}")).unwrap_or_default()
-                ),
-                error: false,
-            },
-            Err(e) => Notification {
-                text: e.to_string(),
-                error: true,
-            },
-        };
-        self.notifications.push(text);
+        let mut notes = Vec::new();
+        for doc in &mut self.docs {
+            let stages: Vec<String> = doc
+                .history
+                .iter()
+                .filter_map(|s| s.stage.map(|st| st.name().to_owned()))
+                .collect();
+            let info = io::eeglab::CorrectionInfo {
+                model_toml: doc.model.to_toml(),
+                params_toml: doc.model.params.to_toml(),
+                stages,
+            };
+            let rec = doc.latest().rec.clone();
+            let Some(block) = doc.block.as_mut() else {
+                notes.push(Notification {
+                    text: "the demo has no file to store into: use Export…".into(),
+                    error: true,
+                });
+                continue;
+            };
+            notes.push(
+                match pipeline::store_block(block, &rec, &pipeline::Output::InPlace, &info, true) {
+                    Ok((path, note)) => Notification {
+                        text: format!(
+                            "stored into {} (backup kept){}",
+                            path.display(),
+                            note.map(|n| format!("; {n}")).unwrap_or_default()
+                        ),
+                        error: false,
+                    },
+                    Err(e) => Notification {
+                        text: e.to_string(),
+                        error: true,
+                    },
+                },
+            );
+        }
+        self.notifications.extend(notes);
     }
 
     fn poll_background(&mut self) {
@@ -581,8 +647,9 @@ impl MocapApp {
                 Poll::Done(r) => {
                     self.work = None;
                     match r {
-                        Ok(doc) => {
-                            self.doc = Some(doc);
+                        Ok(docs) => {
+                            self.docs = docs;
+                            self.active = 0;
                             self.time = TimeControl::at_speed(self.settings.speed);
                             self.selected = None;
                             self.panels = panels::PanelState::default();
@@ -599,10 +666,12 @@ impl MocapApp {
                     match r {
                         Ok(steps) => {
                             let summary: Vec<String> = steps
-                                .iter()
+                                .first()
+                                .into_iter()
+                                .flatten()
                                 .map(|s| format!("{} {:.1} s", s.label, s.seconds))
                                 .collect();
-                            if let Some(doc) = &mut self.doc {
+                            for (doc, steps) in self.docs.iter_mut().zip(steps) {
                                 doc.push(steps);
                             }
                             self.notify(format!("ran {}", summary.join(", ")));
@@ -759,11 +828,28 @@ impl MocapApp {
                         self.commands.push(Command::CancelJob);
                     }
                 }
-                None => {
-                    if let Some(d) = &self.doc {
-                        ui.label(d.name());
+                None => match self.docs.len() {
+                    0 => {}
+                    1 => {
+                        ui.label(self.docs[0].name());
                     }
-                }
+                    n => {
+                        let mut active = self.active;
+                        egui::ComboBox::from_id_salt("block")
+                            .selected_text(self.docs[self.active].short_name())
+                            .show_ui(ui, |ui| {
+                                for (i, d) in self.docs.iter().enumerate() {
+                                    ui.selectable_value(&mut active, i, d.short_name());
+                                }
+                            });
+                        if active != self.active {
+                            self.commands.push(Command::SetActive(active));
+                        }
+                        let subjects: std::collections::BTreeSet<&str> =
+                            self.docs.iter().map(|d| d.subject.as_str()).collect();
+                        ui.label(format!("{n} blocks of {} subjects", subjects.len()));
+                    }
+                },
             }
         });
     }
@@ -841,7 +927,7 @@ impl MocapApp {
     }
 
     fn central_ui(&mut self, ui: &mut egui::Ui) {
-        let Some(doc) = &self.doc else {
+        let Some(doc) = self.docs.get(self.active) else {
             ui.centered_and_justified(|ui| {
                 ui.label(if self.busy() {
                     "loading…"
@@ -984,7 +1070,7 @@ impl eframe::App for MocapApp {
         } else {
             self.render_scale = 1.0;
         }
-        if let Some(d) = &self.doc {
+        if let Some(d) = self.doc() {
             let rec = &d.latest().rec;
             self.time.tick(dt.min(0.25), rec.rate_hz(), rec.frames());
         }
@@ -1007,7 +1093,7 @@ impl eframe::App for MocapApp {
                     ui,
                     &mut self.timeline,
                     &self.time,
-                    self.doc.as_ref(),
+                    self.docs.get(self.active),
                     self.selected,
                 );
                 self.commands.extend(cmds);
@@ -1021,7 +1107,7 @@ impl eframe::App for MocapApp {
                 let cmds = panels::panels_ui(
                     ui,
                     &mut self.panels,
-                    self.doc.as_ref(),
+                    self.docs.get(self.active),
                     &self.time,
                     self.selected,
                     busy,
@@ -1044,5 +1130,14 @@ impl eframe::App for MocapApp {
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         eframe::set_value(storage, eframe::APP_KEY, &self.settings);
+    }
+}
+
+/// Files as given, folders replaced by the recordings in them (sorted; backups and the
+/// demo's truth files left out), as the command line reads a study.
+fn expand_folders(paths: Vec<PathBuf>) -> Vec<PathBuf> {
+    match pipeline::study_from_args(&paths) {
+        Ok(study) => study.subjects.into_iter().flat_map(|s| s.blocks).collect(),
+        Err(_) => paths,
     }
 }

@@ -223,18 +223,19 @@ fn stages_ui(ui: &mut egui::Ui, doc: &Document, busy: bool, cmds: &mut Vec<Comma
 
 fn report_ui(ui: &mut egui::Ui, doc: &Document) {
     let step = &doc.history[doc.after];
-    let Some(report) = &step.report else {
+    let Some((report, at)) = &step.report else {
         ui.label("run a stage to see what it did");
         return;
     };
     ui.label(format!("{} ({:.2} s)", step.label, step.seconds));
-    stage_report_ui(ui, report);
+    stage_report_ui(ui, report, *at);
 }
 
-/// One stage's report: the numbers the command line prints, as tables.
-pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport) {
+/// One stage's report for the block at (subject, block): the numbers the command line
+/// prints, as tables.
+pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport, (s, b): (usize, usize)) {
     let mut shown = false;
-    for w in report.within.iter().flatten() {
+    if let Some(w) = report.within.get(s).and_then(|v| v.get(b)) {
         shown = true;
         egui::Grid::new("within")
             .striped(true)
@@ -251,37 +252,58 @@ pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport) {
                     ui.strong(h);
                 }
                 ui.end_row();
-                for (bi, b) in w.bodies.iter().enumerate() {
-                    ui.colored_label(colour(body_colour(bi)), &b.name);
+                for (bi, body) in w.bodies.iter().enumerate() {
+                    ui.colored_label(colour(body_colour(bi)), &body.name);
                     ui.label(format!(
                         "{:.1} -> {:.1} %",
-                        100.0 * b.complete_before,
-                        100.0 * b.complete_after
+                        100.0 * body.complete_before,
+                        100.0 * body.complete_after
                     ));
-                    ui.label(b.filled.to_string());
-                    ui.label(b.replaced.to_string());
+                    ui.label(body.filled.to_string());
+                    ui.label(body.replaced.to_string());
                     let spreads: Vec<f64> =
-                        b.template_spread_mm.iter().flatten().copied().collect();
+                        body.template_spread_mm.iter().flatten().copied().collect();
                     ui.label(if spreads.is_empty() {
                         "-".into()
                     } else {
                         format!("{:.1}", spreads.iter().sum::<f64>() / spreads.len() as f64)
                     });
-                    ui.label(format!("{} ({} frames)", b.gaps_left, b.gap_frames_left));
+                    ui.label(format!(
+                        "{} ({} frames)",
+                        body.gaps_left, body.gap_frames_left
+                    ));
                     ui.end_row();
                 }
             });
     }
-    for r in report.between.iter().chain(report.across.iter()) {
-        for f in &r.fills {
-            shown = true;
-            ui.label(format!(
-                "{}: marker {} {} filled in {} samples, {} left",
-                r.stage, f.marker, f.label, f.filled, f.left
-            ));
-        }
+    let between = report
+        .between
+        .get(s)
+        .into_iter()
+        .flat_map(|r| r.fills.iter().filter(|f| f.block == b).map(move |f| (r, f)));
+    let across = report.across.iter().flat_map(|r| {
+        r.fills
+            .iter()
+            .filter(|f| f.block == s && f.subject_block == Some(b))
+            .map(move |f| (r, f))
+    });
+    for (r, f) in between.chain(across) {
+        shown = true;
+        ui.label(format!(
+            "{}: marker {} {} (measured in {:.0} % of frames) filled in {} samples, {} left{}",
+            r.stage,
+            f.marker,
+            f.label,
+            100.0 * f.measured_fraction,
+            f.filled,
+            f.left,
+            f.problem
+                .as_ref()
+                .map(|p| format!("; {p}"))
+                .unwrap_or_default()
+        ));
     }
-    for n in report.nonrigid.iter().flatten() {
+    if let Some(n) = report.nonrigid.get(s).and_then(|v| v.get(b)) {
         shown = true;
         egui::Grid::new("nonrigid")
             .striped(true)
@@ -302,10 +324,10 @@ pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport) {
                 }
             });
     }
-    for l in report.learned.iter().flatten() {
+    for l in report.learned.get(s).into_iter().flatten() {
         shown = true;
         ui.label(format!(
-            "{}: {} filled; {} samples, {} epochs, {:.1} s; {}",
+            "{}: {} filled (all blocks of the subject); {} samples, {} epochs, {:.1} s; {}",
             l.map,
             l.filled,
             l.training_samples,
@@ -322,7 +344,7 @@ pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport) {
         ));
     }
     if !shown {
-        ui.label("nothing to do for this recording");
+        ui.label("nothing to do for this block");
     }
 }
 
