@@ -183,7 +183,7 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
         !h.state().time.playing,
         "still paused: Enter in a text field is not a click"
     );
-    // Timings differ between runs: dismissed or masked.
+    // The notification carries the stage's timing: dismissed.
     // Up to 0.8 % of the pixels may differ: other rasterisers (GL, a real GPU) draw the 3D
     // lines a little differently; a changed layout or a missing view differs far more.
     let opts = egui_kittest::SnapshotOptions::default()
@@ -192,18 +192,10 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
     h.state_mut().push(Command::DismissNotifications);
     h.state_mut().push(Command::SetViewMode(ViewMode::Overlay));
     h.run_steps(3);
-    let secs = h.state().doc().unwrap().history[1].seconds;
-    let mask_timings = |h: &mut Harness<'static, MocapApp>| {
-        for label in [format!("{secs:.2} s"), format!("within ({secs:.2} s)")] {
-            let r = h.get_by_label(&label).rect();
-            h.mask(r);
-        }
-    };
-    mask_timings(&mut h);
+    // (The stage's timings, which differ between runs, are in the history below the fold.)
     h.snapshot_options("overlay_after_within", &opts);
     h.state_mut().push(Command::SetViewMode(ViewMode::Split));
     h.run_steps(3);
-    mask_timings(&mut h);
     h.snapshot_options("split_after_within", &opts);
 
     // Undo brings back the original alone.

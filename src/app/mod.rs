@@ -990,6 +990,9 @@ impl MocapApp {
                 ));
             }
             ViewMode::Split => {
+                // The gap between the two views (the panel itself draws no fill).
+                ui.painter()
+                    .rect_filled(ui.max_rect(), 0.0, ui.visuals().panel_fill);
                 let poses_before = doc.fitter.poses(
                     &before.rec,
                     frame.min(before.rec.frames().saturating_sub(1)),
@@ -1087,7 +1090,7 @@ impl eframe::App for MocapApp {
         egui::Panel::bottom("timeline")
             .resizable(true)
             .default_size(300.0)
-            .min_size(240.0)
+            .min_size(290.0)
             .show(ui, |ui| {
                 let cmds = timeline::timeline_ui(
                     ui,
@@ -1114,7 +1117,11 @@ impl eframe::App for MocapApp {
                 );
                 self.commands.extend(cmds);
             });
-        egui::CentralPanel::default().show(ui, |ui| self.central_ui(ui));
+        // No panel fill under the 3D view: it covers the whole area (one full-area fill less
+        // per frame for a software rasteriser).
+        egui::CentralPanel::default()
+            .frame(egui::Frame::NONE)
+            .show(ui, |ui| self.central_ui(ui));
         self.help_ui(&ctx);
 
         for cmd in std::mem::take(&mut self.commands) {

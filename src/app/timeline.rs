@@ -12,7 +12,7 @@ use egui_plot::{Legend, Line, Plot, PlotPoints, Span, VLine};
 use std::sync::Arc;
 
 /// Points per line in the plot at most (two per bucket).
-const PLOT_BUCKETS: usize = 1200;
+const PLOT_BUCKETS: usize = 500;
 
 #[derive(Default)]
 pub struct TimelineState {
@@ -39,6 +39,8 @@ struct PlotKey {
 struct PlotData {
     before: [Vec<Vec<[f64; 2]>>; 3],
     after: [Vec<Vec<[f64; 2]>>; 3],
+    /// Speed (mm/s), before and after.
+    speed: [Vec<Vec<[f64; 2]>>; 2],
     spans: Vec<(usize, usize)>,
 }
 
@@ -246,9 +248,11 @@ fn plot_ui(
         ("z", egui::Color32::from_rgb(100, 140, 240)),
     ];
     let compare = doc.before != doc.after;
+    let total = ui.available_height().max(120.0);
     let response = Plot::new("marker plot")
         .legend(Legend::default().position(egui_plot::Corner::LeftTop))
-        .height(ui.available_height().max(80.0))
+        .link_axis(egui::Id::unique("marker time"), [true, false])
+        .height(total * 0.62)
         .x_axis_label("s")
         .y_axis_label("mm")
         .show(ui, |plot| {
@@ -286,6 +290,37 @@ fn plot_ui(
             let b = plot.plot_bounds();
             (b.min()[0], b.max()[0])
         });
+    Plot::new("marker speed")
+        .link_axis(egui::Id::unique("marker time"), [true, false])
+        .height(ui.available_height().max(40.0))
+        .x_axis_label("s")
+        .y_axis_label("mm/s")
+        .include_y(0.0)
+        .show(ui, |plot| {
+            if compare {
+                for r in &data.speed[0] {
+                    plot.line(
+                        Line::new(
+                            format!("speed {}", before.label),
+                            PlotPoints::from(r.clone()),
+                        )
+                        .color(egui::Color32::from_gray(120))
+                        .width(1.0),
+                    );
+                }
+            }
+            for r in &data.speed[1] {
+                plot.line(
+                    Line::new(
+                        format!("speed {}", after.label),
+                        PlotPoints::from(r.clone()),
+                    )
+                    .color(egui::Color32::from_rgb(230, 200, 90))
+                    .width(1.5),
+                );
+            }
+            plot.vline(VLine::new("", time.frame as f64 / rate).color(egui::Color32::WHITE));
+        });
     // The detail follows the visible range only once the user zooms or pans: the plot's
     // automatic bounds come from the data, and taking them back as the data's range would
     // feed back on itself.
@@ -312,18 +347,7 @@ fn plot_data(
     rate: f64,
 ) -> PlotData {
     let lines = |rec: &crate::model::Recording, axis: usize| -> Vec<Vec<[f64; 2]>> {
-        let mut runs = vec![Vec::new()];
-        for p in envelope(rec, m, axis, lo..hi, PLOT_BUCKETS) {
-            match p {
-                Some((f, v)) => runs
-                    .last_mut()
-                    .map(|r| r.push([f as f64 / rate, v as f64]))
-                    .unwrap_or(()),
-                None => runs.push(Vec::new()),
-            }
-        }
-        runs.retain(|r| !r.is_empty());
-        runs
+        runs(envelope(rec, m, axis, lo..hi, PLOT_BUCKETS), rate)
     };
     // Samples a stage filled in the shown step, as shaded spans (merged per plot bucket).
     let mut spans = Vec::new();
@@ -347,9 +371,30 @@ fn plot_data(
         };
     }
     spans.extend(run);
+    let speed = |rec: &crate::model::Recording| -> Vec<Vec<[f64; 2]>> {
+        runs(
+            crate::model::stats::speed_envelope(rec, m, lo..hi, PLOT_BUCKETS),
+            rate,
+        )
+    };
     PlotData {
         before: [0, 1, 2].map(|a| lines(&before.rec, a)),
         after: [0, 1, 2].map(|a| lines(&after.rec, a)),
+        speed: [speed(&before.rec), speed(&after.rec)],
         spans,
     }
+}
+
+/// Reduced samples (frame, value; None at gaps) as runs of plot points (s, value).
+fn runs(points: Vec<Option<(usize, f32)>>, rate: f64) -> Vec<Vec<[f64; 2]>> {
+    let mut runs = vec![Vec::new()];
+    for p in points {
+        match (p, runs.last_mut()) {
+            (Some((f, v)), Some(r)) => r.push([f as f64 / rate, v as f64]),
+            (None, _) => runs.push(Vec::new()),
+            (Some(_), None) => {}
+        }
+    }
+    runs.retain(|r| !r.is_empty());
+    runs
 }

@@ -210,6 +210,52 @@ pub fn envelope(
     out
 }
 
+/// A marker's speed (mm/s, between consecutive measured or filled samples) over `frames`,
+/// the maximum per bucket of `buckets`; None ends a run (a bucket without two consecutive
+/// samples). Peaks survive the reduction: an LED jump shows as a spike at any zoom.
+pub fn speed_envelope(
+    rec: &Recording,
+    marker: MarkerIndex,
+    frames: std::ops::Range<usize>,
+    buckets: usize,
+) -> Vec<Option<(usize, f32)>> {
+    let (lo, hi) = (frames.start.min(rec.frames()), frames.end.min(rec.frames()));
+    let mut out = Vec::new();
+    if lo + 1 >= hi {
+        return out;
+    }
+    let rate = rec.rate_hz() as f32;
+    let per = (hi - lo).div_ceil(buckets.max(1)).max(1);
+    let mut gap = true;
+    for start in (lo..hi - 1).step_by(per) {
+        let end = (start + per).min(hi - 1);
+        let mut best: Option<(usize, f32)> = None;
+        for f in start..end {
+            if let (Some(a), Some(b)) = (rec.position_mm(f, marker), rec.position_mm(f + 1, marker))
+            {
+                let d =
+                    ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
+                let v = d * rate;
+                if best.is_none_or(|(_, m)| v > m) {
+                    best = Some((f, v));
+                }
+            }
+        }
+        match best {
+            Some(b) => {
+                out.push(Some(b));
+                gap = false;
+            }
+            None if !gap => {
+                out.push(None);
+                gap = true;
+            }
+            None => {}
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -285,5 +331,24 @@ mod tests {
             e,
             vec![Some((0, 1.0)), Some((1, 5.0)), None, Some((3, 2.0))]
         );
+    }
+
+    #[test]
+    fn speed_keeps_the_peak_of_each_bucket() {
+        let xs = [0.0, 1.0, 2.0, 12.0, 13.0, 14.0];
+        let pos = xs.iter().map(|&x| [x, 0.0, 0.0]).collect();
+        let rec = Recording::from_positions_mm(
+            100.0,
+            vec!["a".into()],
+            pos,
+            SourceInfo::new("test", LengthUnit::Millimetres),
+        )
+        .unwrap();
+        // Steps of 1 mm at 100 Hz are 100 mm/s; the 10 mm jump is 1000 mm/s.
+        let v = speed_envelope(&rec, MarkerIndex(0), 0..6, 1);
+        assert_eq!(v, vec![Some((2, 1000.0))]);
+        let v = speed_envelope(&rec, MarkerIndex(0), 0..6, 10);
+        assert_eq!(v.len(), 5);
+        assert_eq!(v[0], Some((0, 100.0)));
     }
 }
