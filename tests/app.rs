@@ -143,6 +143,28 @@ fn a_user_opens_the_demo_plays_scrubs_selects_edits_and_runs_a_stage() {
         6
     );
 
+    // A non-rigid marker's neighbours, typed the other way round.
+    let (old, swapped) = {
+        let n = &h.state().doc().unwrap().model.non_rigid[0];
+        (
+            mocapfix::model::index::format_list(&n.neighbours),
+            [n.neighbours[1], n.neighbours[0]],
+        )
+    };
+    h.get_all_by_value(&old).next().unwrap().focus();
+    h.run_steps(1);
+    h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::A);
+    h.get_all_by_value(&old)
+        .next()
+        .unwrap()
+        .type_text(&mocapfix::model::index::format_list(&swapped));
+    h.key_press(egui::Key::Enter);
+    h.run_steps(3);
+    assert_eq!(
+        h.state().doc().unwrap().model.non_rigid[0].neighbours,
+        swapped
+    );
+
     // Run the within-block stage in the background, then read its report.
     h.get_by_label("Correct").click();
     h.run_steps(2);
@@ -358,4 +380,31 @@ fn blocks_of_two_subjects_open_together_and_a_dead_marker_is_filled_between_bloc
     h.state_mut().push(Command::SetActive(1));
     h.run_steps(3);
     h.get_by_label_contains("marker 3 HeadC3");
+}
+
+#[test]
+fn a_cancelled_stage_run_changes_nothing() {
+    let mut h = harness();
+    wait_for(&mut h, "the demo", |a| a.doc().is_some());
+    h.state_mut()
+        .push(Command::RunStages(CorrectionStage::ALL.to_vec()));
+    h.run_steps(2);
+    assert!(h.state().busy());
+    h.get_by_label("Cancel").click();
+    h.run_steps(2);
+    assert!(!h.state().busy(), "the UI lets go of the job at once");
+    assert!(
+        h.state()
+            .notifications
+            .iter()
+            .any(|n| n.text.contains("cancelled")),
+        "{:?}",
+        h.state().notifications
+    );
+    // Long after the worker has stopped, the history is still the original alone.
+    for _ in 0..50 {
+        h.run_steps(1);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(h.state().doc().unwrap().history.len(), 1);
 }

@@ -90,6 +90,8 @@ pub enum Command {
     CancelJob,
     Undo,
     SetBodyMarkers(usize, Vec<MarkerIndex>),
+    /// A non-rigid marker's two neighbours (index into the model's non-rigid list).
+    SetNeighbours(usize, [MarkerIndex; 2]),
     /// While editing a body: a click on a marker adds it to the body or takes it out.
     SetEditingBody(Option<usize>),
     SetParams(Box<Params>),
@@ -417,6 +419,24 @@ impl MocapApp {
                 }
             }
             Command::SetBodyMarkers(bi, markers) => self.set_body_markers(bi, markers),
+            Command::SetNeighbours(ni, pair) => {
+                let Some(mut candidate) = self.doc().map(|d| d.model.clone()) else {
+                    return;
+                };
+                if let Some(n) = candidate.non_rigid.get_mut(ni) {
+                    n.neighbours = pair;
+                }
+                match MarkerModel::from_toml(&candidate.to_toml()) {
+                    Ok(m) => {
+                        self.set_model(m);
+                        self.panels.neighbour_errors.remove(&ni);
+                        self.panels.reset_texts();
+                    }
+                    Err(e) => {
+                        self.panels.neighbour_errors.insert(ni, e.to_string());
+                    }
+                }
+            }
             Command::SetEditingBody(b) => self.panels.editing_body = b,
             Command::SetParams(p) => {
                 if let Some(doc) = self.doc() {

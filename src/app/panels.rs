@@ -31,6 +31,8 @@ pub struct PanelState {
     /// Text being typed per body (1-based list); absent = show the model's.
     body_texts: HashMap<usize, String>,
     pub body_errors: HashMap<usize, String>,
+    neighbour_texts: HashMap<usize, String>,
+    pub neighbour_errors: HashMap<usize, String>,
     pub params_error: Option<String>,
 }
 
@@ -38,6 +40,7 @@ impl PanelState {
     /// Shows the model's lists again (after the model changed).
     pub fn reset_texts(&mut self) {
         self.body_texts.clear();
+        self.neighbour_texts.clear();
     }
 }
 
@@ -392,15 +395,41 @@ fn model_ui(ui: &mut egui::Ui, state: &mut PanelState, doc: &Document, cmds: &mu
         }
     }
     ui.separator();
-    ui.label("non-rigid markers (neighbours)");
-    for n in &doc.model.non_rigid {
-        ui.label(format!(
-            "{} {} ({}, {})",
-            n.marker,
-            doc.model.label(n.marker),
-            n.neighbours[0],
-            n.neighbours[1]
-        ));
+    ui.label("non-rigid markers: the two neighbours of the distance check (1-based)");
+    for (ni, n) in doc.model.non_rigid.iter().enumerate() {
+        ui.horizontal(|ui| {
+            ui.label(format!("{} {}", n.marker, doc.model.label(n.marker)));
+            let text = state
+                .neighbour_texts
+                .entry(ni)
+                .or_insert_with(|| format_list(&n.neighbours));
+            let r = ui.add(
+                egui::TextEdit::singleline(text)
+                    .desired_width(80.0)
+                    .id_salt(("neighbours", ni)),
+            );
+            if r.lost_focus() {
+                match parse_list(text) {
+                    Ok(list) if list.len() == 2 => {
+                        if list != n.neighbours {
+                            cmds.push(Command::SetNeighbours(ni, [list[0], list[1]]));
+                        }
+                        state.neighbour_errors.remove(&ni);
+                    }
+                    Ok(list) => {
+                        state
+                            .neighbour_errors
+                            .insert(ni, format!("two markers, not {}", list.len()));
+                    }
+                    Err(e) => {
+                        state.neighbour_errors.insert(ni, e);
+                    }
+                }
+            }
+        });
+        if let Some(e) = state.neighbour_errors.get(&ni) {
+            ui.colored_label(egui::Color32::from_rgb(240, 120, 100), e);
+        }
     }
     if !doc.model.mirrors.is_empty() {
         ui.separator();
