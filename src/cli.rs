@@ -697,23 +697,7 @@ fn correct(
                 .flatten()
                 .filter(|_| b == 0)
             {
-                outln!(
-                    out,
-                    "  learned ({}, all blocks of the subject): {} filled; trained on {} samples, {} epochs, {:.1} s; {}",
-                    l.map,
-                    l.filled,
-                    l.training_samples,
-                    l.epochs,
-                    l.training_s,
-                    match l.offset_mm {
-                        Some(o) => format!(
-                            "offset {:.1} mm calibrated on {} frames",
-                            (o[0] * o[0] + o[1] * o[1] + o[2] * o[2]).sqrt(),
-                            l.offset_frames
-                        ),
-                        None => "not calibrated (the target is never visible)".into(),
-                    }
-                );
+                outln!(out, "  learned {l}");
             }
             let dead_fills = report
                 .between

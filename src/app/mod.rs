@@ -420,36 +420,19 @@ impl MocapApp {
             }
             Command::SetBodyMarkers(bi, markers) => self.set_body_markers(bi, markers),
             Command::SetNeighbours(ni, pair) => {
-                let Some(mut candidate) = self.doc().map(|d| d.model.clone()) else {
-                    return;
+                let r = self.edit_model(|m| {
+                    if let Some(n) = m.non_rigid.get_mut(ni) {
+                        n.neighbours = pair;
+                    }
+                });
+                match r {
+                    Ok(()) => self.panels.neighbour_errors.remove(&ni),
+                    Err(e) => self.panels.neighbour_errors.insert(ni, e),
                 };
-                if let Some(n) = candidate.non_rigid.get_mut(ni) {
-                    n.neighbours = pair;
-                }
-                match MarkerModel::from_toml(&candidate.to_toml()) {
-                    Ok(m) => {
-                        self.set_model(m);
-                        self.panels.neighbour_errors.remove(&ni);
-                        self.panels.reset_texts();
-                    }
-                    Err(e) => {
-                        self.panels.neighbour_errors.insert(ni, e.to_string());
-                    }
-                }
             }
             Command::SetEditingBody(b) => self.panels.editing_body = b,
             Command::SetParams(p) => {
-                if let Some(doc) = self.doc() {
-                    let mut candidate = doc.model.clone();
-                    candidate.params = *p;
-                    match MarkerModel::from_toml(&candidate.to_toml()) {
-                        Ok(m) => {
-                            self.set_model(m);
-                            self.panels.params_error = None;
-                        }
-                        Err(e) => self.panels.params_error = Some(e.to_string()),
-                    }
-                }
+                self.panels.params_error = self.edit_model(|m| m.params = *p).err();
             }
             Command::LoadModel(path) => match std::fs::read_to_string(&path)
                 .map_err(|e| e.to_string())
@@ -535,22 +518,28 @@ impl MocapApp {
     }
 
     fn set_body_markers(&mut self, bi: usize, markers: Vec<MarkerIndex>) {
-        let Some(doc) = self.doc() else { return };
-        let mut candidate = doc.model.clone();
-        let Some(body) = candidate.rigid_bodies.get_mut(bi) else {
-            return;
+        let r = self.edit_model(|m| {
+            if let Some(body) = m.rigid_bodies.get_mut(bi) {
+                body.markers = markers;
+            }
+        });
+        match r {
+            Ok(()) => self.panels.body_errors.remove(&bi),
+            Err(e) => self.panels.body_errors.insert(bi, e),
         };
-        body.markers = markers;
-        match MarkerModel::from_toml(&candidate.to_toml()) {
-            Ok(m) => {
-                self.set_model(m);
-                self.panels.body_errors.remove(&bi);
-                self.panels.reset_texts();
-            }
-            Err(e) => {
-                self.panels.body_errors.insert(bi, e.to_string());
-            }
-        }
+    }
+
+    /// Changes the model of every open block, if the changed model passes the same checks
+    /// as a model file; otherwise leaves it and returns why.
+    fn edit_model(&mut self, change: impl FnOnce(&mut MarkerModel)) -> Result<(), String> {
+        let Some(mut candidate) = self.doc().map(|d| d.model.clone()) else {
+            return Ok(());
+        };
+        change(&mut candidate);
+        let checked = MarkerModel::from_toml(&candidate.to_toml()).map_err(|e| e.to_string())?;
+        self.set_model(checked);
+        self.panels.reset_texts();
+        Ok(())
     }
 
     /// Runs stages over every open block, grouped into subjects by folder (the between-block

@@ -329,22 +329,7 @@ pub fn stage_report_ui(ui: &mut egui::Ui, report: &CorrectionReport, (s, b): (us
     }
     for l in report.learned.get(s).into_iter().flatten() {
         shown = true;
-        ui.label(format!(
-            "{}: {} filled (all blocks of the subject); {} samples, {} epochs, {:.1} s; {}",
-            l.map,
-            l.filled,
-            l.training_samples,
-            l.epochs,
-            l.training_s,
-            match l.offset_mm {
-                Some(o) => format!(
-                    "offset {:.1} mm on {} frames",
-                    (o[0] * o[0] + o[1] * o[1] + o[2] * o[2]).sqrt(),
-                    l.offset_frames
-                ),
-                None => "not calibrated".into(),
-            }
-        ));
+        ui.label(l.to_string());
     }
     if !shown {
         ui.label("nothing to do for this block");

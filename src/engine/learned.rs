@@ -178,6 +178,26 @@ pub struct LearnedReport {
     pub filled: usize,
 }
 
+impl std::fmt::Display for LearnedReport {
+    /// One line, as the command line and the app show it.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} (all blocks of the subject): {} filled; trained on {} samples, {} epochs, {:.1} s; ",
+            self.map, self.filled, self.training_samples, self.epochs, self.training_s
+        )?;
+        match self.offset_mm {
+            Some(o) => write!(
+                f,
+                "offset {:.1} mm calibrated on {} frames",
+                (o[0] * o[0] + o[1] * o[1] + o[2] * o[2]).sqrt(),
+                self.offset_frames
+            ),
+            None => f.write_str("not calibrated (the target is never visible)"),
+        }
+    }
+}
+
 /// Training pairs from one side: (inputs flattened, target), frames where all are present
 /// (measured) and the frame body has a pose, evenly subsampled, inputs within the percentile.
 fn samples(
