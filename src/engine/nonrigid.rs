@@ -651,6 +651,48 @@ fn write_blended(
     n
 }
 
+/// Low-passes a run's estimates together with those at its two end frames, over each stretch
+/// of consecutive estimates (zero phase, at `cutoff_hz`; 0 leaves them): posture donors and
+/// PCA projectors change from frame to frame, and unsmoothed a fill steps by several mm
+/// between samples (a speed trace shows it as spikes).
+pub(crate) fn smooth_run(run: &mut RunEstimate, rate_hz: f64, cutoff_hz: f64) {
+    if cutoff_hz <= 0.0 {
+        return;
+    }
+    let (est, left, right) = run;
+    let mut seq: Vec<Option<Point3<f64>>> = Vec::with_capacity(est.len() + 2);
+    seq.push(*left);
+    seq.extend(est.iter().copied());
+    seq.push(*right);
+    let mut i = 0;
+    while i < seq.len() {
+        if seq[i].is_none() {
+            i += 1;
+            continue;
+        }
+        let start = i;
+        while i < seq.len() && seq[i].is_some() {
+            i += 1;
+        }
+        let stretch = &mut seq[start..i];
+        // Shorter than a period of the cutoff: too short to filter meaningfully.
+        if (stretch.len() as f64) < rate_hz / cutoff_hz {
+            continue;
+        }
+        for k in 0..3 {
+            let mut y: Vec<f64> = stretch.iter().flatten().map(|p| p[k]).collect();
+            super::interp::lowpass_zero_phase(&mut y, rate_hz, cutoff_hz);
+            for (p, v) in stretch.iter_mut().flatten().zip(y) {
+                p[k] = v;
+            }
+        }
+    }
+    *left = seq[0];
+    *right = seq[seq.len() - 1];
+    let n = est.len();
+    est.copy_from_slice(&seq[1..=n]);
+}
+
 /// Missing runs of a marker, as half-open frame ranges.
 fn runs_of(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
     let series: Vec<Option<()>> = (0..rec.frames())
@@ -660,7 +702,7 @@ fn runs_of(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
 }
 
 /// Estimates over a run, and at the frames just before and after it.
-type RunEstimate = (
+pub(crate) type RunEstimate = (
     Vec<Option<Point3<f64>>>,
     Option<Point3<f64>>,
     Option<Point3<f64>>,
@@ -756,9 +798,12 @@ pub fn correct_nonrigid(
                 r.posture_k = Some(index.k);
                 let w = (pp.exclude_window_s * rate).ceil() as usize;
                 let runs = runs_of(&out, m);
-                let estimates = estimate_runs(&runs, out.frames(), &|f| {
+                let mut estimates = estimate_runs(&runs, out.frames(), &|f| {
                     index.estimate(&poses, f, (f.saturating_sub(w), f + w + 1))
                 });
+                for e in &mut estimates {
+                    smooth_run(e, rate, pp.smooth_hz);
+                }
                 for (&run, (est, left, right)) in runs.iter().zip(&estimates) {
                     r.posture_filled += write_blended(
                         &mut out,
@@ -801,10 +846,13 @@ pub fn correct_nonrigid(
                 .par_iter()
                 .filter_map(|&mask| Some((mask, pca.projector(mask, j)?)))
                 .collect();
-            let estimates = estimate_runs(&runs, out.frames(), &|f| {
+            let mut estimates = estimate_runs(&runs, out.frames(), &|f| {
                 let mask = pca.observed_mask(&out, f) & !(1 << j);
                 pca.apply(&out, &poses, f, mask, j, projectors.get(&mask)?)
             });
+            for e in &mut estimates {
+                smooth_run(e, rate, model.params.posture.smooth_hz);
+            }
             for (&run, (est, left, right)) in runs.iter().zip(&estimates) {
                 report.markers[i].pca_filled += write_blended(
                     &mut out,
@@ -835,6 +883,49 @@ mod tests {
             .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
             .sum::<f64>()
             .sqrt()
+    }
+
+    #[test]
+    fn filled_trajectories_do_not_step_more_than_the_truth() {
+        let demo = generate(&DemoConfig {
+            seconds: 30.0,
+            seed: 9,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let (rigid, _) = correct_within(&demo.recording, &model);
+        let stages = NonRigidStages {
+            outlier: true,
+            posture: true,
+            pca: true,
+        };
+        // Steps of more than 10 mm between consecutive samples (4.8 m/s at 480 Hz).
+        let steps = |r: &Recording, m: MarkerIndex| {
+            (1..r.frames())
+                .filter(|&f| match (r.position_mm(f - 1, m), r.position_mm(f, m)) {
+                    (Some(a), Some(b)) => error_mm(a, b) > 10.0,
+                    _ => false,
+                })
+                .count()
+        };
+        let run = |smooth_hz: f64| {
+            let mut model = model.clone();
+            model.params.posture.smooth_hz = smooth_hz;
+            correct_nonrigid(&rigid, &model, stages).0
+        };
+        let (smoothed, raw) = (run(10.0), run(0.0));
+        let knee = MarkerIndex(27);
+        let (t, s, r) = (
+            steps(&demo.truth, knee),
+            steps(&smoothed, knee),
+            steps(&raw, knee),
+        );
+        eprintln!("left knee steps > 10 mm: truth {t}, smoothed {s}, unsmoothed {r}");
+        assert!(
+            s <= t + 5,
+            "smoothed fills step: {s} against {t} in the truth"
+        );
+        assert!(s <= r, "smoothing added steps: {s} > {r}");
     }
 
     #[test]

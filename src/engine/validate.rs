@@ -620,7 +620,14 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
                                     .estimate(&st.poses, f, ex)
                                     .map(|p| [p.x, p.y, p.z])
                             };
-                            vec![blended(rec, hidden[0], s, gap, one)]
+                            vec![blended(
+                                rec,
+                                hidden[0],
+                                s,
+                                gap,
+                                one,
+                                model.params.posture.smooth_hz,
+                            )]
                         }
                         (Method::Pca, Target::NonRigid(_), Some(st)) => {
                             let pca = st
@@ -635,7 +642,14 @@ pub fn validate(rec: &Recording, model: &MarkerModel, opts: &ValidateOptions) ->
                                 let r = pca.reconstruct(rec, &st.poses, f, &missing)?;
                                 r[j].map(|p| [p.x, p.y, p.z])
                             };
-                            vec![blended(rec, hidden[0], s, gap, one)]
+                            vec![blended(
+                                rec,
+                                hidden[0],
+                                s,
+                                gap,
+                                one,
+                                model.params.posture.smooth_hz,
+                            )]
                         }
                         (Method::Posture | Method::Pca, _, _) => {
                             vec![vec![None; gap]; hidden.len()]
@@ -771,16 +785,28 @@ fn blended(
     s: usize,
     gap: usize,
     estimate: impl Fn(usize) -> Option<[f64; 3]>,
+    smooth_hz: f64,
 ) -> Vec<Option<[f64; 3]>> {
-    let offset = |f: usize| -> Option<[f64; 3]> {
-        let e = estimate(f)?;
-        let p = rec.position_mm(f, m)?;
-        Some([p[0] as f64 - e[0], p[1] as f64 - e[1], p[2] as f64 - e[2]])
+    // As the stage does it: estimates over the gap and at its two end frames, smoothed
+    // together, then the offsets measured - estimate at the ends spread across the gap.
+    let at = |f: usize| estimate(f).map(|e| nalgebra::Point3::new(e[0], e[1], e[2]));
+    let mut run: super::nonrigid::RunEstimate = (
+        (s..s + gap).map(at).collect(),
+        s.checked_sub(1).and_then(at),
+        at(s + gap),
+    );
+    super::nonrigid::smooth_run(&mut run, rec.rate_hz(), smooth_hz);
+    let (est, left, right) = run;
+    let offset = |f: Option<usize>, e: Option<nalgebra::Point3<f64>>| -> Option<[f64; 3]> {
+        let (e, p) = (e?, rec.position_mm(f?, m)?);
+        Some([p[0] as f64 - e.x, p[1] as f64 - e.y, p[2] as f64 - e.z])
     };
-    let ends = s.checked_sub(1).and_then(offset).zip(offset(s + gap));
-    (0..gap)
-        .map(|j| {
-            let mut e = estimate(s + j)?;
+    let ends = offset(s.checked_sub(1), left).zip(offset(Some(s + gap), right));
+    est.iter()
+        .enumerate()
+        .map(|(j, e)| {
+            let e = (*e)?;
+            let mut e = [e.x, e.y, e.z];
             if let Some((l, r)) = ends {
                 let t = (j + 1) as f64 / (gap + 1) as f64;
                 for k in 0..3 {

@@ -183,6 +183,10 @@ pub struct PostureParams {
     /// Take the donors within `neighbour_percentile` of all good frames (the reference rule:
     /// their number grows with the recording) instead of `max_neighbours`.
     pub percentile_rule: bool,
+    /// Same-posture and PCA fills are low-passed at this cutoff over each gap before they
+    /// are blended in (0: not at all), in Hz: their donors change from frame to frame, and
+    /// unsmoothed the filled trajectory steps by several mm between samples.
+    pub smooth_hz: f64,
 }
 
 impl Default for PostureParams {
@@ -194,6 +198,7 @@ impl Default for PostureParams {
             max_neighbours: 50,
             exclude_window_s: 0.5,
             percentile_rule: false,
+            smooth_hz: 10.0,
         }
     }
 }
@@ -301,6 +306,9 @@ impl Params {
         }
         if !(self.posture.exclude_window_s.is_finite() && self.posture.exclude_window_s >= 0.0) {
             return bad("posture.exclude_window_s", "must be >= 0".into());
+        }
+        if !(self.posture.smooth_hz.is_finite() && self.posture.smooth_hz >= 0.0) {
+            return bad("posture.smooth_hz", "must be >= 0 (0: no smoothing)".into());
         }
         percentile("learned.keep_percentile", self.learned.keep_percentile)?;
         if !(1..=16).contains(&self.learned.ensemble) {
