@@ -124,7 +124,9 @@ impl PiecewiseCubic {
 
 /// The least-squares line through `y` (at 0, 1, ...) evaluated at its first sample, or at
 /// its last with `at_end`.
-fn line_end(y: &[f64], at_end: bool) -> f64 {
+/// A least-squares line through `y` (at 0, 1, ...): its value at the first or last sample, and
+/// its slope per sample.
+fn line_end(y: &[f64], at_end: bool) -> (f64, f64) {
     let n = y.len() as f64;
     let mx = (n - 1.0) / 2.0;
     let my = y.iter().sum::<f64>() / n;
@@ -135,7 +137,10 @@ fn line_end(y: &[f64], at_end: bool) -> f64 {
         sxx += dx * dx;
     }
     let slope = if sxx > 0.0 { sxy / sxx } else { 0.0 };
-    my + slope * (if at_end { n - 1.0 } else { 0.0 } - mx)
+    (
+        my + slope * (if at_end { n - 1.0 } else { 0.0 } - mx),
+        slope,
+    )
 }
 
 fn check_knots(t: &[f64], y: &[f64]) -> Option<usize> {
@@ -160,16 +165,25 @@ pub fn lowpass_zero_phase(y: &mut [f64], rate_hz: f64, cutoff_hz: f64) {
     ) else {
         return;
     };
-    // About three time constants of padding at the cutoff, at most the series length.
-    let pad = ((3.0 * rate_hz / cutoff_hz) as usize).clamp(1, n - 1);
+    // About three time constants of padding at the cutoff: the start-up transient dies out
+    // in it. Within the series the padding is its odd reflection; beyond (a series shorter
+    // than the padding) the end line continued, so that short series are not pulled about by
+    // the transient (a 4-sample line once moved by 4 units).
+    let pad = ((3.0 * rate_hz / cutoff_hz) as usize).max(1);
     // Reflect about a line fitted to the samples near each end rather than about the end
     // sample itself, which would pin the filtered edge to that sample's noise.
     let w = ((rate_hz / cutoff_hz / 2.0) as usize).clamp(2, n);
-    let (p0, pn) = (line_end(&y[..w], false), line_end(&y[n - w..], true));
+    let ((p0, s0), (pn, sn)) = (line_end(&y[..w], false), line_end(&y[n - w..], true));
     let mut buf = Vec::with_capacity(n + 2 * pad);
-    buf.extend((1..=pad).rev().map(|k| 2.0 * p0 - y[k]));
+    buf.extend((1..=pad).rev().map(|k| match y.get(k) {
+        Some(v) if k < n => 2.0 * p0 - v,
+        _ => p0 - s0 * k as f64,
+    }));
     buf.extend_from_slice(y);
-    buf.extend((1..=pad).map(|k| 2.0 * pn - y[n - 1 - k]));
+    buf.extend((1..=pad).map(|k| match k < n {
+        true => 2.0 * pn - y[n - 1 - k],
+        false => pn + sn * k as f64,
+    }));
     for _ in 0..2 {
         let mut f = DirectForm2Transposed::<f64>::new(coeffs);
         // Start in steady state at the first value to avoid a step response.
@@ -364,6 +378,21 @@ mod tests {
         assert!(PiecewiseCubic::natural(&[0.0], &[1.0]).is_none());
         assert!(PiecewiseCubic::natural(&[0.0, 0.0, 1.0], &[1.0, 2.0, 3.0]).is_none());
         assert!(PiecewiseCubic::pchip(&[0.0, 1.0], &[1.0]).is_none());
+    }
+
+    #[test]
+    fn lowpass_keeps_a_line_at_every_length() {
+        for n in 4..200 {
+            let line: Vec<f64> = (0..n).map(|i| 3.0 + 0.5 * i as f64).collect();
+            let mut y = line.clone();
+            lowpass_zero_phase(&mut y, 480.0, 10.0);
+            let worst = y
+                .iter()
+                .zip(&line)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(worst < 0.05, "n = {n}: a line moved by {worst}");
+        }
     }
 
     #[test]
