@@ -1128,49 +1128,17 @@ mod tests {
         assert!(med < 40.0, "median {med:.1} mm");
     }
 
-    #[test]
-    fn training_is_reproducible_for_a_seed() {
+    /// A network trained on the left leg of a 30 s demo's truth (`demo_seed`), from `seed`.
+    fn mirrored_net(demo_seed: u64, seed: u64) -> LearnedModel {
         let demo = generate(&DemoConfig {
             seconds: 30.0,
-            seed: 8,
+            seed: demo_seed,
             ..Default::default()
         });
         let model = MarkerModel::audiomaze32();
         let poses = all_body_poses(&demo.truth, &model);
         let all: Vec<usize> = (0..demo.truth.frames()).collect();
-        let run = |seed| {
-            recover(
-                &demo.truth,
-                &poses,
-                &model.mirrors[0],
-                &model,
-                Recovery::Mirrored,
-                &all,
-                &[],
-                &all[..10],
-                seed,
-            )
-            .unwrap()
-            .2
-        };
-        let rows = vec![vec![10.0f32; 12], vec![-50.0f32; 12], vec![120.0f32; 12]];
-        let (a, b, c) = (run(1), run(1), run(2));
-        assert_eq!(a.predict(&rows).unwrap(), b.predict(&rows).unwrap());
-        assert_eq!(a.epochs, b.epochs);
-        assert_ne!(a.predict(&rows).unwrap(), c.predict(&rows).unwrap());
-    }
-
-    #[test]
-    fn a_saved_network_loads_and_predicts_the_same() {
-        let demo = generate(&DemoConfig {
-            seconds: 30.0,
-            seed: 3,
-            ..Default::default()
-        });
-        let model = MarkerModel::audiomaze32();
-        let poses = all_body_poses(&demo.truth, &model);
-        let all: Vec<usize> = (0..demo.truth.frames()).collect();
-        let (_, _, net) = recover(
+        recover(
             &demo.truth,
             &poses,
             &model.mirrors[0],
@@ -1179,9 +1147,25 @@ mod tests {
             &all,
             &[],
             &all[..10],
-            1,
+            seed,
         )
-        .unwrap();
+        .unwrap()
+        .2
+    }
+
+    #[test]
+    fn training_is_reproducible_for_a_seed() {
+        let rows = vec![vec![10.0f32; 12], vec![-50.0f32; 12], vec![120.0f32; 12]];
+        let (a, b, c) = (mirrored_net(8, 1), mirrored_net(8, 1), mirrored_net(8, 2));
+        assert_eq!(a.predict(&rows).unwrap(), b.predict(&rows).unwrap());
+        assert_eq!(a.epochs, b.epochs);
+        assert_ne!(a.predict(&rows).unwrap(), c.predict(&rows).unwrap());
+    }
+
+    #[test]
+    fn a_saved_network_loads_and_predicts_the_same() {
+        let model = MarkerModel::audiomaze32();
+        let net = mirrored_net(3, 1);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("knee.safetensors");
         net.save(&path, &model).unwrap();
