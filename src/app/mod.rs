@@ -278,6 +278,12 @@ impl MocapApp {
 
     fn handle(&mut self, cmd: Command) {
         let frames = self.frames();
+        if matches!(cmd, Command::Open(_) | Command::OpenDemo)
+            && matches!(self.work, Some(Work::Stages(_)))
+        {
+            self.notify("stages are running; wait for them or cancel them first".into());
+            return;
+        }
         match cmd {
             Command::TogglePlay => self.time.playing = !self.time.playing,
             Command::Step(d) => {
@@ -411,6 +417,9 @@ impl MocapApp {
                     };
                     self.notify(format!("cancelled: {label}"));
                 }
+            }
+            Command::Undo if self.work.is_some() => {
+                self.notify("a job is running; wait for it or cancel it".into());
             }
             Command::Undo => {
                 let labels: Vec<String> = self.docs.iter_mut().filter_map(|d| d.undo()).collect();
