@@ -622,31 +622,51 @@ fn missing_count(rec: &Recording, m: MarkerIndex) -> usize {
     (0..rec.frames()).filter(|&f| !rec.is_valid(f, m)).count()
 }
 
-/// Writes a run's estimates `est[j]` (frame `a + j`) blended onto the values at `a - 1` and `b`:
-/// the offsets value - estimate there (`left`, `right` are the estimates at those frames),
-/// interpolated linearly across the run. Returns the samples written.
-fn write_blended(
-    rec: &mut Recording,
+/// A run's estimates `est[j]` (frame `a + j`) blended onto the values at `a - 1` and `b`: the
+/// offsets value - estimate there (`left`, `right` are the estimates at those frames),
+/// interpolated linearly across the run. Without both offsets, the estimates as they are.
+pub(crate) fn blend_run(
+    rec: &Recording,
     m: MarkerIndex,
     (a, b): (usize, usize),
-    est: &[Option<Point3<f64>>],
-    left: Option<Point3<f64>>,
-    right: Option<Point3<f64>>,
-    provenance: Provenance,
-) -> usize {
+    (est, left, right): &RunEstimate,
+) -> Vec<Option<Point3<f64>>> {
     let off = |f: Option<usize>, e: Option<Point3<f64>>| -> Option<Vector3<f64>> {
         Some(position(rec, f?, m)? - e?)
     };
-    let ends = off(a.checked_sub(1), left).zip(off((b < rec.frames()).then_some(b), right));
+    let ends = off(a.checked_sub(1), *left).zip(off((b < rec.frames()).then_some(b), *right));
+    est.iter()
+        .enumerate()
+        .map(|(j, e)| {
+            let p = (*e)?;
+            Some(match ends {
+                Some((l, r)) => p + l + (r - l) * ((j + 1) as f64 / (b - a + 1) as f64),
+                None => p,
+            })
+        })
+        .collect()
+}
+
+/// Writes a run's estimates blended onto its ends ([`blend_run`]). Returns the samples
+/// written.
+fn write_blended(
+    rec: &mut Recording,
+    m: MarkerIndex,
+    run: (usize, usize),
+    estimate: &RunEstimate,
+    provenance: Provenance,
+) -> usize {
     let mut n = 0;
-    for (j, e) in est.iter().enumerate() {
-        let Some(mut p) = *e else { continue };
-        if let Some((l, r)) = ends {
-            let t = (j + 1) as f64 / (b - a + 1) as f64;
-            p += l + (r - l) * t;
+    for (j, p) in blend_run(rec, m, run, estimate).into_iter().enumerate() {
+        if let Some(p) = p {
+            rec.set(
+                run.0 + j,
+                m,
+                [p.x as f32, p.y as f32, p.z as f32],
+                provenance,
+            );
+            n += 1;
         }
-        rec.set(a + j, m, [p.x as f32, p.y as f32, p.z as f32], provenance);
-        n += 1;
     }
     n
 }
@@ -804,16 +824,9 @@ pub fn correct_nonrigid(
                 for e in &mut estimates {
                     smooth_run(e, rate, pp.smooth_hz);
                 }
-                for (&run, (est, left, right)) in runs.iter().zip(&estimates) {
-                    r.posture_filled += write_blended(
-                        &mut out,
-                        m,
-                        run,
-                        est,
-                        *left,
-                        *right,
-                        Provenance::filled(Stage::SamePosture),
-                    );
+                for (&run, e) in runs.iter().zip(&estimates) {
+                    r.posture_filled +=
+                        write_blended(&mut out, m, run, e, Provenance::filled(Stage::SamePosture));
                 }
             }
         }
@@ -853,16 +866,9 @@ pub fn correct_nonrigid(
             for e in &mut estimates {
                 smooth_run(e, rate, model.params.posture.smooth_hz);
             }
-            for (&run, (est, left, right)) in runs.iter().zip(&estimates) {
-                report.markers[i].pca_filled += write_blended(
-                    &mut out,
-                    m,
-                    run,
-                    est,
-                    *left,
-                    *right,
-                    Provenance::filled(Stage::Pca),
-                );
+            for (&run, e) in runs.iter().zip(&estimates) {
+                report.markers[i].pca_filled +=
+                    write_blended(&mut out, m, run, e, Provenance::filled(Stage::Pca));
             }
         }
     }

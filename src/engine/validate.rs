@@ -796,25 +796,9 @@ fn blended(
         at(s + gap),
     );
     super::nonrigid::smooth_run(&mut run, rec.rate_hz(), smooth_hz);
-    let (est, left, right) = run;
-    let offset = |f: Option<usize>, e: Option<nalgebra::Point3<f64>>| -> Option<[f64; 3]> {
-        let (e, p) = (e?, rec.position_mm(f?, m)?);
-        Some([p[0] as f64 - e.x, p[1] as f64 - e.y, p[2] as f64 - e.z])
-    };
-    let ends = offset(s.checked_sub(1), left).zip(offset(Some(s + gap), right));
-    est.iter()
-        .enumerate()
-        .map(|(j, e)| {
-            let e = (*e)?;
-            let mut e = [e.x, e.y, e.z];
-            if let Some((l, r)) = ends {
-                let t = (j + 1) as f64 / (gap + 1) as f64;
-                for k in 0..3 {
-                    e[k] += l[k] + (r[k] - l[k]) * t;
-                }
-            }
-            Some(e)
-        })
+    super::nonrigid::blend_run(rec, m, (s, s + gap), &run)
+        .into_iter()
+        .map(|p| p.map(|p| [p.x, p.y, p.z]))
         .collect()
 }
 
