@@ -16,7 +16,7 @@ fn harness() -> Harness<'static, MocapApp> {
     Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
         .wgpu()
-        .build_eframe(|cc| MocapApp::new(cc, Vec::new()))
+        .build_eframe(|cc| MocapApp::new(cc, Vec::new()).with_background_fill())
 }
 
 /// Steps the app until `done` holds (background jobs run on their own threads).
@@ -236,7 +236,9 @@ fn a_missing_file_is_a_notification_not_a_panic() {
     let mut h = Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
         .wgpu()
-        .build_eframe(|cc| MocapApp::new(cc, vec!["/nonexistent/walk.c3d".into()]));
+        .build_eframe(|cc| {
+            MocapApp::new(cc, vec!["/nonexistent/walk.c3d".into()]).with_background_fill()
+        });
     wait_for(&mut h, "the load to fail", |a| {
         !a.busy() && !a.notifications.is_empty()
     });
@@ -260,7 +262,7 @@ fn a_set_file_opened_corrected_and_stored_keeps_its_raw_data_and_a_backup() {
     let mut h = Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
         .wgpu()
-        .build_eframe(move |cc| MocapApp::new(cc, vec![path]));
+        .build_eframe(move |cc| MocapApp::new(cc, vec![path]).with_background_fill());
     wait_for(&mut h, "the .set file", |a| a.doc().is_some());
     // Storing before any stage ran is refused, and the file is untouched.
     h.state_mut().push(Command::StoreCorrected);
@@ -337,7 +339,7 @@ fn blocks_of_two_subjects_open_together_and_a_dead_marker_is_filled_between_bloc
     let mut h = Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
         .wgpu()
-        .build_eframe(move |cc| MocapApp::new(cc, folders));
+        .build_eframe(move |cc| MocapApp::new(cc, folders).with_background_fill());
     wait_for(&mut h, "three blocks", |a| a.blocks().len() == 3);
     let subjects: Vec<String> = h
         .state()

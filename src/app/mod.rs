@@ -9,6 +9,7 @@
 mod document;
 mod jobs;
 mod panels;
+mod plot_raster;
 pub mod time;
 mod timeline;
 mod viewport;
@@ -165,6 +166,8 @@ pub struct MocapApp {
     /// `MOCAPFIX_FRAME_STATS=1`: frames per second written to stderr every 5 s (how the
     /// README's responsiveness number is measured).
     frame_stats: Option<(std::time::Instant, u32, f64)>,
+    /// Fill the window behind the panels (they draw no fill of their own; see `ui`).
+    background_fill: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -176,6 +179,13 @@ enum DialogKind {
 }
 
 impl MocapApp {
+    /// Paints the panels' colour behind them, for hosts that do not clear the window to
+    /// `clear_color` (egui_kittest clears to transparent); costs a full-window fill.
+    pub fn with_background_fill(mut self) -> Self {
+        self.background_fill = true;
+        self
+    }
+
     pub fn new(cc: &eframe::CreationContext<'_>, files: Vec<PathBuf>) -> Self {
         let gpu = viewport::install_renderer(cc);
         let settings: Settings = cc
@@ -202,6 +212,7 @@ impl MocapApp {
             show_help: false,
             frame_stats: std::env::var_os("MOCAPFIX_FRAME_STATS")
                 .map(|_| (std::time::Instant::now(), 0, 0.0)),
+            background_fill: false,
         };
         if !gpu {
             app.notify_error("no wgpu renderer: the 3D view is off".into());
@@ -1101,11 +1112,24 @@ impl eframe::App for MocapApp {
             self.camera.target_mm = self.camera.target_mm.lerp(c, 0.2);
         }
 
-        egui::Panel::top("top").show(ui, |ui| {
+        // No panel fills: the window is cleared to the panel colour (`clear_color`), and
+        // on a software rasteriser each full-area fill costs milliseconds (measured: an
+        // hour playing with a marker's plots shown, 21 -> 34 fps without them).
+        let pframe = egui::Frame::side_top_panel(ui.style()).fill(egui::Color32::TRANSPARENT);
+        if self.background_fill {
+            let rect = ctx.content_rect();
+            ctx.layer_painter(egui::LayerId::background()).rect_filled(
+                rect,
+                0.0,
+                ui.visuals().panel_fill,
+            );
+        }
+        egui::Panel::top("top").frame(pframe).show(ui, |ui| {
             self.top_bar_ui(ui);
             self.notifications_ui(ui);
         });
         egui::Panel::bottom("timeline")
+            .frame(pframe)
             .resizable(true)
             .default_size(300.0)
             .min_size(290.0)
@@ -1121,6 +1145,7 @@ impl eframe::App for MocapApp {
             });
         let busy = self.busy();
         egui::Panel::left("panels")
+            .frame(pframe)
             .resizable(true)
             .default_size(330.0)
             .max_size(460.0)
@@ -1151,6 +1176,11 @@ impl eframe::App for MocapApp {
         if let Some((_, _, ui_s)) = &mut self.frame_stats {
             *ui_s += ui_start.elapsed().as_secs_f64();
         }
+    }
+
+    /// The panels' colour: the panels draw no fill of their own.
+    fn clear_color(&self, visuals: &egui::Visuals) -> [f32; 4] {
+        visuals.panel_fill.to_normalized_gamma_f32()
     }
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {

@@ -3,12 +3,13 @@
 //! minute) which is also the scrub bar, and the plot of the selected marker before and
 //! after with level of detail.
 
+use super::plot_raster::{self, Bounds, Series};
 use super::time::{MAX_SPEED, MIN_SPEED, TimeControl};
 use super::{Command, Document};
 use crate::model::MarkerIndex;
 use crate::model::stats::{Coverage, envelope};
 use eframe::egui;
-use egui_plot::{Legend, Line, Plot, PlotPoints, Span, VLine};
+use egui_plot::{Legend, Line, Plot, PlotImage, PlotPoints, VLine};
 use std::sync::Arc;
 
 /// Points per line in the plot at most (two per bucket).
@@ -24,6 +25,117 @@ pub struct TimelineState {
     /// The plotted lines and filled spans, kept until the steps, marker or range change
     /// (recomputing them walks every frame in the range).
     plot_cache: Option<(PlotKey, PlotData)>,
+    position_raster: RasterSlot,
+    speed_raster: RasterSlot,
+}
+
+/// The plot's axes, named as in the legend, and their colours.
+const AXES: [(&str, egui::Color32); 3] = [
+    ("x", egui::Color32::from_rgb(230, 90, 90)),
+    ("y", egui::Color32::from_rgb(90, 200, 90)),
+    ("z", egui::Color32::from_rgb(100, 140, 240)),
+];
+
+/// The plots' ids (their memory holds the legend's switched-off series).
+const POSITION_PLOT: &str = "mocapfix marker plot";
+const SPEED_PLOT: &str = "mocapfix speed plot";
+
+/// The filled spans' shade.
+const SPAN_COLOUR: egui::Color32 = egui::Color32::from_rgba_premultiplied(13, 24, 38, 40);
+
+/// What one drawn image shows: the data, the compare mode, which series the legend left
+/// visible, its size in pixels and the plot units it covers.
+#[derive(Clone, Debug, PartialEq)]
+struct RasterKey {
+    data: PlotKey,
+    compare: bool,
+    visible: Vec<bool>,
+    size_px: [usize; 2],
+    bounds: Bounds,
+}
+
+/// A plot's lines drawn into a texture (see `plot_raster`), redrawn only when what it
+/// shows changes, so playing only moves the cursor line.
+#[derive(Default)]
+struct RasterSlot {
+    drawn: Option<RasterKey>,
+    texture: Option<egui::TextureHandle>,
+}
+
+impl RasterSlot {
+    /// Adds the image of `series` (legend name, series) and an entry per series to the
+    /// legend; series the legend has switched off are left out of the image.
+    fn draw(
+        &mut self,
+        plot: &mut egui_plot::PlotUi<'_>,
+        plot_id: egui::Id,
+        data: PlotKey,
+        compare: bool,
+        series: &[(String, Series<'_>)],
+        spans: &[(f64, f64)],
+    ) {
+        let ctx = plot.ctx().clone();
+        let hidden = egui_plot::PlotMemory::load(&ctx, plot_id)
+            .map(|m| m.hidden_items)
+            .unwrap_or_default();
+        let visible: Vec<bool> = series
+            .iter()
+            .map(|(name, _)| !hidden.contains(&egui_plot::ItemId::new(name)))
+            .collect();
+        for (name, s) in series {
+            // Empty lines: legend entries only (`PlotUi::line` would drop them).
+            plot.add(
+                Line::new(name.clone(), PlotPoints::from(Vec::<[f64; 2]>::new())).color(s.colour),
+            );
+        }
+        let shown: Vec<Series<'_>> = series
+            .iter()
+            .zip(&visible)
+            .filter(|(_, v)| **v)
+            .map(|((_, s), _)| *s)
+            .collect();
+        // Bounds of every series, shown or not, so switching one off does not rescale.
+        let all: Vec<Series<'_>> = series.iter().map(|(_, s)| *s).collect();
+        let Some(bounds) = Bounds::of(&all) else {
+            return;
+        };
+        // As many pixels as the image covers on screen (this frame's transform, which the
+        // previous frame's bounds set), never more than the plot's area (the first frame's
+        // transform comes from default bounds).
+        let transform = plot.transform();
+        let [dx, dy] = transform.dpos_dvalue();
+        let area = transform.frame().size();
+        let ppp = ctx.pixels_per_point() as f64;
+        let [w, h] = bounds.size();
+        let side = |units: f64, per: f64, area: f32| {
+            let cap = ((area as f64 * ppp).ceil() as usize).clamp(1, plot_raster::MAX_SIDE_PX);
+            ((units * per.abs() * ppp).round().max(1.0) as usize).min(cap)
+        };
+        let key = RasterKey {
+            data,
+            compare,
+            visible,
+            size_px: [side(w, dx, area.x), side(h, dy, area.y)],
+            bounds,
+        };
+        if self.drawn.as_ref() != Some(&key) || self.texture.is_none() {
+            let image = plot_raster::raster(&shown, spans, SPAN_COLOUR, bounds, key.size_px);
+            match &mut self.texture {
+                Some(t) => t.set(image, egui::TextureOptions::LINEAR),
+                None => {
+                    self.texture =
+                        Some(ctx.load_texture("plot lines", image, egui::TextureOptions::LINEAR))
+                }
+            }
+            self.drawn = Some(key);
+        }
+        if let Some(t) = &self.texture {
+            let [cx, cy] = bounds.centre();
+            let size = egui::vec2(w as f32, h as f32);
+            let centre = egui_plot::PlotPoint::new(cx, cy);
+            plot.image(PlotImage::new("", t.id(), centre, size).allow_hover(false));
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -68,7 +180,7 @@ pub fn timeline_ui(
     let (frames, rate) = (after.rec.frames(), after.rec.rate_hz());
     transport_ui(ui, time, frames, rate, &mut cmds);
     coverage_ui(ui, state, time, doc, &mut cmds);
-    plot_ui(ui, state, time, doc, selected, &mut cmds);
+    plot_ui(ui, state, time, doc, selected);
     cmds
 }
 
@@ -213,7 +325,6 @@ fn plot_ui(
     time: &TimeControl,
     doc: &Document,
     selected: Option<MarkerIndex>,
-    cmds: &mut Vec<Command>,
 ) {
     let Some(m) = selected else {
         ui.label("select a marker to plot its x, y, z before and after");
@@ -242,84 +353,81 @@ fn plot_ui(
     let Some((_, data)) = &state.plot_cache else {
         return;
     };
-    let axes = [
-        ("x", egui::Color32::from_rgb(230, 90, 90)),
-        ("y", egui::Color32::from_rgb(90, 200, 90)),
-        ("z", egui::Color32::from_rgb(100, 140, 240)),
-    ];
     let compare = doc.before != doc.after;
+    let ppp = ui.ctx().pixels_per_point();
+    let thin = |runs, colour| Series {
+        runs,
+        colour,
+        width_px: ppp,
+    };
+    let thick = |runs, colour| Series {
+        runs,
+        colour,
+        width_px: 1.5 * ppp,
+    };
+    let mut position = Vec::new();
+    for (axis, (name, colour)) in AXES.iter().enumerate() {
+        if compare {
+            let c = colour.gamma_multiply(0.45);
+            position.push((
+                format!("{name} {}", before.label),
+                thin(&data.before[axis], c),
+            ));
+        }
+        position.push((
+            format!("{name} {}", after.label),
+            thick(&data.after[axis], *colour),
+        ));
+    }
+    let mut speed = Vec::new();
+    if compare {
+        let c = egui::Color32::from_gray(120);
+        speed.push((format!("speed {}", before.label), thin(&data.speed[0], c)));
+    }
+    let c = egui::Color32::from_rgb(230, 200, 90);
+    speed.push((format!("speed {}", after.label), thick(&data.speed[1], c)));
+    let spans_s: Vec<(f64, f64)> = data
+        .spans
+        .iter()
+        .map(|(a, b)| (*a as f64 / rate, *b as f64 / rate))
+        .collect();
+    let cursor_s = time.frame as f64 / rate;
     let total = ui.available_height().max(120.0);
-    let response = Plot::new("marker plot")
+    let link = egui::Id::unique("mocapfix marker time");
+    // Time zooms and pans; the value axis follows the data (the lines are one image, and a
+    // vertical zoom would stretch it).
+    let plot = |id: &str| {
+        Plot::new(id)
+            .id(egui::Id::unique(id))
+            .link_axis(link, [true, false])
+            .allow_zoom([true, false])
+            .allow_drag([true, false])
+            .allow_scroll([true, false])
+            .allow_boxed_zoom(false)
+            .show_background(false)
+            .x_axis_label("s")
+    };
+    let response = plot(POSITION_PLOT)
         .legend(Legend::default().position(egui_plot::Corner::LeftTop))
-        .link_axis(egui::Id::unique("marker time"), [true, false])
         .height(total * 0.62)
-        .x_axis_label("s")
         .y_axis_label("mm")
         .show(ui, |plot| {
-            for (a, b) in data.spans.iter().take(500) {
-                plot.span(
-                    Span::new("", (*a as f64 / rate)..=(*b as f64 / rate))
-                        .fill(egui::Color32::from_rgba_unmultiplied(80, 150, 240, 40)),
-                );
-            }
-            for (axis, (name, colour)) in axes.iter().enumerate() {
-                if compare {
-                    for r in &data.before[axis] {
-                        plot.line(
-                            Line::new(
-                                format!("{name} {}", before.label),
-                                PlotPoints::from(r.clone()),
-                            )
-                            .color(colour.gamma_multiply(0.45))
-                            .width(1.0),
-                        );
-                    }
-                }
-                for r in &data.after[axis] {
-                    plot.line(
-                        Line::new(
-                            format!("{name} {}", after.label),
-                            PlotPoints::from(r.clone()),
-                        )
-                        .color(*colour)
-                        .width(1.5),
-                    );
-                }
-            }
-            plot.vline(VLine::new("", time.frame as f64 / rate).color(egui::Color32::WHITE));
+            let raster = &mut state.position_raster;
+            let id = egui::Id::unique(POSITION_PLOT);
+            raster.draw(plot, id, key, compare, &position, &spans_s);
             let b = plot.plot_bounds();
+            plot.vline(VLine::new("", cursor_s).color(egui::Color32::WHITE));
             (b.min()[0], b.max()[0])
         });
-    Plot::new("marker speed")
-        .link_axis(egui::Id::unique("marker time"), [true, false])
+    plot(SPEED_PLOT)
         .height(ui.available_height().max(40.0))
-        .x_axis_label("s")
         .y_axis_label("mm/s")
         .include_y(0.0)
         .show(ui, |plot| {
-            if compare {
-                for r in &data.speed[0] {
-                    plot.line(
-                        Line::new(
-                            format!("speed {}", before.label),
-                            PlotPoints::from(r.clone()),
-                        )
-                        .color(egui::Color32::from_gray(120))
-                        .width(1.0),
-                    );
-                }
-            }
-            for r in &data.speed[1] {
-                plot.line(
-                    Line::new(
-                        format!("speed {}", after.label),
-                        PlotPoints::from(r.clone()),
-                    )
-                    .color(egui::Color32::from_rgb(230, 200, 90))
-                    .width(1.5),
-                );
-            }
-            plot.vline(VLine::new("", time.frame as f64 / rate).color(egui::Color32::WHITE));
+            let raster = &mut state.speed_raster;
+            let id = egui::Id::unique(SPEED_PLOT);
+            raster.draw(plot, id, key, compare, &speed, &[]);
+            plot.vline(VLine::new("", cursor_s).color(egui::Color32::WHITE));
         });
     // The detail follows the visible range only once the user zooms or pans: the plot's
     // automatic bounds come from the data, and taking them back as the data's range would
@@ -334,7 +442,6 @@ fn plot_ui(
     if response.response.double_clicked() {
         state.plot_range_s = None;
     }
-    let _ = cmds;
 }
 
 /// The plot's lines (level of detail: min and max per bucket) and filled spans.
