@@ -130,6 +130,59 @@ pub enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Render a recording before and after correction as a movie, PNG frames or a GIF
+    ///
+    /// The scene is the app's 3D view (markers coloured by rigid body, rings on filled samples,
+    /// floor and room), rendered offscreen with a caption (file, time, what is shown) and a
+    /// legend of the body colours. Time runs at 1x.
+    #[command(group(clap::ArgGroup::new("out").required(true).args(["movie", "frames", "gif"])))]
+    Export {
+        file: PathBuf,
+        #[command(flatten)]
+        load: LoadArgs,
+        /// Write an MP4 (H.264) movie
+        #[arg(long)]
+        movie: Option<PathBuf>,
+        /// Write PNG images DIR/frame_000001.png, ... (the folder appears when complete)
+        #[arg(long)]
+        frames: Option<PathBuf>,
+        /// Write an animated GIF
+        #[arg(long)]
+        gif: Option<PathBuf>,
+        /// Start time in the recording (s)
+        #[arg(long, default_value_t = 0.0)]
+        from: f64,
+        /// End time in the recording (s); default: its end
+        #[arg(long)]
+        to: Option<f64>,
+        /// Frames per second of the output
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Image size, WIDTHxHEIGHT (up to 3840x2160 and beyond, 4096 a side at most)
+        #[arg(long, default_value = "1280x720", value_parser = parse_size)]
+        size: [u32; 2],
+        /// before (the original), after (corrected), split (side by side) or overlay (after over before)
+        #[arg(long, default_value = "after")]
+        view: mocapfix::export::MovieView,
+        /// What "after" is: the stages run in order up to this one (within, between, across, outlier, posture, pca, learned), a comma-separated list of stages, all, or none
+        #[arg(long, default_value = "all")]
+        stage: String,
+        /// Camera direction and distance: yaw and pitch in degrees, distance in mm (e.g. -50,20,4000); the camera follows the person unless --fixed-camera
+        #[arg(long, value_parser = parse_camera)]
+        camera: Option<[f32; 3]>,
+        /// Frame the whole room from a fixed camera instead of following the person
+        #[arg(long)]
+        fixed_camera: bool,
+        /// Leave out the caption
+        #[arg(long)]
+        no_caption: bool,
+        /// Leave out the legend
+        #[arg(long)]
+        no_legend: bool,
+        /// Overwrite an existing output without keeping NAME.bak
+        #[arg(long)]
+        no_backup: bool,
+    },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
     /// Print the variable tree of a MAT file (name, class, dims, struct fields): for files that do not load
@@ -163,6 +216,46 @@ fn parse_orientation(s: &str) -> Result<mocapfix::io::eeglab::Orientation, Strin
         .ok_or_else(|| format!("unknown layout \"{s}\" (t-3-m, t-m-3, m-3-t, c-t, t-c)"))
 }
 
+fn parse_size(s: &str) -> Result<[u32; 2], String> {
+    let bad = || format!("size \"{s}\": give WIDTHxHEIGHT in pixels, e.g. 1280x720");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    Ok([
+        w.trim().parse().map_err(|_| bad())?,
+        h.trim().parse().map_err(|_| bad())?,
+    ])
+}
+
+fn parse_camera(s: &str) -> Result<[f32; 3], String> {
+    let bad = || {
+        format!("camera \"{s}\": give yaw,pitch,distance (degrees, degrees, mm), e.g. -50,20,4000")
+    };
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f32>().map_err(|_| bad()))
+        .collect::<Result<_, _>>()?;
+    match v[..] {
+        [y, p, d] if y.is_finite() && (-89.0..=89.0).contains(&p) && d > 0.0 && d.is_finite() => {
+            Ok([y, p, d])
+        }
+        _ => Err(bad()),
+    }
+}
+
+/// `--stage`: one stage (the stages run in order up to it), a list, all, or none.
+fn stages_up_to(text: &str) -> Result<Vec<CorrectionStage>> {
+    let t = text.trim();
+    if t == "none" {
+        return Ok(Vec::new());
+    }
+    if let Some(last) = CorrectionStage::ALL.into_iter().find(|s| s.name() == t) {
+        return Ok(CorrectionStage::ALL
+            .into_iter()
+            .filter(|s| *s <= last)
+            .collect());
+    }
+    CorrectionStage::parse_list(t).map_err(anyhow::Error::msg)
+}
+
 fn parse_units(s: &str) -> Result<LengthUnit, String> {
     LengthUnit::parse(s).ok_or_else(|| format!("unknown unit \"{s}\" (m, cm, mm)"))
 }
@@ -194,6 +287,48 @@ pub fn run(cli: Cli) -> Result<()> {
         None => mocapfix::app::run(Vec::new()),
         Some(Command::Open { files }) => mocapfix::app::run(files),
         Some(Command::Info { file, load, json }) => info(&file, &load, json),
+        Some(Command::Export {
+            file,
+            load,
+            movie,
+            frames,
+            gif,
+            from,
+            to,
+            fps,
+            size,
+            view,
+            stage,
+            camera,
+            fixed_camera,
+            no_caption,
+            no_legend,
+            no_backup,
+        }) => {
+            use mocapfix::io::video::VideoTarget;
+            let target = match (movie, frames, gif) {
+                (Some(p), _, _) => VideoTarget::Mp4(p),
+                (_, Some(p), _) => VideoTarget::Frames(p),
+                (_, _, Some(p)) => VideoTarget::Gif(p),
+                _ => bail!("give --movie, --frames or --gif"),
+            };
+            let mut spec = mocapfix::export::MovieSpec::new(target);
+            spec.from_s = from;
+            spec.to_s = to;
+            spec.fps = fps;
+            spec.size_px = size;
+            spec.view = view;
+            if let Some([yaw, pitch, dist]) = camera {
+                spec.camera.yaw_rad = yaw.to_radians();
+                spec.camera.pitch_rad = pitch.to_radians();
+                spec.camera.distance_mm = dist;
+            }
+            spec.follow = !fixed_camera;
+            spec.caption = !no_caption;
+            spec.legend = !no_legend;
+            spec.backup = !no_backup;
+            export(&file, &load, &stage, spec, camera.is_some())
+        }
         Some(Command::Convert {
             input,
             output,
@@ -278,6 +413,87 @@ struct InfoJson {
     per_marker_gaps: Vec<usize>,
     dead_markers: Vec<usize>,
     warnings: Vec<String>,
+}
+
+fn export(
+    path: &Path,
+    load: &LoadArgs,
+    stage: &str,
+    mut spec: mocapfix::export::MovieSpec,
+    camera_given: bool,
+) -> Result<()> {
+    use mocapfix::model::SignedAxis;
+    let stages = stages_up_to(stage)?;
+    let opts = load.options()?;
+    let model = load.model.as_deref().map(io::load_model).transpose()?;
+    let (block, model) = load_block_with(path, &opts, model.as_ref())?;
+    let before = block.recording;
+    let mut subjects = vec![vec![before.clone()]];
+    let t0 = Instant::now();
+    if !stages.is_empty() {
+        run_stages(&mut subjects, &model, &stages, None)?;
+        eprintln!(
+            "ran {} in {:.1} s",
+            stages
+                .iter()
+                .map(|s| s.name())
+                .collect::<Vec<_>>()
+                .join(", "),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    let after = subjects.remove(0).remove(0);
+    let up = before.source.up_axis().unwrap_or(SignedAxis::PLUS_Z);
+    if !spec.follow
+        && let Some((lo, hi)) = mocapfix::render::scene::extent_mm(&after, up)
+    {
+        let framed = mocapfix::render::OrbitCamera::framing(lo, hi);
+        spec.camera.target_mm = framed.target_mm;
+        if !camera_given {
+            spec.camera.distance_mm = framed.distance_mm;
+        }
+    }
+    let input = mocapfix::export::MovieInput {
+        source: path.display().to_string(),
+        before: &before,
+        before_label: "original".into(),
+        after: &after,
+        after_label: stages
+            .last()
+            .map_or("original".into(), |s| s.name().to_string()),
+        model: &model,
+        up,
+    };
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:40}] {pos}/{len} frames, {per_sec}, eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(format!(
+        "{} {}",
+        spec.target.kind(),
+        spec.target.path().display()
+    ));
+    let done = mocapfix::export::export_movie(&input, &spec, None, &mut |k, n| {
+        bar.set_length(n as u64);
+        bar.set_position(k as u64);
+        true
+    });
+    bar.finish_and_clear();
+    let done = done?;
+    println!(
+        "wrote {} ({} frames {}x{}, {} view) in {:.1} s: {:.1} frames per second",
+        done.path.display(),
+        done.frames,
+        spec.size_px[0],
+        spec.size_px[1],
+        spec.view.name(),
+        done.seconds,
+        done.frames_per_s
+    );
+    Ok(())
 }
 
 fn info(path: &Path, load: &LoadArgs, json: bool) -> Result<()> {

@@ -101,7 +101,7 @@ fn the_demo_scene_renders_its_bodies_in_their_colours() {
     let mut renderer = SceneRenderer::new(&device, None, 4);
     let img = render_to_rgba(&mut renderer, &device, &queue, &s, &camera, w, h).unwrap();
     if let Ok(dir) = std::env::var("MOCAPFIX_RENDER_OUT") {
-        let png = mocapfix::render::encode_png(w, h, &img).unwrap();
+        let png = mocapfix::io::video::encode_png(w, h, &img).unwrap();
         std::fs::write(std::path::Path::new(&dir).join("demo_scene.png"), png).unwrap();
     }
     // Every rigid body's colour is on screen (shaded spheres: the lit side is near it).

@@ -19,48 +19,142 @@ pub fn write_atomic<F>(path: &Path, backup: bool, fill: F) -> Result<(), IoError
 where
     F: FnOnce(&mut dyn Write) -> std::io::Result<()>,
 {
-    let dir = match path.parent() {
+    let mut file = AtomicFile::create(path)?;
+    fill(file.writer()).map_err(|e| IoError::os(path, e))?;
+    file.commit(backup)
+}
+
+/// A file written in pieces that appears under its name only when complete: the bytes go
+/// to a temporary file beside the target, and [`AtomicFile::commit`] renames it over the
+/// target. Dropped without a commit (an error, a cancel), the temporary file is removed and
+/// the target is untouched.
+pub struct AtomicFile {
+    path: PathBuf,
+    writer: BufWriter<tempfile::NamedTempFile>,
+}
+
+impl AtomicFile {
+    pub fn create(path: &Path) -> Result<AtomicFile, IoError> {
+        let tmp = tempfile::Builder::new()
+            .prefix(&format!(
+                ".{}.",
+                path.file_name().unwrap_or_default().to_string_lossy()
+            ))
+            .suffix(".tmp")
+            .tempfile_in(parent_dir(path))
+            .map_err(|e| IoError::os(path, e))?;
+        Ok(AtomicFile {
+            path: path.to_owned(),
+            writer: BufWriter::with_capacity(1 << 20, tmp),
+        })
+    }
+
+    pub fn writer(&mut self) -> &mut BufWriter<tempfile::NamedTempFile> {
+        &mut self.writer
+    }
+
+    /// Flushes the bytes to disk, keeps the old file as `NAME.bak` if `backup`, and renames
+    /// the new one over the target.
+    pub fn commit(self, backup: bool) -> Result<(), IoError> {
+        let path = self.path;
+        let os = |e| IoError::os(&path, e);
+        let tmp = self.writer.into_inner().map_err(|e| os(e.into_error()))?;
+        // A temporary file is created private (0600); give the result the old file's
+        // permissions, or the usual ones for a new file.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = fs::metadata(&path)
+                .map(|m| m.permissions().mode())
+                .unwrap_or(0o644);
+            tmp.as_file()
+                .set_permissions(fs::Permissions::from_mode(mode))
+                .map_err(os)?;
+        }
+        tmp.as_file().sync_all().map_err(os)?;
+        if backup && path.exists() {
+            let bak = backup_path(&path);
+            let _ = fs::remove_file(&bak);
+            // A hard link keeps the old contents under the backup name at no cost; where the
+            // file system refuses links, copy.
+            if fs::hard_link(&path, &bak).is_err() {
+                fs::copy(&path, &bak).map_err(|e| IoError::os(&bak, e))?;
+            }
+        }
+        tmp.persist(&path)
+            .map_err(|e| IoError::os(&path, e.error))?;
+        Ok(())
+    }
+}
+
+/// A folder of files that appears under its name only when complete (see [`AtomicFile`]):
+/// written as a temporary folder beside the target, renamed on commit; removed if dropped
+/// before.
+pub struct AtomicDir {
+    path: PathBuf,
+    tmp: tempfile::TempDir,
+}
+
+impl AtomicDir {
+    pub fn create(path: &Path) -> Result<AtomicDir, IoError> {
+        let tmp = tempfile::Builder::new()
+            .prefix(&format!(
+                ".{}.",
+                path.file_name().unwrap_or_default().to_string_lossy()
+            ))
+            .suffix(".tmp")
+            .tempdir_in(parent_dir(path))
+            .map_err(|e| IoError::os(path, e))?;
+        Ok(AtomicDir {
+            path: path.to_owned(),
+            tmp,
+        })
+    }
+
+    /// The temporary folder to write into.
+    pub fn dir(&self) -> &Path {
+        self.tmp.path()
+    }
+
+    /// Renames the folder to its name. An existing folder of that name is moved to
+    /// `NAME.bak` if `backup` (an older backup removed), else removed; an existing empty
+    /// folder is replaced either way.
+    pub fn commit(self, backup: bool) -> Result<(), IoError> {
+        let path = self.path;
+        if path.exists() {
+            let empty = fs::read_dir(&path)
+                .map(|mut d| d.next().is_none())
+                .unwrap_or(false);
+            if backup && !empty {
+                let bak = backup_path(&path);
+                if bak.is_dir() {
+                    fs::remove_dir_all(&bak).map_err(|e| IoError::os(&bak, e))?;
+                }
+                fs::rename(&path, &bak).map_err(|e| IoError::os(&bak, e))?;
+            } else if path.is_dir() {
+                fs::remove_dir_all(&path).map_err(|e| IoError::os(&path, e))?;
+            } else {
+                fs::remove_file(&path).map_err(|e| IoError::os(&path, e))?;
+            }
+        }
+        let tmp = self.tmp.keep();
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = fs::set_permissions(&tmp, fs::Permissions::from_mode(0o755));
+        }
+        fs::rename(&tmp, &path).map_err(|e| {
+            let _ = fs::remove_dir_all(&tmp);
+            IoError::os(&path, e)
+        })
+    }
+}
+
+fn parent_dir(path: &Path) -> PathBuf {
+    match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_owned(),
         _ => PathBuf::from("."),
-    };
-    let os = |e| IoError::os(path, e);
-    let tmp = tempfile::Builder::new()
-        .prefix(&format!(
-            ".{}.",
-            path.file_name().unwrap_or_default().to_string_lossy()
-        ))
-        .suffix(".tmp")
-        .tempfile_in(&dir)
-        .map_err(os)?;
-    {
-        let mut w = BufWriter::with_capacity(1 << 20, tmp.as_file());
-        fill(&mut w).map_err(os)?;
-        w.flush().map_err(os)?;
     }
-    // A temporary file is created private (0600); give the result the old file's
-    // permissions, or the usual ones for a new file.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let mode = fs::metadata(path)
-            .map(|m| m.permissions().mode())
-            .unwrap_or(0o644);
-        tmp.as_file()
-            .set_permissions(fs::Permissions::from_mode(mode))
-            .map_err(os)?;
-    }
-    tmp.as_file().sync_all().map_err(os)?;
-    if backup && path.exists() {
-        let bak = backup_path(path);
-        let _ = fs::remove_file(&bak);
-        // A hard link keeps the old contents under the backup name at no cost; where the
-        // file system refuses links, copy.
-        if fs::hard_link(path, &bak).is_err() {
-            fs::copy(path, &bak).map_err(|e| IoError::os(&bak, e))?;
-        }
-    }
-    tmp.persist(path).map_err(|e| IoError::os(path, e.error))?;
-    Ok(())
 }
 
 #[cfg(test)]

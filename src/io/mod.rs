@@ -10,6 +10,7 @@ pub mod csv;
 pub mod eeglab;
 pub mod mat;
 pub mod trc;
+pub mod video;
 
 use crate::model::axes::detect_up_from_cloud;
 use crate::model::{LengthUnit, MarkerIndex, MarkerModel, ModelError, Recording};
