@@ -410,3 +410,82 @@ fn a_cancelled_stage_run_changes_nothing() {
     }
     assert_eq!(h.state().doc().unwrap().history.len(), 1);
 }
+
+#[test]
+fn the_export_dialog_writes_a_movie_in_the_background_and_a_cancel_leaves_nothing() {
+    let mut h = harness();
+    wait_for(&mut h, "the demo", |a| a.doc().is_some());
+    h.get_by_label("Pause").click();
+    h.run_steps(2);
+    let dir = tempfile::tempdir().unwrap();
+    let gif = dir.path().join("walk.gif");
+
+    // The dialog opens from the File menu and refuses to start without a file.
+    h.get_by_label("File").click();
+    h.run_steps(2);
+    // The menu offers it; the click is a command like any other.
+    assert!(h.query_by_label("Export frames or a movie…").is_some());
+    h.key_press(egui::Key::Escape);
+    h.state_mut().push(Command::MovieDialog(true));
+    h.run_steps(3);
+    assert!(h.query_by_label("choose where to write").is_some());
+    h.state_mut().push(Command::SetMoviePath(gif.clone()));
+    h.run_steps(2);
+    // A short GIF at a small size: the dialog's fields are plain state.
+    h.get_by_label("GIF").click();
+    h.run_steps(2);
+    h.state_mut().push(Command::SetMoviePath(gif.clone()));
+    h.run_steps(1);
+    {
+        let app = h.state_mut();
+        app.push(Command::SetFrame(0));
+    }
+    h.run_steps(1);
+    set_movie_fields(&mut h, 1.0, 1.5, [160, 120]);
+    h.get_by_label("Export 15 frames").click();
+    h.run_steps(2);
+    assert!(h.state().busy(), "the export runs as a background job");
+    wait_for(&mut h, "the export", |a| !a.busy());
+    let note = h.state().notifications.last().cloned().unwrap();
+    assert!(
+        !note.error && note.text.contains("walk.gif") && note.text.contains("15 frames"),
+        "{note:?}"
+    );
+    assert!(std::fs::metadata(&gif).unwrap().len() > 1000);
+
+    // A long one, cancelled: no file and no temporary file remain.
+    let long = dir.path().join("long.gif");
+    h.state_mut().push(Command::MovieDialog(true));
+    h.state_mut().push(Command::SetMoviePath(long.clone()));
+    h.run_steps(2);
+    set_movie_fields(&mut h, 0.0, 60.0, [160, 120]);
+    h.state_mut().push(Command::ExportMovie);
+    h.run_steps(3);
+    assert!(h.state().busy());
+    h.get_by_label("Cancel").click();
+    h.run_steps(2);
+    assert!(!h.state().busy());
+    // The worker stops at its next frame and removes its temporary file.
+    let t = Instant::now();
+    loop {
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        if names.len() == 1 {
+            assert_eq!(names[0], "walk.gif");
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "left behind: {names:?}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Sets the movie dialog's time range and size (the fields are drag values).
+fn set_movie_fields(h: &mut Harness<'static, MocapApp>, from_s: f64, to_s: f64, size: [u32; 2]) {
+    h.state_mut().set_movie_fields(from_s, to_s, size);
+    h.run_steps(2);
+}

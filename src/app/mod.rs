@@ -8,6 +8,7 @@
 
 mod document;
 mod jobs;
+mod movie;
 mod panels;
 mod plot_raster;
 pub mod time;
@@ -103,6 +104,12 @@ pub enum Command {
     StoreCorrected,
     ExportDialog,
     Export(PathBuf),
+    /// The frames-and-movie export dialog: shown or not.
+    MovieDialog(bool),
+    ChooseMoviePath,
+    SetMoviePath(PathBuf),
+    /// Export as the dialog says, in the background.
+    ExportMovie,
     ToggleHelp,
     DismissNotifications,
 }
@@ -112,6 +119,7 @@ enum Work {
     Load(Job<Vec<Document>>),
     /// Per open block (in order), the steps of the run.
     Stages(Job<Vec<Vec<Step>>>),
+    Movie(Job<crate::export::ExportSummary>),
 }
 
 /// A message in the notification area.
@@ -152,6 +160,7 @@ pub struct MocapApp {
     pub notifications: Vec<Notification>,
     work: Option<Work>,
     dialog: Option<(DialogKind, mpsc::Receiver<Option<PathBuf>>)>,
+    movie: movie::MovieDialog,
     commands: Vec<Command>,
     panels: panels::PanelState,
     timeline: timeline::TimelineState,
@@ -176,6 +185,7 @@ enum DialogKind {
     LoadModel,
     SaveModel,
     Export,
+    Movie(movie::MovieFormat),
 }
 
 impl MocapApp {
@@ -203,6 +213,7 @@ impl MocapApp {
             notifications: Vec::new(),
             work: None,
             dialog: None,
+            movie: movie::MovieDialog::default(),
             commands: Vec::new(),
             panels: panels::PanelState::default(),
             timeline: timeline::TimelineState::default(),
@@ -238,6 +249,11 @@ impl MocapApp {
     /// Whether a job (loading or a stage run) is under way.
     pub fn busy(&self) -> bool {
         self.work.is_some()
+    }
+
+    /// The movie dialog's time range (s) and image size, as typed into its fields (tests).
+    pub fn set_movie_fields(&mut self, from_s: f64, to_s: f64, size_px: [u32; 2]) {
+        (self.movie.from_s, self.movie.to_s, self.movie.size_px) = (from_s, to_s, size_px);
     }
 
     /// Queues a command as a click would (tests drive the app this way too).
@@ -281,6 +297,15 @@ impl MocapApp {
                         .set_file_name("corrected.c3d")
                         .save_file(),
                 ),
+                DialogKind::Movie(f) => {
+                    let d = d.set_file_name(f.default_name());
+                    pollster::block_on(match f {
+                        movie::MovieFormat::Mp4 => d.add_filter("MP4", &["mp4"]).save_file(),
+                        movie::MovieFormat::Gif => d.add_filter("GIF", &["gif"]).save_file(),
+                        // A folder that does not exist yet: named like a file.
+                        movie::MovieFormat::Frames => d.save_file(),
+                    })
+                }
             };
             let _ = tx.send(picked.map(|f| f.path().to_owned()));
         });
@@ -290,9 +315,9 @@ impl MocapApp {
     fn handle(&mut self, cmd: Command) {
         let frames = self.frames();
         if matches!(cmd, Command::Open(_) | Command::OpenDemo)
-            && matches!(self.work, Some(Work::Stages(_)))
+            && matches!(self.work, Some(Work::Stages(_) | Work::Movie(_)))
         {
-            self.notify("stages are running; wait for them or cancel them first".into());
+            self.notify("a job is running; wait for it or cancel it first".into());
             return;
         }
         match cmd {
@@ -425,6 +450,11 @@ impl MocapApp {
                             j.progress.cancel();
                             j.label.clone()
                         }
+                        // The export stops at its next frame and removes what it wrote.
+                        Work::Movie(j) => {
+                            j.progress.cancel();
+                            j.label.clone()
+                        }
                     };
                     self.notify(format!("cancelled: {label}"));
                 }
@@ -498,6 +528,28 @@ impl MocapApp {
                     }
                 }
             }
+            Command::MovieDialog(open) => {
+                if open && !self.movie.open {
+                    // Offer the loop range, else the ten seconds from here.
+                    if let Some(d) = self.doc() {
+                        let rec = &d.latest().rec;
+                        let rate = rec.rate_hz();
+                        let duration = rec.frames() as f64 / rate;
+                        let (a, b) = match self.time.loop_range {
+                            Some((a, b)) => (a as f64 / rate, b as f64 / rate),
+                            None => {
+                                let t = self.time.frame as f64 / rate;
+                                (t, (t + 10.0).min(duration))
+                            }
+                        };
+                        (self.movie.from_s, self.movie.to_s) = (a, b);
+                    }
+                }
+                self.movie.open = open;
+            }
+            Command::ChooseMoviePath => self.open_dialog(DialogKind::Movie(self.movie.format)),
+            Command::SetMoviePath(path) => self.movie.path = Some(path),
+            Command::ExportMovie => self.export_movie(),
             Command::ToggleHelp => self.show_help = !self.show_help,
             Command::DismissNotifications => self.notifications.clear(),
         }
@@ -624,6 +676,58 @@ impl MocapApp {
     }
 
     /// Stores the last step of every open block into the file it came from.
+    /// Starts the export the movie dialog describes, with the 3D view's camera.
+    fn export_movie(&mut self) {
+        if self.busy() {
+            self.notify("a job is running; wait for it or cancel it".into());
+            return;
+        }
+        let Some(doc) = self.doc() else {
+            return;
+        };
+        let d = &self.movie;
+        let rec = &doc.latest().rec;
+        if let Some(p) = d.problem(rec.frames() as f64 / rec.rate_hz()) {
+            self.notify_error(format!("export: {p}"));
+            return;
+        }
+        let Some(path) = d.path.clone() else {
+            return;
+        };
+        let mut spec = crate::export::MovieSpec::new(d.format.target(path.clone()));
+        spec.from_s = d.from_s;
+        spec.to_s = Some(d.to_s);
+        spec.fps = d.fps;
+        spec.size_px = d.size_px;
+        spec.view = d.view;
+        spec.caption = d.caption;
+        spec.legend = d.legend;
+        spec.camera = self.camera;
+        spec.follow = self.follow;
+        let (before, after) = (&doc.history[doc.before], &doc.history[doc.after]);
+        let (before_rec, after_rec) = (before.rec.clone(), after.rec.clone());
+        let (before_label, after_label) = (before.label.clone(), after.label.clone());
+        let (model, up, source) = (doc.model.clone(), doc.up, doc.name());
+        let label = format!("exporting {}", path.display());
+        self.movie.open = false;
+        self.work = Some(Work::Movie(Job::spawn(label, move |p| {
+            let input = crate::export::MovieInput {
+                source,
+                before: &before_rec,
+                before_label,
+                after: &after_rec,
+                after_label,
+                model: &model,
+                up,
+            };
+            crate::export::export_movie(&input, &spec, None, &mut |k, n| {
+                p.set(k as f64 / n as f64, &format!("frame {k} of {n}"));
+                !p.is_cancelled()
+            })
+            .map_err(|e| e.to_string())
+        })));
+    }
+
     fn store_corrected(&mut self) {
         if self.docs.first().is_none_or(|d| d.history.len() < 2) {
             self.notify_error("nothing to store: run a stage first".into());
@@ -709,6 +813,22 @@ impl MocapApp {
                     }
                 }
             },
+            Some(Work::Movie(job)) => match job.poll() {
+                Poll::Running => {}
+                Poll::Done(r) => {
+                    self.work = None;
+                    match r {
+                        Ok(done) => self.notify(format!(
+                            "wrote {} ({} frames in {:.1} s, {:.1} frames per second)",
+                            done.path.display(),
+                            done.frames,
+                            done.seconds,
+                            done.frames_per_s
+                        )),
+                        Err(e) => self.notify_error(e),
+                    }
+                }
+            },
             None => {}
         }
         if let Some((kind, rx)) = &self.dialog
@@ -722,6 +842,7 @@ impl MocapApp {
                     DialogKind::LoadModel => Command::LoadModel(path),
                     DialogKind::SaveModel => Command::SaveModel(path),
                     DialogKind::Export => Command::Export(path),
+                    DialogKind::Movie(_) => Command::SetMoviePath(path),
                 });
             }
         }
@@ -812,6 +933,14 @@ impl MocapApp {
                     self.commands.push(Command::ExportDialog);
                     ui.close();
                 }
+                if ui
+                    .button("Export frames or a movie…")
+                    .on_hover_text("MP4, GIF or PNG frames of the 3D view over a time range, before and after")
+                    .clicked()
+                {
+                    self.commands.push(Command::MovieDialog(true));
+                    ui.close();
+                }
             });
             ui.menu_button("View", |ui| {
                 for (mode, label) in [
@@ -847,15 +976,10 @@ impl MocapApp {
                     }
                 }
                 Some(Work::Stages(j)) => {
-                    ui.spinner();
-                    ui.add(
-                        egui::ProgressBar::new(j.progress.fraction())
-                            .desired_width(160.0)
-                            .text(format!("{}: {}", j.label, j.progress.message())),
-                    );
-                    if ui.button("Cancel").clicked() {
-                        self.commands.push(Command::CancelJob);
-                    }
+                    self.commands.extend(job_progress_ui(ui, &j.label, &j.progress));
+                }
+                Some(Work::Movie(j)) => {
+                    self.commands.extend(job_progress_ui(ui, &j.label, &j.progress));
                 }
                 None => match self.docs.len() {
                     0 => {}
@@ -1166,6 +1290,18 @@ impl eframe::App for MocapApp {
             .frame(egui::Frame::NONE)
             .show(ui, |ui| self.central_ui(ui));
         self.help_ui(&ctx);
+        if let Some(d) = self.doc() {
+            let rec = &d.latest().rec;
+            let rate = rec.rate_hz();
+            let duration = rec.frames() as f64 / rate;
+            let range = self
+                .time
+                .loop_range
+                .map(|(a, b)| (a as f64 / rate, b as f64 / rate));
+            let busy = self.busy();
+            let cmds = movie::movie_dialog_ui(&ctx, &mut self.movie, duration, range, busy);
+            self.commands.extend(cmds);
+        }
 
         for cmd in std::mem::take(&mut self.commands) {
             self.handle(cmd);
@@ -1186,6 +1322,17 @@ impl eframe::App for MocapApp {
     fn save(&mut self, storage: &mut dyn eframe::Storage) {
         eframe::set_value(storage, eframe::APP_KEY, &self.settings);
     }
+}
+
+/// A running job's progress bar and its cancel button.
+fn job_progress_ui(ui: &mut egui::Ui, label: &str, progress: &jobs::Progress) -> Option<Command> {
+    ui.spinner();
+    ui.add(
+        egui::ProgressBar::new(progress.fraction())
+            .desired_width(160.0)
+            .text(format!("{label}: {}", progress.message())),
+    );
+    ui.button("Cancel").clicked().then_some(Command::CancelJob)
 }
 
 /// Files as given, folders replaced by the recordings in them (sorted; backups and the
