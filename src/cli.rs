@@ -253,7 +253,8 @@ fn stages_up_to(text: &str) -> Result<Vec<CorrectionStage>> {
             .filter(|s| *s <= last)
             .collect());
     }
-    CorrectionStage::parse_list(t).map_err(anyhow::Error::msg)
+    CorrectionStage::parse_list(t)
+        .map_err(|e| anyhow::anyhow!("--stage: {e}, or none (the file as it is)"))
 }
 
 fn parse_units(s: &str) -> Result<LengthUnit, String> {
