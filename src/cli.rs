@@ -183,6 +183,42 @@ pub enum Command {
         #[arg(long)]
         no_backup: bool,
     },
+    /// Correct a whole study: every block of every subject, stored, with a study report
+    ///
+    /// STUDY is a folder with a subfolder per subject (its recordings are the subject's
+    /// blocks, sorted by name), or a manifest (.csv or .tsv with columns subject, block, path).
+    /// Finished blocks are skipped on a rerun (decided by content hashes of the raw recordings,
+    /// the model, parameters and stages).
+    Batch {
+        study: PathBuf,
+        #[command(flatten)]
+        load: LoadArgs,
+        /// Stages to run, comma-separated (as for correct), or all
+        #[arg(long, default_value = "all")]
+        stages: String,
+        /// Threads for the per-block work (default: one per core)
+        #[arg(long, default_value_t = 0)]
+        jobs: usize,
+        /// Store results back into the input files (.set: beside the raw data; a .bak is kept)
+        #[arg(
+            long,
+            conflicts_with = "output_dir",
+            required_unless_present = "output_dir"
+        )]
+        in_place: bool,
+        /// Write results into this folder, as FOLDER/SUBJECT/NAME
+        #[arg(long)]
+        output_dir: Option<PathBuf>,
+        /// The study report, as JSON; a Markdown summary is written beside it (default: batch-report.json in the output folder, or in the study folder when in place)
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Overwrite without keeping NAME.bak
+        #[arg(long)]
+        no_backup: bool,
+        /// Redo blocks that are finished too
+        #[arg(long)]
+        force: bool,
+    },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
     /// Print the variable tree of a MAT file (name, class, dims, struct fields): for files that do not load
@@ -288,6 +324,25 @@ pub fn run(cli: Cli) -> Result<()> {
         None => mocapfix::app::run(Vec::new()),
         Some(Command::Open { files }) => mocapfix::app::run(files),
         Some(Command::Info { file, load, json }) => info(&file, &load, json),
+        Some(Command::Batch {
+            study,
+            load,
+            stages,
+            jobs,
+            in_place,
+            output_dir,
+            report,
+            no_backup,
+            force,
+        }) => {
+            let output = match (in_place, output_dir) {
+                (_, Some(d)) => Output::Dir(d),
+                _ => Output::InPlace,
+            };
+            batch(
+                &study, &load, &stages, jobs, output, report, !no_backup, force,
+            )
+        }
         Some(Command::Export {
             file,
             load,
@@ -414,6 +469,118 @@ struct InfoJson {
     per_marker_gaps: Vec<usize>,
     dead_markers: Vec<usize>,
     warnings: Vec<String>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn batch(
+    study_path: &Path,
+    load: &LoadArgs,
+    stages: &str,
+    jobs: usize,
+    output: Output,
+    report_path: Option<PathBuf>,
+    backup: bool,
+    force: bool,
+) -> Result<()> {
+    use mocapfix::batch::{BatchEvent, BatchOptions, discover, markdown, run_batch};
+    let study = discover(study_path)?;
+    let opts = BatchOptions {
+        model: load.model.as_deref().map(io::load_model).transpose()?,
+        load: load.options()?,
+        stages: CorrectionStage::parse_list(stages).map_err(anyhow::Error::msg)?,
+        jobs,
+        output: output.clone(),
+        backup,
+        force,
+    };
+    let n: usize = study.subjects.iter().map(|s| s.blocks.len()).sum();
+    eprintln!(
+        "{}: {} subjects, {n} blocks",
+        study_path.display(),
+        study.subjects.len()
+    );
+    let bars = indicatif::MultiProgress::new();
+    let style = indicatif::ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} {msg}")
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    let loading = bars.add(indicatif::ProgressBar::new(n as u64).with_style(style.clone()));
+    loading.set_prefix("load");
+    let storing = bars.add(indicatif::ProgressBar::new(0).with_style(style));
+    storing.set_prefix("store");
+    let events = |e: BatchEvent| match e {
+        BatchEvent::Loaded(p) => {
+            loading.inc(1);
+            loading.set_message(
+                p.file_name()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .into_owned(),
+            );
+        }
+        BatchEvent::Planned { blocks, skipped } => {
+            loading.finish();
+            storing.set_length(blocks as u64);
+            if skipped > 0 {
+                let _ = bars.println(format!("{skipped} blocks finished before: skipped"));
+            }
+        }
+        BatchEvent::Stage(s) => storing.set_message(format!("running {s}")),
+        BatchEvent::Stored(p) => {
+            storing.inc(1);
+            storing.set_message(
+                p.file_name()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .into_owned(),
+            );
+        }
+        BatchEvent::Failed(p, e) => {
+            let _ = bars.println(format!("failed: {}: {e}", p.display()));
+        }
+    };
+    let report = run_batch(study_path, &study, &opts, &events)?;
+    storing.finish_and_clear();
+    loading.finish_and_clear();
+    let report_path = report_path.unwrap_or_else(|| match &output {
+        Output::Dir(d) => d.join("batch-report.json"),
+        Output::InPlace if study_path.is_dir() => study_path.join("batch-report.json"),
+        Output::InPlace => study_path.with_file_name("batch-report.json"),
+    });
+    if let Some(d) = report_path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("{}: cannot create", d.display()))?;
+    }
+    let json = serde_json::to_vec_pretty(&report)?;
+    io::atomic::write_atomic(&report_path, false, |w| w.write_all(&json))?;
+    let md = markdown(&report);
+    let md_path = report_path.with_extension("md");
+    io::atomic::write_atomic(&md_path, false, |w| w.write_all(md.as_bytes()))?;
+    let count = |s: &str| report.blocks.iter().filter(|b| b.status == s).count();
+    println!(
+        "{} blocks: {} done, {} skipped, {} failed in {:.1} s (load {:.1} s, stages {:.1} s, store {:.1} s)\nreport: {} and {}",
+        report.blocks.len(),
+        count("done"),
+        count("skipped"),
+        count("failed"),
+        report.total_s,
+        report.load_s,
+        report.stages_s,
+        report.store_s,
+        report_path.display(),
+        md_path.display()
+    );
+    let failed: Vec<String> = report
+        .failed()
+        .map(|b| {
+            format!(
+                "{}: {}",
+                b.path.display(),
+                b.error.as_deref().unwrap_or("?")
+            )
+        })
+        .collect();
+    if !failed.is_empty() {
+        bail!("{} blocks failed:\n  {}", failed.len(), failed.join("\n  "));
+    }
+    Ok(())
 }
 
 fn export(

@@ -11,6 +11,7 @@
 //! - [`app`]: the egui desktop application.
 
 pub mod app;
+pub mod batch;
 pub mod demo;
 pub mod engine;
 pub mod export;

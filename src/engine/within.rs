@@ -633,7 +633,7 @@ fn bridge_markers(
     true
 }
 
-pub(crate) fn complete_share(rec: &Recording, markers: &[MarkerIndex]) -> f64 {
+pub fn complete_share(rec: &Recording, markers: &[MarkerIndex]) -> f64 {
     if rec.frames() == 0 {
         return 0.0;
     }

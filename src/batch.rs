@@ -1,0 +1,652 @@
+//! Whole-study batch runs: find the subjects and blocks (a folder per subject, or a manifest),
+//! run the stages (the within-block stage per block in parallel, then between the blocks of
+//! each subject, across subjects, the non-rigid and learned stages), store every block
+//! (atomically, with backups), write a study report, and on a rerun skip what is finished.
+//!
+//! A block's result depends on other blocks when the between stage (its subject's blocks) or
+//! the across stage (the whole study) runs, so finished work is decided per such group: a key
+//! hashes the program version, the marker model and parameters, the stages and the raw
+//! recordings of every block in the group (content, not timestamps; the raw data, so that a
+//! .set stored in place, which keeps its raw data, is still recognised). A block is finished
+//! when its state file in `.mocapfix-batch/` holds that key and its output file is there.
+
+use crate::engine::within::{complete_share, correct_within};
+use crate::io::eeglab::CorrectionInfo;
+use crate::io::{IoError, LoadOptions};
+use crate::model::{MarkerModel, Recording};
+use crate::pipeline::{
+    self, Block, CorrectionStage, Output, PipelineError, StudyPaths, SubjectPaths,
+};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// The folder beside the outputs that holds the state of finished blocks.
+pub const STATE_DIR: &str = ".mocapfix-batch";
+
+/// Finds a study's subjects and blocks.
+///
+/// - A folder: each subfolder (sorted by name; hidden ones and `.mocapfix-batch` left out) is a
+///   subject, its recordings (sorted) its blocks. A folder with recordings and no subfolders is
+///   one subject.
+/// - A manifest (`.csv` or `.tsv`): a header naming the columns `subject`, `block` and
+///   `path`, then a line per block; paths relative to the manifest's folder. Blocks keep the
+///   manifest's order within their subject.
+pub fn discover(study: &Path) -> Result<StudyPaths, PipelineError> {
+    if study.is_dir() {
+        let mut dirs: Vec<PathBuf> = std::fs::read_dir(study)
+            .map_err(|e| IoError::os(study, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.is_dir()
+                    && !p
+                        .file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+            })
+            .collect();
+        dirs.sort();
+        if dirs.is_empty() {
+            return pipeline::study_from_args(&[study.to_owned()]);
+        }
+        return pipeline::study_from_args(&dirs);
+    }
+    let text = std::fs::read_to_string(study).map_err(|e| IoError::os(study, e))?;
+    let sep = if study
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("tsv"))
+    {
+        '\t'
+    } else {
+        ','
+    };
+    let bad = |line: usize, what: String| {
+        PipelineError::Input(format!("{}: line {line}: {what}", study.display()))
+    };
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+    let Some((_, header)) = lines.next() else {
+        return Err(PipelineError::Input(format!(
+            "{}: an empty manifest (expected a header subject{sep}block{sep}path)",
+            study.display()
+        )));
+    };
+    let cols: Vec<String> = header.split(sep).map(|c| c.trim().to_lowercase()).collect();
+    let col = |name: &str| {
+        cols.iter().position(|c| c == name).ok_or_else(|| {
+            PipelineError::Input(format!(
+                "{}: the header has no column \"{name}\" (expected subject, block, path)",
+                study.display()
+            ))
+        })
+    };
+    let (cs, cb, cp) = (col("subject")?, col("block")?, col("path")?);
+    let base = study.parent().unwrap_or(Path::new("."));
+    let mut subjects: Vec<SubjectPaths> = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    for (i, line) in lines {
+        let cells: Vec<&str> = line.split(sep).map(str::trim).collect();
+        let get = |c: usize| {
+            cells
+                .get(c)
+                .filter(|s| !s.is_empty())
+                .copied()
+                .ok_or_else(|| {
+                    bad(
+                        i + 1,
+                        format!("{} columns, expected {}", cells.len(), cols.len()),
+                    )
+                })
+        };
+        let (subject, block, path) = (get(cs)?, get(cb)?, get(cp)?);
+        if !seen.insert((subject.to_owned(), block.to_owned())) {
+            return Err(bad(
+                i + 1,
+                format!("subject {subject} has block {block} twice"),
+            ));
+        }
+        let path = base.join(path);
+        if !path.is_file() {
+            return Err(bad(i + 1, format!("{}: no such file", path.display())));
+        }
+        match subjects.iter_mut().find(|s| s.name == subject) {
+            Some(s) => s.blocks.push(path),
+            None => subjects.push(SubjectPaths {
+                name: subject.to_owned(),
+                blocks: vec![path],
+            }),
+        }
+    }
+    if subjects.is_empty() {
+        return Err(PipelineError::Input(format!(
+            "{}: the manifest lists no blocks",
+            study.display()
+        )));
+    }
+    Ok(StudyPaths { subjects })
+}
+
+/// How to run a study.
+#[derive(Clone, Debug)]
+pub struct BatchOptions {
+    pub model: Option<MarkerModel>,
+    pub load: LoadOptions,
+    pub stages: Vec<CorrectionStage>,
+    /// Threads for the per-block work (0: one per core).
+    pub jobs: usize,
+    pub output: Output,
+    pub backup: bool,
+    /// Redo finished blocks too.
+    pub force: bool,
+}
+
+/// What happened to one block.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct BlockResult {
+    pub subject: String,
+    pub path: PathBuf,
+    pub output: Option<PathBuf>,
+    /// "done", "skipped" (finished before, same key) or "failed".
+    pub status: String,
+    pub error: Option<String>,
+    /// Per rigid body: share of frames with every marker present, before and after (0..1).
+    pub complete: Vec<BodyComplete>,
+    pub frames: usize,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct BodyComplete {
+    pub body: String,
+    pub before: f64,
+    pub after: f64,
+}
+
+/// The study report (also written as JSON).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct BatchReport {
+    pub study: PathBuf,
+    pub model: String,
+    pub stages: Vec<String>,
+    pub blocks: Vec<BlockResult>,
+    pub load_s: f64,
+    pub stages_s: f64,
+    pub store_s: f64,
+    pub total_s: f64,
+}
+
+impl BatchReport {
+    pub fn failed(&self) -> impl Iterator<Item = &BlockResult> {
+        self.blocks.iter().filter(|b| b.status == "failed")
+    }
+}
+
+/// Progress events for a terminal or a log.
+#[derive(Clone, Debug, PartialEq)]
+pub enum BatchEvent {
+    /// Work units ahead: blocks to load, correct and store.
+    Planned {
+        blocks: usize,
+        skipped: usize,
+    },
+    Loaded(PathBuf),
+    Stage(String),
+    Stored(PathBuf),
+    Failed(PathBuf, String),
+}
+
+/// The state file of a finished block.
+#[derive(Serialize, Deserialize)]
+struct DoneState {
+    key: String,
+    output: PathBuf,
+    result: BlockResult,
+}
+
+/// Runs a study. Blocks that fail to load or store are reported and the rest go on; an
+/// error is returned only when nothing can run (no model, no blocks).
+pub fn run_batch(
+    study_path: &Path,
+    study: &StudyPaths,
+    opts: &BatchOptions,
+    events: &(dyn Fn(BatchEvent) + Sync),
+) -> Result<BatchReport, PipelineError> {
+    let t0 = Instant::now();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.jobs)
+        .build()
+        .map_err(|e| PipelineError::Input(format!("thread pool: {e}")))?;
+    pool.install(|| run_in_pool(study_path, study, opts, events, t0))
+}
+
+fn run_in_pool(
+    study_path: &Path,
+    study: &StudyPaths,
+    opts: &BatchOptions,
+    events: &(dyn Fn(BatchEvent) + Sync),
+    t0: Instant,
+) -> Result<BatchReport, PipelineError> {
+    // The model: the one given, else the first block's default, for every block.
+    let model = match &opts.model {
+        Some(m) => m.clone(),
+        None => {
+            let first = study
+                .subjects
+                .iter()
+                .flat_map(|s| s.blocks.first())
+                .next()
+                .ok_or_else(|| PipelineError::Input("no blocks".into()))?;
+            pipeline::load_block_with(first, &opts.load, None)?.1
+        }
+    };
+    // Load every block (in parallel), keeping failures.
+    let flat: Vec<(usize, &PathBuf)> = study
+        .subjects
+        .iter()
+        .enumerate()
+        .flat_map(|(s, subj)| subj.blocks.iter().map(move |p| (s, p)))
+        .collect();
+    let loaded: Vec<(usize, PathBuf, Result<Block, String>)> = flat
+        .par_iter()
+        .map(|&(s, p)| {
+            let r = pipeline::load_block(p, &opts.load, &model).map_err(|e| e.to_string());
+            match &r {
+                Ok(_) => events(BatchEvent::Loaded(p.clone())),
+                Err(e) => events(BatchEvent::Failed(p.clone(), e.clone())),
+            }
+            (s, p.clone(), r)
+        })
+        .collect();
+    let load_s = t0.elapsed().as_secs_f64();
+
+    let stage_names: Vec<String> = opts.stages.iter().map(|s| s.name().to_owned()).collect();
+    let settings = format!(
+        "{}\n{}\n{}\n{}",
+        env!("CARGO_PKG_VERSION"),
+        model.to_toml(),
+        model.params.to_toml(),
+        stage_names.join(",")
+    );
+    let block_hash: Vec<Option<String>> = loaded
+        .par_iter()
+        .map(|(_, _, r)| r.as_ref().ok().map(|b| recording_hash(&b.recording)))
+        .collect();
+    // The group a block's result depends on: the study (across, or learning from other
+    // subjects), its subject (between), or itself.
+    let across = opts.stages.contains(&CorrectionStage::Across)
+        || (opts.stages.contains(&CorrectionStage::Learned)
+            && model.params.learned.from_other_subjects);
+    let between = opts.stages.contains(&CorrectionStage::Between)
+        || opts.stages.contains(&CorrectionStage::Learned);
+    let group_of = |i: usize| -> Vec<usize> {
+        let s = loaded[i].0;
+        (0..loaded.len())
+            .filter(|&j| {
+                if across {
+                    true
+                } else if between {
+                    loaded[j].0 == s
+                } else {
+                    j == i
+                }
+            })
+            .collect()
+    };
+    let key_of = |i: usize| -> String {
+        let mut h = blake3::Hasher::new();
+        h.update(settings.as_bytes());
+        for j in group_of(i) {
+            h.update(block_hash[j].as_deref().unwrap_or("failed").as_bytes());
+        }
+        h.finalize().to_hex().to_string()
+    };
+    let keys: Vec<String> = (0..loaded.len()).map(key_of).collect();
+    let outputs: Vec<PathBuf> = loaded
+        .iter()
+        .map(|(s, p, _)| output_path(p, &study.subjects[*s].name, &opts.output, study))
+        .collect();
+    let states: Vec<PathBuf> = (0..loaded.len())
+        .map(|i| state_path(&outputs[i], &loaded[i].1))
+        .collect();
+    let finished: Vec<Option<BlockResult>> = (0..loaded.len())
+        .map(|i| {
+            if opts.force || loaded[i].2.is_err() || !outputs[i].is_file() {
+                return None;
+            }
+            let text = std::fs::read_to_string(&states[i]).ok()?;
+            let state: DoneState = serde_json::from_str(&text).ok()?;
+            (state.key == keys[i] && state.output == outputs[i]).then(|| BlockResult {
+                status: "skipped".into(),
+                ..state.result
+            })
+        })
+        .collect();
+    // A group runs when any of its blocks is unfinished; all its blocks are corrected
+    // (their results are the same), the unfinished ones stored.
+    let run: Vec<bool> = (0..loaded.len())
+        .map(|i| {
+            group_of(i)
+                .iter()
+                .any(|&j| finished[j].is_none() && loaded[j].2.is_ok())
+        })
+        .collect();
+    let to_store = (0..loaded.len())
+        .filter(|&i| finished[i].is_none() && loaded[i].2.is_ok())
+        .count();
+    events(BatchEvent::Planned {
+        blocks: to_store,
+        skipped: finished.iter().flatten().count(),
+    });
+
+    // The stages, over the blocks that run, grouped by subject.
+    let t1 = Instant::now();
+    let mut subjects: Vec<Vec<usize>> = vec![Vec::new(); study.subjects.len()];
+    for (i, (s, _, r)) in loaded.iter().enumerate() {
+        if r.is_ok() && run[i] {
+            subjects[*s].push(i);
+        }
+    }
+    subjects.retain(|s| !s.is_empty());
+    let mut recs: Vec<Option<Recording>> = loaded
+        .iter()
+        .enumerate()
+        .map(|(i, (_, _, r))| {
+            r.as_ref()
+                .ok()
+                .filter(|_| run[i])
+                .map(|b| b.recording.clone())
+        })
+        .collect();
+    let mut stage_error = None;
+    if !subjects.is_empty() {
+        if opts.stages.contains(&CorrectionStage::Within) {
+            events(BatchEvent::Stage("within (per block, in parallel)".into()));
+            recs.par_iter_mut().for_each(|r| {
+                if let Some(rec) = r {
+                    *rec = correct_within(rec, &model).0;
+                }
+            });
+        }
+        let rest: Vec<CorrectionStage> = opts
+            .stages
+            .iter()
+            .copied()
+            .filter(|s| *s != CorrectionStage::Within)
+            .collect();
+        if !rest.is_empty() {
+            events(BatchEvent::Stage(
+                rest.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "),
+            ));
+            let mut grouped: Vec<Vec<Recording>> = subjects
+                .iter()
+                .map(|ids| ids.iter().filter_map(|&i| recs[i].take()).collect())
+                .collect();
+            match pipeline::run_stages(&mut grouped, &model, &rest, None) {
+                Ok(_) => {
+                    for (ids, recs_s) in subjects.iter().zip(grouped) {
+                        for (&i, r) in ids.iter().zip(recs_s) {
+                            recs[i] = Some(r);
+                        }
+                    }
+                }
+                Err(e) => stage_error = Some(e.to_string()),
+            }
+        }
+    }
+    let stages_s = t1.elapsed().as_secs_f64();
+
+    // Store the unfinished blocks, in parallel, each atomically; then its state file.
+    let t2 = Instant::now();
+    let info = CorrectionInfo {
+        model_toml: model.to_toml(),
+        params_toml: model.params.to_toml(),
+        stages: stage_names.clone(),
+    };
+    let results = Mutex::new(Vec::new());
+    let mut blocks: Vec<(usize, PathBuf, Result<Block, String>)> = loaded;
+    blocks
+        .par_iter_mut()
+        .enumerate()
+        .for_each(|(i, (s, path, block))| {
+            let subject = study.subjects[*s].name.clone();
+            let started = Instant::now();
+            let result = if let Some(done) = &finished[i] {
+                done.clone()
+            } else {
+                let outcome: Result<BlockResult, String> = (|| {
+                    let block = block.as_mut().map_err(|e| e.clone())?;
+                    if let Some(e) = &stage_error {
+                        return Err(e.clone());
+                    }
+                    let corrected = recs[i].as_ref().ok_or("not corrected")?;
+                    let output = match &opts.output {
+                        Output::Dir(_) => {
+                            let dir = outputs[i].parent().unwrap_or(Path::new("."));
+                            std::fs::create_dir_all(dir)
+                                .map_err(|e| format!("{}: {e}", dir.display()))?;
+                            Output::Dir(dir.to_owned())
+                        }
+                        Output::InPlace => Output::InPlace,
+                    };
+                    let (written, _) =
+                        pipeline::store_block(block, corrected, &output, &info, opts.backup)
+                            .map_err(|e| e.to_string())?;
+                    let result = BlockResult {
+                        subject: subject.clone(),
+                        path: path.clone(),
+                        output: Some(written.clone()),
+                        status: "done".into(),
+                        error: None,
+                        complete: model
+                            .rigid_bodies
+                            .iter()
+                            .map(|b| BodyComplete {
+                                body: b.name.clone(),
+                                before: complete_share(&block.recording, &b.markers),
+                                after: complete_share(corrected, &b.markers),
+                            })
+                            .collect(),
+                        frames: corrected.frames(),
+                        seconds: started.elapsed().as_secs_f64(),
+                    };
+                    let state = DoneState {
+                        key: keys[i].clone(),
+                        output: written,
+                        result: result.clone(),
+                    };
+                    let state_file = &states[i];
+                    if let Some(d) = state_file.parent() {
+                        std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;
+                    }
+                    let json = serde_json::to_vec_pretty(&state).map_err(|e| e.to_string())?;
+                    crate::io::atomic::write_atomic(state_file, false, |w| w.write_all(&json))
+                        .map_err(|e| e.to_string())?;
+                    Ok(result)
+                })();
+                match outcome {
+                    Ok(r) => {
+                        events(BatchEvent::Stored(path.clone()));
+                        r
+                    }
+                    Err(e) => {
+                        events(BatchEvent::Failed(path.clone(), e.clone()));
+                        BlockResult {
+                            subject,
+                            path: path.clone(),
+                            output: None,
+                            status: "failed".into(),
+                            error: Some(e),
+                            complete: Vec::new(),
+                            frames: 0,
+                            seconds: started.elapsed().as_secs_f64(),
+                        }
+                    }
+                }
+            };
+            if let Ok(mut r) = results.lock() {
+                r.push((i, result));
+            }
+        });
+    let mut results = results.into_inner().unwrap_or_default();
+    results.sort_by_key(|(i, _)| *i);
+    Ok(BatchReport {
+        study: study_path.to_owned(),
+        model: model.name.clone(),
+        stages: stage_names,
+        blocks: results.into_iter().map(|(_, r)| r).collect(),
+        load_s,
+        stages_s,
+        store_s: t2.elapsed().as_secs_f64(),
+        total_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Where a block's result goes: in place, or `DIR/SUBJECT/NAME`.
+fn output_path(path: &Path, subject: &str, output: &Output, _study: &StudyPaths) -> PathBuf {
+    match output {
+        Output::InPlace => path.to_owned(),
+        Output::Dir(d) => d.join(subject).join(path.file_name().unwrap_or_default()),
+    }
+}
+
+/// A block's state file: `.mocapfix-batch/NAME.json` beside its output.
+fn state_path(output: &Path, input: &Path) -> PathBuf {
+    let dir = output.parent().unwrap_or(Path::new("."));
+    let name = input.file_name().unwrap_or_default().to_string_lossy();
+    dir.join(STATE_DIR).join(format!("{name}.json"))
+}
+
+/// A hash of a recording's content: rate, labels, positions and which samples are valid.
+pub fn recording_hash(rec: &Recording) -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(&rec.rate_hz().to_le_bytes());
+    h.update(&(rec.frames() as u64).to_le_bytes());
+    for l in rec.labels() {
+        h.update(l.as_bytes());
+        h.update(&[0]);
+    }
+    let mut buf = Vec::with_capacity(1 << 16);
+    for p in rec.positions_mm() {
+        for v in p {
+            buf.extend_from_slice(&v.to_le_bytes());
+        }
+        if buf.len() >= 1 << 16 {
+            h.update(&buf);
+            buf.clear();
+        }
+    }
+    h.update(&buf);
+    h.finalize().to_hex().to_string()
+}
+
+/// The readable summary: per subject and block, per body, complete frames before and after.
+pub fn markdown(report: &BatchReport) -> String {
+    let mut out = String::new();
+    let mut w = |s: String| {
+        out.push_str(&s);
+        out.push('\n');
+    };
+    w(format!("# mocapfix batch: {}", report.study.display()));
+    w(String::new());
+    w(format!(
+        "Model {}; stages {}. {} blocks: {} done, {} skipped (finished before), {} failed. Load {:.1} s, stages {:.1} s, store {:.1} s, total {:.1} s.",
+        report.model,
+        report.stages.join(", "),
+        report.blocks.len(),
+        report.blocks.iter().filter(|b| b.status == "done").count(),
+        report
+            .blocks
+            .iter()
+            .filter(|b| b.status == "skipped")
+            .count(),
+        report.failed().count(),
+        report.load_s,
+        report.stages_s,
+        report.store_s,
+        report.total_s
+    ));
+    let bodies: Vec<String> = report
+        .blocks
+        .iter()
+        .find(|b| !b.complete.is_empty())
+        .map(|b| b.complete.iter().map(|c| c.body.clone()).collect())
+        .unwrap_or_default();
+    w(String::new());
+    w("## Complete frames per body, before -> after (%)".into());
+    w(String::new());
+    w(format!(
+        "| subject | block | status | {} |",
+        bodies.join(" | ")
+    ));
+    w(format!("|---|---|---|{}", "---|".repeat(bodies.len())));
+    for b in &report.blocks {
+        let cells: Vec<String> = bodies
+            .iter()
+            .map(|name| {
+                b.complete
+                    .iter()
+                    .find(|c| &c.body == name)
+                    .map_or("".into(), |c| {
+                        format!("{:.1} -> {:.1}", c.before * 100.0, c.after * 100.0)
+                    })
+            })
+            .collect();
+        w(format!(
+            "| {} | {} | {} | {} |",
+            b.subject,
+            b.path.file_name().unwrap_or_default().to_string_lossy(),
+            b.status,
+            cells.join(" | ")
+        ));
+    }
+    w(String::new());
+    w("## Per subject, mean over its blocks (%)".into());
+    w(String::new());
+    w(format!("| subject | {} |", bodies.join(" | ")));
+    w(format!("|---|{}", "---|".repeat(bodies.len())));
+    let mut subjects: Vec<&str> = report.blocks.iter().map(|b| b.subject.as_str()).collect();
+    subjects.dedup();
+    for s in subjects {
+        let blocks: Vec<&BlockResult> = report
+            .blocks
+            .iter()
+            .filter(|b| b.subject == s && !b.complete.is_empty())
+            .collect();
+        let cells: Vec<String> = bodies
+            .iter()
+            .map(|name| {
+                let (mut a, mut b, mut n) = (0.0, 0.0, 0.0);
+                for blk in &blocks {
+                    if let Some(c) = blk.complete.iter().find(|c| &c.body == name) {
+                        a += c.before;
+                        b += c.after;
+                        n += 1.0;
+                    }
+                }
+                if n > 0.0 {
+                    format!("{:.1} -> {:.1}", a / n * 100.0, b / n * 100.0)
+                } else {
+                    String::new()
+                }
+            })
+            .collect();
+        w(format!("| {s} | {} |", cells.join(" | ")));
+    }
+    let failed: Vec<&BlockResult> = report.failed().collect();
+    if !failed.is_empty() {
+        w(String::new());
+        w("## Failed".into());
+        w(String::new());
+        for b in failed {
+            w(format!(
+                "- {}: {}",
+                b.path.display(),
+                b.error.as_deref().unwrap_or("unknown")
+            ));
+        }
+    }
+    out
+}

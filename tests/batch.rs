@@ -1,0 +1,224 @@
+//! `mocapfix batch`: a study found as folders or from a manifest, every block corrected and
+//! stored, a report written, finished blocks skipped on a rerun (by content, not time), a
+//! changed block rerun with the blocks that depend on it, a failed block reported with a
+//! non-zero exit while the others are stored.
+
+use mocapfix::batch::{BatchReport, discover};
+use mocapfix::demo::{DemoConfig, generate};
+use mocapfix::io::eeglab::SetLayout;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn write_block(path: &Path, seed: u64) {
+    let d = generate(&DemoConfig {
+        seconds: 8.0,
+        seed,
+        ..Default::default()
+    });
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    mocapfix::demo::write(&d, path, SetLayout::FieldsAsVariables).unwrap();
+}
+
+/// Two subjects with two blocks each, as folders.
+fn study(root: &Path) -> PathBuf {
+    let study = root.join("study");
+    for (s, b) in [(1, 1), (1, 2), (2, 1), (2, 2)] {
+        write_block(&study.join(format!("sub{s}/block{b}.c3d")), s * 10 + b);
+    }
+    study
+}
+
+fn batch(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_mocapfix"))
+        .arg("batch")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn report(path: &Path) -> BatchReport {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+fn statuses(r: &BatchReport) -> Vec<(String, String, String)> {
+    r.blocks
+        .iter()
+        .map(|b| {
+            (
+                b.subject.clone(),
+                b.path.file_name().unwrap().to_string_lossy().into_owned(),
+                b.status.clone(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_study_is_corrected_reported_and_skipped_when_rerun_unless_its_data_changed() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = study(dir.path());
+    let out = dir.path().join("out");
+    let (s, o) = (study.to_str().unwrap(), out.to_str().unwrap());
+    let args = [
+        "--output-dir",
+        o,
+        "--stages",
+        "within,between",
+        "--jobs",
+        "2",
+    ];
+    let run = |extra: &[&str]| {
+        let mut a = vec![s];
+        a.extend(args);
+        a.extend(extra);
+        batch(&a)
+    };
+    let first = run(&[]);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let r = report(&out.join("batch-report.json"));
+    let want = |status: &str| {
+        vec![
+            ("sub1".into(), "block1.c3d".into(), status.into()),
+            ("sub1".into(), "block2.c3d".into(), status.into()),
+            ("sub2".into(), "block1.c3d".into(), status.into()),
+            ("sub2".into(), "block2.c3d".into(), status.into()),
+        ]
+    };
+    assert_eq!(statuses(&r), want("done"));
+    for b in &r.blocks {
+        let output = b.output.as_ref().unwrap();
+        assert!(output.starts_with(&out), "{}", output.display());
+        assert!(output.is_file());
+        // Five bodies, each at least as complete after as before, and some gained.
+        assert_eq!(b.complete.len(), 5);
+        assert!(b.complete.iter().all(|c| c.after >= c.before));
+        assert!(b.complete.iter().any(|c| c.after > c.before + 0.05));
+    }
+    let md = std::fs::read_to_string(out.join("batch-report.md")).unwrap();
+    assert!(md.contains("| sub1 | block1.c3d | done |"), "{md}");
+    assert!(md.contains("Per subject"), "{md}");
+    let stored = std::fs::read(out.join("sub2/block2.c3d")).unwrap();
+
+    // Rerun: nothing to do, outputs untouched.
+    let second = run(&[]);
+    assert!(second.status.success());
+    assert_eq!(
+        statuses(&report(&out.join("batch-report.json"))),
+        want("skipped")
+    );
+    assert_eq!(std::fs::read(out.join("sub2/block2.c3d")).unwrap(), stored);
+    assert!(!out.join("sub2/block2.c3d.bak").exists());
+
+    // A touched file with the same content is still finished (content, not timestamps);
+    // a block with new data reruns its subject (the between stage uses both), not the other.
+    let b11 = study.join("sub1/block1.c3d");
+    let bytes = std::fs::read(&b11).unwrap();
+    std::fs::write(&b11, &bytes).unwrap();
+    let third = run(&[]);
+    assert!(third.status.success());
+    assert_eq!(
+        statuses(&report(&out.join("batch-report.json"))),
+        want("skipped")
+    );
+    write_block(&study.join("sub1/block2.c3d"), 99);
+    let fourth = run(&[]);
+    assert!(fourth.status.success());
+    let r = report(&out.join("batch-report.json"));
+    assert_eq!(
+        statuses(&r),
+        [
+            ("sub1".into(), "block1.c3d".into(), "done".into()),
+            ("sub1".into(), "block2.c3d".into(), "done".into()),
+            ("sub2".into(), "block1.c3d".into(), "skipped".into()),
+            ("sub2".into(), "block2.c3d".into(), "skipped".into()),
+        ]
+    );
+    // The overwritten outputs kept their old version as .bak.
+    assert!(out.join("sub1/block2.c3d.bak").is_file());
+    // --force redoes everything.
+    let fifth = run(&["--force"]);
+    assert!(fifth.status.success());
+    assert_eq!(
+        statuses(&report(&out.join("batch-report.json"))),
+        want("done")
+    );
+}
+
+#[test]
+fn a_block_that_fails_is_reported_with_its_reason_and_the_others_are_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = study(dir.path());
+    std::fs::write(study.join("sub2/block3.c3d"), b"not a c3d file at all").unwrap();
+    let out = dir.path().join("out");
+    let r = batch(&[
+        study.to_str().unwrap(),
+        "--output-dir",
+        out.to_str().unwrap(),
+        "--stages",
+        "within",
+    ]);
+    assert!(!r.status.success());
+    let stderr = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        stderr.contains("1 blocks failed") && stderr.contains("block3.c3d"),
+        "{stderr}"
+    );
+    let rep = report(&out.join("batch-report.json"));
+    let failed: Vec<_> = rep.failed().collect();
+    assert_eq!(failed.len(), 1);
+    assert!(failed[0].path.ends_with("sub2/block3.c3d"));
+    assert!(failed[0].error.as_deref().unwrap().contains("block3.c3d"));
+    assert_eq!(rep.blocks.iter().filter(|b| b.status == "done").count(), 4);
+    assert!(!out.join("sub2/block3.c3d").exists());
+}
+
+#[test]
+fn a_manifest_lists_subjects_blocks_and_paths_and_its_mistakes_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = study(dir.path());
+    let manifest = dir.path().join("study.csv");
+    std::fs::write(
+        &manifest,
+        "# the lab's blocks\nsubject,block,path\nA,2,study/sub1/block2.c3d\nA,1,study/sub1/block1.c3d\nB,1,study/sub2/block1.c3d\n",
+    )
+    .unwrap();
+    let s = discover(&manifest).unwrap();
+    assert_eq!(s.subjects.len(), 2);
+    assert_eq!(s.subjects[0].name, "A");
+    assert_eq!(
+        s.subjects[0].blocks,
+        [study.join("sub1/block2.c3d"), study.join("sub1/block1.c3d")]
+    );
+    assert_eq!(s.subjects[1].blocks, [study.join("sub2/block1.c3d")]);
+    // Folders: subjects sorted, their recordings sorted, the demo's truth files left out.
+    let f = discover(&study).unwrap();
+    assert_eq!(
+        f.subjects
+            .iter()
+            .map(|s| s.name.as_str())
+            .collect::<Vec<_>>(),
+        ["sub1", "sub2"]
+    );
+    assert_eq!(f.subjects[0].blocks.len(), 2);
+
+    for (text, expect) in [
+        ("subject,path\nA,x.c3d\n", "no column \"block\""),
+        (
+            "subject,block,path\nA,1,study/sub1/block1.c3d\nA,1,study/sub1/block2.c3d\n",
+            "line 3: subject A has block 1 twice",
+        ),
+        ("subject,block,path\nA,1,missing.c3d\n", "line 2: "),
+        ("subject,block,path\nA,1\n", "line 2: 2 columns, expected 3"),
+    ] {
+        std::fs::write(&manifest, text).unwrap();
+        let err = discover(&manifest).unwrap_err().to_string();
+        assert!(
+            err.contains("study.csv") && err.contains(expect),
+            "{err} (expected {expect})"
+        );
+    }
+}
