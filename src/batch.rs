@@ -172,6 +172,13 @@ pub struct BatchReport {
     pub model: String,
     pub stages: Vec<String>,
     pub blocks: Vec<BlockResult>,
+    /// The subjects corrected in this run (finished ones are not), in the order of the
+    /// stage report's per-subject lists.
+    pub corrected_subjects: Vec<String>,
+    /// What the stages did (`pipeline::CorrectionReport`): the within reports per block, the
+    /// dead markers filled between blocks and across subjects, the non-rigid and learned
+    /// reports.
+    pub stage_report: serde_json::Value,
     pub load_s: f64,
     pub stages_s: f64,
     pub store_s: f64,
@@ -361,6 +368,11 @@ fn run_in_pool(
         })
         .collect();
     let mut stage_error = None;
+    let mut stage_report = serde_json::Value::Null;
+    let corrected_subjects: Vec<String> = subjects
+        .iter()
+        .map(|ids| study.subjects[loaded[ids[0]].0].name.clone())
+        .collect();
     if !subjects.is_empty() {
         if opts.stages.contains(&CorrectionStage::Within) {
             events(BatchEvent::Stage("within (per block, in parallel)".into()));
@@ -385,7 +397,8 @@ fn run_in_pool(
                 .map(|ids| ids.iter().filter_map(|&i| recs[i].take()).collect())
                 .collect();
             match pipeline::run_stages(&mut grouped, &model, &rest, None) {
-                Ok(_) => {
+                Ok(r) => {
+                    stage_report = serde_json::to_value(&r).unwrap_or_default();
                     for (ids, recs_s) in subjects.iter().zip(grouped) {
                         for (&i, r) in ids.iter().zip(recs_s) {
                             recs[i] = Some(r);
@@ -497,6 +510,8 @@ fn run_in_pool(
         model: model.name.clone(),
         stages: stage_names,
         blocks: results.into_iter().map(|(_, r)| r).collect(),
+        corrected_subjects,
+        stage_report,
         load_s,
         stages_s,
         store_s: t2.elapsed().as_secs_f64(),

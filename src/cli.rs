@@ -70,6 +70,9 @@ pub enum Command {
         /// For .set output: every EEG field a variable (struct, EEGLAB's default) or one EEG variable (eeg)
         #[arg(long, default_value = "struct", value_parser = ["struct", "eeg"])]
         set_layout: String,
+        /// Markers dead for the whole recording, 1-based (e.g. "22" or "3,22"; "none")
+        #[arg(long, default_value = "22")]
+        dead: String,
     },
     /// Correct recordings (rigid-body and non-rigid stages) and store the results.
     ///
@@ -397,7 +400,8 @@ pub fn run(cli: Cli) -> Result<()> {
             seconds,
             seed,
             set_layout,
-        }) => demo(&output, seconds, seed, &set_layout),
+            dead,
+        }) => demo(&output, seconds, seed, &set_layout, &dead),
         Some(Command::MatTree { file, json }) => mat_tree(&file, json),
         Some(Command::Validate {
             files,
@@ -837,7 +841,18 @@ fn convert(
     Ok(())
 }
 
-fn demo(output: &Path, seconds: f64, seed: u64, set_layout: &str) -> Result<()> {
+fn demo(output: &Path, seconds: f64, seed: u64, set_layout: &str, dead: &str) -> Result<()> {
+    let dead_markers = if dead.trim() == "none" {
+        Vec::new()
+    } else {
+        mocapfix::model::index::parse_list(dead).map_err(|e| anyhow::anyhow!("--dead: {e}"))?
+    };
+    if let Some(m) = dead_markers.iter().find(|m| m.0 >= 32) {
+        bail!(
+            "--dead: marker {} does not exist (the demo has 32)",
+            m.0 + 1
+        );
+    }
     let set_layout = if set_layout == "eeg" {
         mocapfix::io::eeglab::SetLayout::EegVariable
     } else {
@@ -849,6 +864,7 @@ fn demo(output: &Path, seconds: f64, seed: u64, set_layout: &str) -> Result<()> 
     let cfg = DemoConfig {
         seconds,
         seed,
+        dead_markers,
         ..DemoConfig::default()
     };
     let t0 = std::time::Instant::now();

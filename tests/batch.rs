@@ -222,3 +222,86 @@ fn a_manifest_lists_subjects_blocks_and_paths_and_its_mistakes_are_named() {
         );
     }
 }
+
+/// Writes a demo block with the given dead markers (0-based).
+fn write_dead_block(path: &Path, seed: u64, dead: &[usize]) {
+    let d = generate(&DemoConfig {
+        seconds: 8.0,
+        seed,
+        dead_markers: dead
+            .iter()
+            .map(|&m| mocapfix::model::MarkerIndex(m))
+            .collect(),
+        ..Default::default()
+    });
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    mocapfix::demo::write(&d, path, SetLayout::FieldsAsVariables).unwrap();
+}
+
+#[test]
+fn dead_markers_are_filled_between_blocks_and_across_subjects() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = dir.path().join("study");
+    // Subject 1: head marker 3 dead in block 1 only. Subject 2: torso marker 9 dead in
+    // both blocks. (The right knee, 22, is dead everywhere as in the lab's recordings.)
+    write_dead_block(&study.join("s1/b1.c3d"), 11, &[2, 21]);
+    write_dead_block(&study.join("s1/b2.c3d"), 12, &[21]);
+    write_dead_block(&study.join("s2/b1.c3d"), 21, &[8, 21]);
+    write_dead_block(&study.join("s2/b2.c3d"), 22, &[8, 21]);
+    let out = dir.path().join("out");
+    let r = batch(&[
+        study.to_str().unwrap(),
+        "--output-dir",
+        out.to_str().unwrap(),
+        "--stages",
+        "within,between,across",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let rep = report(&out.join("batch-report.json"));
+    assert_eq!(rep.corrected_subjects, ["s1", "s2"]);
+    let fills = |stage: &str| -> Vec<(u64, u64, u64)> {
+        let v = &rep.stage_report[stage];
+        let list: Vec<&serde_json::Value> = match v {
+            serde_json::Value::Array(per_subject) => per_subject
+                .iter()
+                .flat_map(|s| s["fills"].as_array().unwrap().iter())
+                .collect(),
+            other => other["fills"].as_array().unwrap().iter().collect(),
+        };
+        list.iter()
+            .map(|f| {
+                (
+                    f["block"].as_u64().unwrap(),
+                    f["marker"].as_u64().unwrap(),
+                    f["filled"].as_u64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    let between = fills("between");
+    assert!(
+        between
+            .iter()
+            .any(|&(b, m, n)| b == 0 && m == 3 && n > 3000),
+        "{between:?}"
+    );
+    let across = fills("across");
+    assert!(
+        across.iter().any(|&(s, m, n)| s == 1 && m == 9 && n > 3000),
+        "{across:?}"
+    );
+    // And the stored files have them.
+    let opened = mocapfix::io::open(&out.join("s2/b1.c3d"), &Default::default(), None).unwrap();
+    let rec = &opened.recording;
+    let valid = (0..rec.frames())
+        .filter(|&f| {
+            rec.position_mm(f, mocapfix::model::MarkerIndex(8))
+                .is_some()
+        })
+        .count();
+    assert!(
+        valid as f64 > 0.9 * rec.frames() as f64,
+        "{valid} of {}",
+        rec.frames()
+    );
+}
