@@ -665,3 +665,323 @@ pub fn markdown(report: &BatchReport) -> String {
     }
     out
 }
+
+/// One phase of a study run split for a cluster (see docs/slurm.md): `map` (per block: load,
+/// the within stage, the block's small summary of every rigid body), `reduce` (all summaries:
+/// the subject summaries the across stage needs), `apply` (per block: load, within again,
+/// between and across from the summaries, the non-rigid stages, store). The phases exchange
+/// JSON files in a work folder; the results equal [`run_batch`]'s.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    Map,
+    Reduce,
+    Apply,
+    /// Gathers the apply phase's per-block results into the study report.
+    Report,
+}
+
+impl std::str::FromStr for Phase {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "map" => Ok(Phase::Map),
+            "reduce" => Ok(Phase::Reduce),
+            "apply" => Ok(Phase::Apply),
+            "report" => Ok(Phase::Report),
+            _ => Err(format!(
+                "unknown phase \"{s}\" (map, reduce, apply or report)"
+            )),
+        }
+    }
+}
+
+/// What the map phase writes per block.
+#[derive(Serialize, Deserialize)]
+struct MapOutput {
+    subject: String,
+    path: PathBuf,
+    raw_hash: String,
+    summary: crate::engine::between::BlockSummary,
+}
+
+/// What the reduce phase writes.
+#[derive(Serialize, Deserialize)]
+struct ReduceOutput {
+    settings_hash: String,
+    /// Per subject (study order): its blocks' summaries, in order.
+    blocks: Vec<Vec<crate::engine::between::BlockSummary>>,
+    subjects: Vec<crate::engine::between::SubjectSummary>,
+}
+
+/// The blocks of a study in order, with (subject index, block index in subject).
+fn block_list(study: &StudyPaths) -> Vec<(usize, usize, PathBuf)> {
+    study
+        .subjects
+        .iter()
+        .enumerate()
+        .flat_map(|(s, subj)| {
+            subj.blocks
+                .iter()
+                .enumerate()
+                .map(move |(b, p)| (s, b, p.clone()))
+        })
+        .collect()
+}
+
+/// Runs one phase over the blocks (`index`: only the block with this 0-based number in study
+/// order, as a job array's task id; map and apply only). Returns the block results written
+/// (apply), else an empty list.
+pub fn run_phase(
+    phase: Phase,
+    study: &StudyPaths,
+    opts: &BatchOptions,
+    work: &Path,
+    index: Option<usize>,
+    events: &(dyn Fn(BatchEvent) + Sync),
+) -> Result<Vec<BlockResult>, PipelineError> {
+    if opts.stages.contains(&CorrectionStage::Learned) {
+        return Err(PipelineError::Input(
+            "the learned stage trains on a subject's blocks together and does not run in phases yet: leave it out (--stages within,between,across,outlier,posture,pca) and run it with `mocapfix batch` or `mocapfix correct`".into(),
+        ));
+    }
+    let list = block_list(study);
+    let model = match (&opts.model, list.first()) {
+        (Some(m), _) => m.clone(),
+        (None, Some((_, _, first))) => pipeline::load_block_with(first, &opts.load, None)?.1,
+        (None, None) => return Err(PipelineError::Input("no blocks".into())),
+    };
+    let chosen: Vec<usize> = match index {
+        Some(i) if i >= list.len() => {
+            return Err(PipelineError::Input(format!(
+                "block {i} does not exist: the study has {} blocks (0 to {})",
+                list.len(),
+                list.len().saturating_sub(1)
+            )));
+        }
+        Some(i) => vec![i],
+        None => (0..list.len()).collect(),
+    };
+    let map_file = |i: usize| work.join("map").join(format!("{i:05}.json"));
+    let settings = blake3::hash(
+        format!(
+            "{}\n{}\n{}\n{:?}",
+            env!("CARGO_PKG_VERSION"),
+            model.to_toml(),
+            model.params.to_toml(),
+            opts.stages
+        )
+        .as_bytes(),
+    )
+    .to_hex()
+    .to_string();
+    let within = |rec: Recording| -> Recording {
+        if opts.stages.contains(&CorrectionStage::Within) {
+            correct_within(&rec, &model).0
+        } else {
+            rec
+        }
+    };
+    let write_json = |path: &Path, value: &dyn erased_json::Json| -> Result<(), PipelineError> {
+        if let Some(d) = path.parent() {
+            std::fs::create_dir_all(d).map_err(|e| IoError::os(d, e))?;
+        }
+        let bytes = value
+            .to_json()
+            .map_err(|e| PipelineError::Input(e.to_string()))?;
+        crate::io::atomic::write_atomic(path, false, |w| w.write_all(&bytes))?;
+        Ok(())
+    };
+    match phase {
+        Phase::Report => (0..list.len())
+            .map(|i| {
+                let f = work.join("apply").join(format!("{i:05}.json"));
+                let text = std::fs::read_to_string(&f).map_err(|e| {
+                    PipelineError::Input(format!(
+                        "{}: {e}: the apply phase has not finished block {i} ({})",
+                        f.display(),
+                        list[i].2.display()
+                    ))
+                })?;
+                serde_json::from_str(&text)
+                    .map_err(|e| PipelineError::Input(format!("{}: {e}", f.display())))
+            })
+            .collect(),
+        Phase::Map => {
+            chosen
+                .par_iter()
+                .map(|&i| {
+                    let (s, _, path) = &list[i];
+                    let block = pipeline::load_block(path, &opts.load, &model)?;
+                    events(BatchEvent::Loaded(path.clone()));
+                    let raw_hash = recording_hash(&block.recording);
+                    let rec = within(block.recording);
+                    let out = MapOutput {
+                        subject: study.subjects[*s].name.clone(),
+                        path: path.clone(),
+                        raw_hash,
+                        summary: crate::engine::between::summarize_block(&rec, &model),
+                    };
+                    write_json(&map_file(i), &out)?;
+                    events(BatchEvent::Stored(map_file(i)));
+                    Ok(())
+                })
+                .collect::<Result<Vec<()>, PipelineError>>()?;
+            Ok(Vec::new())
+        }
+        Phase::Reduce => {
+            let mut blocks: Vec<Vec<crate::engine::between::BlockSummary>> =
+                vec![Vec::new(); study.subjects.len()];
+            for (i, (s, _, path)) in list.iter().enumerate() {
+                let f = map_file(i);
+                let text = std::fs::read_to_string(&f).map_err(|e| {
+                    PipelineError::Input(format!(
+                        "{}: {e}: the map phase has not finished block {i} ({})",
+                        f.display(),
+                        path.display()
+                    ))
+                })?;
+                let m: MapOutput = serde_json::from_str(&text)
+                    .map_err(|e| PipelineError::Input(format!("{}: {e}", f.display())))?;
+                if &m.path != path {
+                    return Err(PipelineError::Input(format!(
+                        "{}: made for {}, but block {i} is {}: run the map phase again",
+                        f.display(),
+                        m.path.display(),
+                        path.display()
+                    )));
+                }
+                blocks[*s].push(m.summary);
+            }
+            let subjects = blocks
+                .iter()
+                .map(|b| crate::engine::between::summarize_subject(b))
+                .collect();
+            write_json(
+                &work.join("reduce.json"),
+                &ReduceOutput {
+                    settings_hash: settings.clone(),
+                    blocks,
+                    subjects,
+                },
+            )?;
+            Ok(Vec::new())
+        }
+        Phase::Apply => {
+            let f = work.join("reduce.json");
+            let text = std::fs::read_to_string(&f).map_err(|e| {
+                PipelineError::Input(format!("{}: {e}: run the reduce phase first", f.display()))
+            })?;
+            let reduced: ReduceOutput = serde_json::from_str(&text)
+                .map_err(|e| PipelineError::Input(format!("{}: {e}", f.display())))?;
+            if reduced.settings_hash != settings {
+                return Err(PipelineError::Input(format!(
+                    "{}: made with another model, parameters or stages: run map and reduce again",
+                    f.display()
+                )));
+            }
+            let info = CorrectionInfo {
+                model_toml: model.to_toml(),
+                params_toml: model.params.to_toml(),
+                stages: opts.stages.iter().map(|s| s.name().to_owned()).collect(),
+            };
+            let nr = crate::engine::nonrigid::NonRigidStages {
+                outlier: opts.stages.contains(&CorrectionStage::Outlier),
+                posture: opts.stages.contains(&CorrectionStage::Posture),
+                pca: opts.stages.contains(&CorrectionStage::Pca),
+            };
+            let results: Vec<BlockResult> = chosen
+                .par_iter()
+                .map(|&i| {
+                    let started = Instant::now();
+                    let (s, b, path) = &list[i];
+                    let subject = study.subjects[*s].name.clone();
+                    let r: Result<BlockResult, PipelineError> = (|| {
+                        let mut block = pipeline::load_block(path, &opts.load, &model)?;
+                        let mut rec = within(block.recording.clone());
+                        if opts.stages.contains(&CorrectionStage::Between) {
+                            rec = crate::engine::between::correct_between_from(
+                                &rec,
+                                *b,
+                                &reduced.blocks[*s],
+                                &model,
+                            )
+                            .0;
+                        }
+                        if opts.stages.contains(&CorrectionStage::Across) {
+                            rec = crate::engine::between::correct_across_from(
+                                &rec,
+                                *s,
+                                *b,
+                                &reduced.blocks[*s][*b],
+                                &reduced.subjects,
+                                &model,
+                            )
+                            .0;
+                        }
+                        if nr != crate::engine::nonrigid::NonRigidStages::default() {
+                            rec = crate::engine::nonrigid::correct_nonrigid(&rec, &model, nr).0;
+                        }
+                        let output = match &opts.output {
+                            Output::Dir(d) => {
+                                let d = d.join(&subject);
+                                std::fs::create_dir_all(&d).map_err(|e| IoError::os(&d, e))?;
+                                Output::Dir(d)
+                            }
+                            Output::InPlace => Output::InPlace,
+                        };
+                        let (written, _) =
+                            pipeline::store_block(&mut block, &rec, &output, &info, opts.backup)?;
+                        events(BatchEvent::Stored(written.clone()));
+                        Ok(BlockResult {
+                            subject: subject.clone(),
+                            path: path.clone(),
+                            output: Some(written),
+                            status: "done".into(),
+                            error: None,
+                            complete: model
+                                .rigid_bodies
+                                .iter()
+                                .map(|bd| BodyComplete {
+                                    body: bd.name.clone(),
+                                    before: complete_share(&block.recording, &bd.markers),
+                                    after: complete_share(&rec, &bd.markers),
+                                })
+                                .collect(),
+                            frames: rec.frames(),
+                            seconds: started.elapsed().as_secs_f64(),
+                        })
+                    })();
+                    let result = r.unwrap_or_else(|e| {
+                        events(BatchEvent::Failed(path.clone(), e.to_string()));
+                        BlockResult {
+                            subject,
+                            path: path.clone(),
+                            output: None,
+                            status: "failed".into(),
+                            error: Some(e.to_string()),
+                            complete: Vec::new(),
+                            frames: 0,
+                            seconds: started.elapsed().as_secs_f64(),
+                        }
+                    });
+                    let piece = work.join("apply").join(format!("{i:05}.json"));
+                    let _ = write_json(&piece, &result);
+                    result
+                })
+                .collect();
+            Ok(results)
+        }
+    }
+}
+
+/// Serialising the phases' different outputs through one helper.
+mod erased_json {
+    pub trait Json: Sync {
+        fn to_json(&self) -> serde_json::Result<Vec<u8>>;
+    }
+    impl<T: serde::Serialize + Sync> Json for T {
+        fn to_json(&self) -> serde_json::Result<Vec<u8>> {
+            serde_json::to_vec_pretty(self)
+        }
+    }
+}

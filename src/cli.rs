@@ -221,6 +221,15 @@ pub enum Command {
         /// Redo blocks that are finished too
         #[arg(long)]
         force: bool,
+        /// Run one phase of the study for a cluster (docs/slurm.md): map (per block), reduce (per study), apply (per block), report (gather the results); needs --work
+        #[arg(long, requires = "work")]
+        phase: Option<mocapfix::batch::Phase>,
+        /// The folder the phases exchange their files in
+        #[arg(long)]
+        work: Option<PathBuf>,
+        /// With map or apply: only this block (0-based, in study order; a job array's task id)
+        #[arg(long, requires = "phase")]
+        index: Option<usize>,
     },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
@@ -337,13 +346,17 @@ pub fn run(cli: Cli) -> Result<()> {
             report,
             no_backup,
             force,
+            phase,
+            work,
+            index,
         }) => {
             let output = match (in_place, output_dir) {
                 (_, Some(d)) => Output::Dir(d),
                 _ => Output::InPlace,
             };
+            let phase = phase.zip(work).map(|(p, w)| (p, w, index));
             batch(
-                &study, &load, &stages, jobs, output, report, !no_backup, force,
+                &study, &load, &stages, jobs, output, report, !no_backup, force, phase,
             )
         }
         Some(Command::Export {
@@ -485,8 +498,10 @@ fn batch(
     report_path: Option<PathBuf>,
     backup: bool,
     force: bool,
+    phase: Option<(mocapfix::batch::Phase, PathBuf, Option<usize>)>,
 ) -> Result<()> {
-    use mocapfix::batch::{BatchEvent, BatchOptions, discover, markdown, run_batch};
+    use mocapfix::batch::{BatchEvent, BatchOptions, BatchReport, Phase, discover, markdown};
+    use mocapfix::batch::{run_batch, run_phase};
     let study = discover(study_path)?;
     let opts = BatchOptions {
         model: load.model.as_deref().map(io::load_model).transpose()?,
@@ -541,7 +556,54 @@ fn batch(
             let _ = bars.println(format!("failed: {}: {e}", p.display()));
         }
     };
-    let report = run_batch(study_path, &study, &opts, &events)?;
+    let t0 = Instant::now();
+    let report = match phase {
+        None => run_batch(study_path, &study, &opts, &events)?,
+        Some((p, work, index)) => {
+            let blocks = run_phase(p, &study, &opts, &work, index, &events)?;
+            storing.finish_and_clear();
+            loading.finish_and_clear();
+            match (p, index) {
+                (Phase::Map, _) | (Phase::Reduce, _) | (Phase::Apply, Some(_)) => {
+                    let failed: Vec<String> = blocks
+                        .iter()
+                        .filter(|b| b.status == "failed")
+                        .map(|b| {
+                            format!(
+                                "{}: {}",
+                                b.path.display(),
+                                b.error.as_deref().unwrap_or("?")
+                            )
+                        })
+                        .collect();
+                    println!(
+                        "phase {p:?} done in {:.1} s; files in {}",
+                        t0.elapsed().as_secs_f64(),
+                        work.display()
+                    );
+                    if !failed.is_empty() {
+                        bail!("{} blocks failed:\n  {}", failed.len(), failed.join("\n  "));
+                    }
+                    return Ok(());
+                }
+                (Phase::Apply, None) | (Phase::Report, _) => BatchReport {
+                    study: study_path.to_owned(),
+                    model: opts
+                        .model
+                        .as_ref()
+                        .map_or("(the files' default)".into(), |m| m.name.clone()),
+                    stages: opts.stages.iter().map(|s| s.name().to_owned()).collect(),
+                    blocks,
+                    corrected_subjects: study.subjects.iter().map(|s| s.name.clone()).collect(),
+                    stage_report: serde_json::Value::Null,
+                    load_s: 0.0,
+                    stages_s: 0.0,
+                    store_s: 0.0,
+                    total_s: t0.elapsed().as_secs_f64(),
+                },
+            }
+        }
+    };
     storing.finish_and_clear();
     loading.finish_and_clear();
     let report_path = report_path.unwrap_or_else(|| match &output {

@@ -305,3 +305,97 @@ fn dead_markers_are_filled_between_blocks_and_across_subjects() {
         rec.frames()
     );
 }
+
+/// The cluster's way (docs/slurm.md), run locally: map per block as array tasks, reduce,
+/// apply per block, report. The stored files are byte for byte those of one `batch` run.
+#[test]
+fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = dir.path().join("study");
+    write_dead_block(&study.join("s1/b1.c3d"), 11, &[2, 21]);
+    write_dead_block(&study.join("s1/b2.c3d"), 12, &[21]);
+    write_dead_block(&study.join("s2/b1.c3d"), 21, &[8, 21]);
+    write_dead_block(&study.join("s2/b2.c3d"), 22, &[8, 21]);
+    let stages = "within,between,across,outlier,posture,pca";
+    let (one, phased, work) = (
+        dir.path().join("one"),
+        dir.path().join("phased"),
+        dir.path().join("work"),
+    );
+    let s = study.to_str().unwrap();
+    let r = batch(&[s, "--output-dir", one.to_str().unwrap(), "--stages", stages]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let phase = |p: &str, index: Option<usize>| {
+        let i = index.map(|i| i.to_string());
+        let mut args = vec![
+            s,
+            "--output-dir",
+            phased.to_str().unwrap(),
+            "--stages",
+            stages,
+            "--phase",
+            p,
+            "--work",
+            work.to_str().unwrap(),
+        ];
+        if let Some(i) = &i {
+            args.extend(["--index", i.as_str()]);
+        }
+        let r = batch(&args);
+        assert!(
+            r.status.success(),
+            "phase {p} {index:?}: {}",
+            String::from_utf8_lossy(&r.stderr)
+        );
+    };
+    // Reduce before every map task has run is refused, naming the missing block.
+    phase("map", Some(0));
+    let early = batch(&[
+        s,
+        "--output-dir",
+        phased.to_str().unwrap(),
+        "--stages",
+        stages,
+        "--phase",
+        "reduce",
+        "--work",
+        work.to_str().unwrap(),
+    ]);
+    assert!(!early.status.success());
+    assert!(
+        String::from_utf8_lossy(&early.stderr).contains("has not finished block 1"),
+        "{}",
+        String::from_utf8_lossy(&early.stderr)
+    );
+    for i in 1..4 {
+        phase("map", Some(i));
+    }
+    phase("reduce", None);
+    for i in 0..4 {
+        phase("apply", Some(i));
+    }
+    phase("report", None);
+    for f in ["s1/b1.c3d", "s1/b2.c3d", "s2/b1.c3d", "s2/b2.c3d"] {
+        assert_eq!(
+            std::fs::read(one.join(f)).unwrap(),
+            std::fs::read(phased.join(f)).unwrap(),
+            "{f} differs between one run and the phases"
+        );
+    }
+    let rep = report(&phased.join("batch-report.json"));
+    assert_eq!(rep.blocks.iter().filter(|b| b.status == "done").count(), 4);
+    // The learned stage does not run in phases and says so.
+    let r = batch(&[
+        s,
+        "--output-dir",
+        phased.to_str().unwrap(),
+        "--stages",
+        "all",
+        "--phase",
+        "map",
+        "--work",
+        work.to_str().unwrap(),
+    ]);
+    assert!(!r.status.success());
+    assert!(String::from_utf8_lossy(&r.stderr).contains("learned stage"));
+}

@@ -11,7 +11,7 @@ use crate::model::stats::median;
 use crate::model::{MarkerIndex, MarkerModel, Provenance, Recording, Stage};
 use nalgebra::Point3;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What one fill of a dead marker did.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -261,63 +261,198 @@ fn record(
     }
 }
 
+/// One rigid body in one block, as the stages over several blocks need it: the template of
+/// the markers alive in the block, which markers are dead in it, and each marker's measured
+/// share. A few numbers per marker: what a cluster's map phase hands to the reduce phase.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BodySummary {
+    pub body: String,
+    /// Empty (every marker None) when no block needed it (the in-memory stages skip bodies
+    /// dead nowhere).
+    pub template: Template,
+    pub dead: Vec<bool>,
+    pub measured_fraction: Vec<f64>,
+}
+
+/// Every rigid body of one block (model order).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BlockSummary {
+    pub bodies: Vec<BodySummary>,
+}
+
+/// Per rigid body of one subject: the markers dead in every one of its blocks, and the
+/// subject's template (its blocks' templates combined): what the across stage needs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SubjectSummary {
+    pub dead_everywhere: Vec<Vec<bool>>,
+    pub templates: Vec<Template>,
+}
+
+fn empty_template(k: usize) -> Template {
+    Template {
+        markers_in_body: vec![None; k],
+        spread_mm: vec![None; k],
+        frames_used: 0,
+    }
+}
+
+/// A block's summary with every body's template (the map phase).
+pub fn summarize_block(rec: &Recording, model: &MarkerModel) -> BlockSummary {
+    summarize_block_where(rec, model, &vec![true; model.rigid_bodies.len()])
+}
+
+/// A block's summary, templates only for the bodies `with_template` says.
+fn summarize_block_where(
+    rec: &Recording,
+    model: &MarkerModel,
+    with_template: &[bool],
+) -> BlockSummary {
+    let p = &model.params.rigid;
+    BlockSummary {
+        bodies: model
+            .rigid_bodies
+            .iter()
+            .zip(with_template)
+            .map(|(body, &t)| {
+                let ms = &body.markers;
+                BodySummary {
+                    body: body.name.clone(),
+                    template: if t {
+                        alive_template(rec, ms, p)
+                    } else {
+                        empty_template(ms.len())
+                    },
+                    dead: dead_in(rec, ms, p),
+                    measured_fraction: ms.iter().map(|&m| measured_fraction(rec, m)).collect(),
+                }
+            })
+            .collect(),
+    }
+}
+
+/// The bodies dead somewhere in `blocks` (only they need templates in memory).
+fn bodies_dead_somewhere(blocks: &[&Recording], model: &MarkerModel) -> Vec<bool> {
+    let p = &model.params.rigid;
+    model
+        .rigid_bodies
+        .iter()
+        .map(|b| {
+            blocks
+                .iter()
+                .any(|r| dead_in(r, &b.markers, p).iter().any(|&d| d))
+        })
+        .collect()
+}
+
+/// A subject's summary from its blocks' (the reduce phase, per subject).
+pub fn summarize_subject(blocks: &[BlockSummary]) -> SubjectSummary {
+    let n = blocks.first().map_or(0, |b| b.bodies.len());
+    SubjectSummary {
+        dead_everywhere: (0..n)
+            .map(|j| {
+                let k = blocks[0].bodies[j].dead.len();
+                (0..k)
+                    .map(|i| blocks.iter().all(|b| b.bodies[j].dead[i]))
+                    .collect()
+            })
+            .collect(),
+        templates: (0..n)
+            .map(|j| {
+                let ts: Vec<Template> = blocks
+                    .iter()
+                    .map(|b| b.bodies[j].template.clone())
+                    .collect();
+                combine(&ts)
+            })
+            .collect(),
+    }
+}
+
 /// Between the blocks of one subject: markers dead in a block take their template position
 /// from the subject's other blocks. Blocks must be in model order.
 pub fn correct_between(
     blocks: &[Recording],
     model: &MarkerModel,
 ) -> (Vec<Recording>, DeadMarkerReport) {
-    let p = &model.params.rigid;
-    let mut out = blocks.to_vec();
+    let refs: Vec<&Recording> = blocks.iter().collect();
+    let needed = bodies_dead_somewhere(&refs, model);
+    let summaries: Vec<BlockSummary> = blocks
+        .par_iter()
+        .map(|b| summarize_block_where(b, model, &needed))
+        .collect();
     let mut report = DeadMarkerReport {
         stage: Stage::RigidBetween.name().to_owned(),
         ..Default::default()
     };
-    for body in &model.rigid_bodies {
-        let ms = &body.markers;
-        let dead: Vec<Vec<bool>> = blocks.iter().map(|b| dead_in(b, ms, p)).collect();
-        if dead.iter().all(|d| d.iter().all(|x| !x)) {
+    let mut out = Vec::with_capacity(blocks.len());
+    for (bi, block) in blocks.iter().enumerate() {
+        let (rec, r) = correct_between_from(block, bi, &summaries, model);
+        report.fills.extend(r.fills);
+        report.complete.extend(r.complete);
+        out.push(rec);
+    }
+    (out, report)
+}
+
+/// The between stage for one block (`summaries[bi]` is its own, the others its subject's
+/// other blocks): the apply phase, or one step of [`correct_between`].
+pub fn correct_between_from(
+    block: &Recording,
+    bi: usize,
+    summaries: &[BlockSummary],
+    model: &MarkerModel,
+) -> (Recording, DeadMarkerReport) {
+    let p = &model.params.rigid;
+    let mut out = block.clone();
+    let mut report = DeadMarkerReport {
+        stage: Stage::RigidBetween.name().to_owned(),
+        ..Default::default()
+    };
+    for (j, body) in model.rigid_bodies.iter().enumerate() {
+        if summaries
+            .iter()
+            .all(|s| s.bodies[j].dead.iter().all(|d| !d))
+        {
             continue;
         }
-        let templates: Vec<Template> = blocks.iter().map(|b| alive_template(b, ms, p)).collect();
-        for (bi, block) in blocks.iter().enumerate() {
-            let before = complete_share(&out[bi], ms);
-            if dead[bi].iter().any(|&d| d) {
-                let fractions: Vec<f64> = ms.iter().map(|&m| measured_fraction(block, m)).collect();
-                let donors: Vec<(usize, &Template)> = templates
-                    .iter()
-                    .enumerate()
-                    .filter(|(j, _)| *j != bi)
-                    .collect();
-                let fill = fill_dead(
-                    &mut out[bi],
-                    ms,
-                    &templates[bi],
-                    &dead[bi],
-                    &donors,
-                    p,
-                    false,
-                    Stage::RigidBetween,
-                );
-                record(
-                    &mut report,
-                    model,
-                    ms,
-                    &body.name,
-                    &dead[bi],
-                    &fractions,
-                    &fill,
-                    bi,
-                    None,
-                );
-            }
-            report.complete.push(BlockBodyShare {
-                block: bi,
-                body: body.name.clone(),
-                complete_before: before,
-                complete_after: complete_share(&out[bi], ms),
-            });
+        let ms = &body.markers;
+        let own = &summaries[bi].bodies[j];
+        let before = complete_share(&out, ms);
+        if own.dead.iter().any(|&d| d) {
+            let donors: Vec<(usize, &Template)> = summaries
+                .iter()
+                .enumerate()
+                .filter(|(o, _)| *o != bi)
+                .map(|(o, s)| (o, &s.bodies[j].template))
+                .collect();
+            let fill = fill_dead(
+                &mut out,
+                ms,
+                &own.template,
+                &own.dead,
+                &donors,
+                p,
+                false,
+                Stage::RigidBetween,
+            );
+            record(
+                &mut report,
+                model,
+                ms,
+                &body.name,
+                &own.dead,
+                &own.measured_fraction,
+                &fill,
+                bi,
+                None,
+            );
         }
+        report.complete.push(BlockBodyShare {
+            block: bi,
+            body: body.name.clone(),
+            complete_before: before,
+            complete_after: complete_share(&out, ms),
+        });
     }
     (out, report)
 }
@@ -328,79 +463,96 @@ pub fn correct_across(
     subjects: &[Vec<Recording>],
     model: &MarkerModel,
 ) -> (Vec<Vec<Recording>>, DeadMarkerReport) {
-    let p = &model.params.rigid;
-    let mut out = subjects.to_vec();
+    let all: Vec<&Recording> = subjects.iter().flatten().collect();
+    let needed = bodies_dead_somewhere(&all, model);
     let mut report = DeadMarkerReport {
         stage: Stage::RigidAcross.name().to_owned(),
         ..Default::default()
     };
-    for body in &model.rigid_bodies {
-        let ms = &body.markers;
-        let k = ms.len();
-        // Per subject: dead in every block, and a subject template (its blocks' templates
-        // aligned onto the first and combined by per-marker median).
-        let dead: Vec<Vec<bool>> = subjects
-            .iter()
-            .map(|blocks| {
-                let per: Vec<Vec<bool>> = blocks.iter().map(|b| dead_in(b, ms, p)).collect();
-                (0..k)
-                    .map(|i| !per.is_empty() && per.iter().all(|d| d[i]))
-                    .collect()
-            })
-            .collect();
-        if dead.iter().all(|d| d.iter().all(|x| !x)) {
+    if needed.iter().all(|n| !n) {
+        return (subjects.to_vec(), report);
+    }
+    let blocks: Vec<Vec<BlockSummary>> = subjects
+        .iter()
+        .map(|bs| {
+            bs.par_iter()
+                .map(|b| summarize_block_where(b, model, &needed))
+                .collect()
+        })
+        .collect();
+    let subject_summaries: Vec<SubjectSummary> =
+        blocks.iter().map(|b| summarize_subject(b)).collect();
+    let mut out = Vec::with_capacity(subjects.len());
+    for (si, recs) in subjects.iter().enumerate() {
+        let mut o = Vec::with_capacity(recs.len());
+        for (bi, rec) in recs.iter().enumerate() {
+            let (r, rep) =
+                correct_across_from(rec, si, bi, &blocks[si][bi], &subject_summaries, model);
+            report.fills.extend(rep.fills);
+            report.complete.extend(rep.complete);
+            o.push(r);
+        }
+        out.push(o);
+    }
+    (out, report)
+}
+
+/// The across stage for block `bi` of subject `si` (`own` its summary, `subjects` every
+/// subject's): the apply phase, or one step of [`correct_across`].
+pub fn correct_across_from(
+    block: &Recording,
+    si: usize,
+    bi: usize,
+    own: &BlockSummary,
+    subjects: &[SubjectSummary],
+    model: &MarkerModel,
+) -> (Recording, DeadMarkerReport) {
+    let p = &model.params.rigid;
+    let mut out = block.clone();
+    let mut report = DeadMarkerReport {
+        stage: Stage::RigidAcross.name().to_owned(),
+        ..Default::default()
+    };
+    for (j, body) in model.rigid_bodies.iter().enumerate() {
+        let dead = &subjects[si].dead_everywhere[j];
+        if !dead.iter().any(|&d| d) {
             continue;
         }
-        let subject_templates: Vec<Template> = subjects
+        let ms = &body.markers;
+        let donors: Vec<(usize, &Template)> = subjects
             .iter()
-            .map(|blocks| {
-                let ts: Vec<Template> = blocks.iter().map(|b| alive_template(b, ms, p)).collect();
-                combine(&ts)
-            })
+            .enumerate()
+            .filter(|(o, _)| *o != si)
+            .map(|(o, s)| (o, &s.templates[j]))
             .collect();
-        for (si, blocks) in subjects.iter().enumerate() {
-            if !dead[si].iter().any(|&d| d) {
-                continue;
-            }
-            let donors: Vec<(usize, &Template)> = subject_templates
-                .iter()
-                .enumerate()
-                .filter(|(j, _)| *j != si)
-                .collect();
-            for (bi, block) in blocks.iter().enumerate() {
-                let before = complete_share(&out[si][bi], ms);
-                let fractions: Vec<f64> = ms.iter().map(|&m| measured_fraction(block, m)).collect();
-                // This block's own template for the alive markers.
-                let own = alive_template(block, ms, p);
-                let fill = fill_dead(
-                    &mut out[si][bi],
-                    ms,
-                    &own,
-                    &dead[si],
-                    &donors,
-                    p,
-                    true,
-                    Stage::RigidAcross,
-                );
-                record(
-                    &mut report,
-                    model,
-                    ms,
-                    &body.name,
-                    &dead[si],
-                    &fractions,
-                    &fill,
-                    si,
-                    Some(bi),
-                );
-                report.complete.push(BlockBodyShare {
-                    block: si,
-                    body: format!("{} (block {})", body.name, bi),
-                    complete_before: before,
-                    complete_after: complete_share(&out[si][bi], ms),
-                });
-            }
-        }
+        let before = complete_share(&out, ms);
+        let fill = fill_dead(
+            &mut out,
+            ms,
+            &own.bodies[j].template,
+            dead,
+            &donors,
+            p,
+            true,
+            Stage::RigidAcross,
+        );
+        record(
+            &mut report,
+            model,
+            ms,
+            &body.name,
+            dead,
+            &own.bodies[j].measured_fraction,
+            &fill,
+            si,
+            Some(bi),
+        );
+        report.complete.push(BlockBodyShare {
+            block: si,
+            body: format!("{} (block {})", body.name, bi),
+            complete_before: before,
+            complete_after: complete_share(&out, ms),
+        });
     }
     (out, report)
 }

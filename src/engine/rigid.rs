@@ -138,7 +138,7 @@ pub fn fit_similarity(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<Sim
 
 /// A rigid body's template: each marker's position in body coordinates (None for a marker
 /// never seen together with enough others), and its spread.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Template {
     pub markers_in_body: Vec<Option<Point3<f64>>>,
     /// Median distance, per marker, between the template and the aligned observations (mm):
