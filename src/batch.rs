@@ -558,7 +558,8 @@ pub fn recording_hash(rec: &Recording) -> String {
 }
 
 /// The readable summary: per subject and block, per body, complete frames before and after.
-pub fn markdown(report: &BatchReport) -> String {
+/// `chart`: the file name of the SVG chart beside it, to show at the top.
+pub fn markdown(report: &BatchReport, chart: Option<&str>) -> String {
     let mut out = String::new();
     let mut w = |s: String| {
         out.push_str(&s);
@@ -589,6 +590,12 @@ pub fn markdown(report: &BatchReport) -> String {
         .find(|b| !b.complete.is_empty())
         .map(|b| b.complete.iter().map(|c| c.body.clone()).collect())
         .unwrap_or_default();
+    if let Some(chart) = chart {
+        w(String::new());
+        w(format!(
+            "![complete frames per subject and body, before and after]({chart})"
+        ));
+    }
     w(String::new());
     w("## Complete frames per body, before -> after (%)".into());
     w(String::new());
@@ -984,4 +991,103 @@ mod erased_json {
             serde_json::to_vec_pretty(self)
         }
     }
+}
+
+/// Per subject and rigid body, the mean complete-frame share over its blocks, before and
+/// after (0..1), with the body names: what the report's tables and chart show.
+pub fn subject_means(report: &BatchReport) -> (Vec<String>, Vec<(String, Vec<(f64, f64)>)>) {
+    let bodies: Vec<String> = report
+        .blocks
+        .iter()
+        .find(|b| !b.complete.is_empty())
+        .map(|b| b.complete.iter().map(|c| c.body.clone()).collect())
+        .unwrap_or_default();
+    let mut subjects: Vec<String> = Vec::new();
+    for b in &report.blocks {
+        if !subjects.contains(&b.subject) {
+            subjects.push(b.subject.clone());
+        }
+    }
+    let rows = subjects
+        .into_iter()
+        .map(|s| {
+            let means = bodies
+                .iter()
+                .map(|name| {
+                    let v: Vec<(f64, f64)> = report
+                        .blocks
+                        .iter()
+                        .filter(|b| b.subject == s)
+                        .flat_map(|b| b.complete.iter().filter(|c| &c.body == name))
+                        .map(|c| (c.before, c.after))
+                        .collect();
+                    let n = v.len().max(1) as f64;
+                    (
+                        v.iter().map(|x| x.0).sum::<f64>() / n,
+                        v.iter().map(|x| x.1).sum::<f64>() / n,
+                    )
+                })
+                .collect();
+            (s, means)
+        })
+        .collect();
+    (bodies, rows)
+}
+
+/// A bar chart (SVG) of each subject's complete frames per body, before (pale) and after
+/// (full colour): the picture a reader of the report looks at first. Hand-written SVG: a
+/// few rectangles and labels need no plotting library.
+pub fn svg_chart(report: &BatchReport) -> String {
+    let (bodies, rows) = subject_means(report);
+    let colours = crate::render::scene::BODY_COLOURS;
+    let (bar, gap, top, left, plot_h) = (9.0, 18.0, 40.0, 50.0, 200.0);
+    let group_w = bodies.len() as f64 * 2.0 * bar + gap;
+    let width = (left + rows.len().max(1) as f64 * group_w + 20.0).max(660.0);
+    let height = top + plot_h + 60.0;
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{width:.0}\" height=\"{height:.0}\" font-family=\"sans-serif\" font-size=\"11\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{left}\" y=\"18\" font-size=\"13\">Complete frames per body and subject (mean over blocks): pale before, full after</text>\n"
+    );
+    for pct in [0, 25, 50, 75, 100] {
+        let y = top + plot_h * (1.0 - pct as f64 / 100.0);
+        s += &format!(
+            "<line x1=\"{left}\" x2=\"{:.0}\" y1=\"{y:.1}\" y2=\"{y:.1}\" stroke=\"#ddd\"/><text x=\"{:.0}\" y=\"{:.1}\" text-anchor=\"end\">{pct} %</text>\n",
+            width - 10.0,
+            left - 6.0,
+            y + 4.0
+        );
+    }
+    for (g, (subject, means)) in rows.iter().enumerate() {
+        let x0 = left + g as f64 * group_w + gap / 2.0;
+        for (j, (before, after)) in means.iter().enumerate() {
+            let [r, gg, b] = colours[j % colours.len()];
+            for (k, (v, opacity)) in [(*before, 0.35), (*after, 1.0)].into_iter().enumerate() {
+                let h = plot_h * v.clamp(0.0, 1.0);
+                s += &format!(
+                    "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{bar}\" height=\"{h:.1}\" fill=\"rgb({r},{gg},{b})\" fill-opacity=\"{opacity}\"><title>{subject} {}: {} {:.1} %</title></rect>\n",
+                    x0 + (2 * j + k) as f64 * bar,
+                    top + plot_h - h,
+                    bodies[j],
+                    if k == 0 { "before" } else { "after" },
+                    v * 100.0
+                );
+            }
+        }
+        s += &format!(
+            "<text x=\"{:.1}\" y=\"{:.0}\" text-anchor=\"middle\">{subject}</text>\n",
+            x0 + bodies.len() as f64 * bar,
+            top + plot_h + 16.0
+        );
+    }
+    for (j, name) in bodies.iter().enumerate() {
+        let [r, g, b] = colours[j % colours.len()];
+        let x = left + j as f64 * 90.0;
+        let y = top + plot_h + 36.0;
+        s += &format!(
+            "<rect x=\"{x:.0}\" y=\"{:.0}\" width=\"10\" height=\"10\" fill=\"rgb({r},{g},{b})\"/><text x=\"{:.0}\" y=\"{y:.0}\">{name}</text>\n",
+            y - 9.0,
+            x + 14.0
+        );
+    }
+    s += "</svg>\n";
+    s
 }

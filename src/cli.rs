@@ -616,7 +616,13 @@ fn batch(
     }
     let json = serde_json::to_vec_pretty(&report)?;
     io::atomic::write_atomic(&report_path, false, |w| w.write_all(&json))?;
-    let md = markdown(&report);
+    let svg_path = report_path.with_extension("svg");
+    let svg = mocapfix::batch::svg_chart(&report);
+    io::atomic::write_atomic(&svg_path, false, |w| w.write_all(svg.as_bytes()))?;
+    let chart = svg_path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned());
+    let md = markdown(&report, chart.as_deref());
     let md_path = report_path.with_extension("md");
     io::atomic::write_atomic(&md_path, false, |w| w.write_all(md.as_bytes()))?;
     let count = |s: &str| report.blocks.iter().filter(|b| b.status == s).count();

@@ -101,6 +101,14 @@ fn a_study_is_corrected_reported_and_skipped_when_rerun_unless_its_data_changed(
     let md = std::fs::read_to_string(out.join("batch-report.md")).unwrap();
     assert!(md.contains("| sub1 | block1.c3d | done |"), "{md}");
     assert!(md.contains("Per subject"), "{md}");
+    assert!(md.contains("](batch-report.svg)"), "{md}");
+    // The chart: a background, two bars per subject and body, a legend swatch per body.
+    let svg = std::fs::read_to_string(out.join("batch-report.svg")).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.contains(">sub2</text>"),
+        "{svg}"
+    );
+    assert_eq!(svg.matches("<rect").count(), 1 + 2 * 5 * 2 + 5);
     let stored = std::fs::read(out.join("sub2/block2.c3d")).unwrap();
 
     // Rerun: nothing to do, outputs untouched.
