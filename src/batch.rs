@@ -993,9 +993,12 @@ mod erased_json {
     }
 }
 
+/// A subject's name and, per rigid body, its mean complete-frame share (before, after).
+pub type SubjectMeans = (String, Vec<(f64, f64)>);
+
 /// Per subject and rigid body, the mean complete-frame share over its blocks, before and
 /// after (0..1), with the body names: what the report's tables and chart show.
-pub fn subject_means(report: &BatchReport) -> (Vec<String>, Vec<(String, Vec<(f64, f64)>)>) {
+pub fn subject_means(report: &BatchReport) -> (Vec<String>, Vec<SubjectMeans>) {
     let bodies: Vec<String> = report
         .blocks
         .iter()
