@@ -185,6 +185,50 @@ pub struct BatchReport {
     pub total_s: f64,
 }
 
+impl BlockResult {
+    /// A block stored at `output`: its bodies' complete shares before and after.
+    fn done(
+        subject: String,
+        path: PathBuf,
+        output: PathBuf,
+        model: &MarkerModel,
+        (before, after): (&Recording, &Recording),
+        started: Instant,
+    ) -> BlockResult {
+        BlockResult {
+            subject,
+            path,
+            output: Some(output),
+            status: "done".into(),
+            error: None,
+            complete: model
+                .rigid_bodies
+                .iter()
+                .map(|b| BodyComplete {
+                    body: b.name.clone(),
+                    before: complete_share(before, &b.markers),
+                    after: complete_share(after, &b.markers),
+                })
+                .collect(),
+            frames: after.frames(),
+            seconds: started.elapsed().as_secs_f64(),
+        }
+    }
+
+    fn failed(subject: String, path: PathBuf, error: String, started: Instant) -> BlockResult {
+        BlockResult {
+            subject,
+            path,
+            output: None,
+            status: "failed".into(),
+            error: Some(error),
+            complete: Vec::new(),
+            frames: 0,
+            seconds: started.elapsed().as_secs_f64(),
+        }
+    }
+}
+
 impl BatchReport {
     pub fn failed(&self) -> impl Iterator<Item = &BlockResult> {
         self.blocks.iter().filter(|b| b.status == "failed")
@@ -447,24 +491,14 @@ fn run_in_pool(
                     let (written, _) =
                         pipeline::store_block(block, corrected, &output, &info, opts.backup)
                             .map_err(|e| e.to_string())?;
-                    let result = BlockResult {
-                        subject: subject.clone(),
-                        path: path.clone(),
-                        output: Some(written.clone()),
-                        status: "done".into(),
-                        error: None,
-                        complete: model
-                            .rigid_bodies
-                            .iter()
-                            .map(|b| BodyComplete {
-                                body: b.name.clone(),
-                                before: complete_share(&block.recording, &b.markers),
-                                after: complete_share(corrected, &b.markers),
-                            })
-                            .collect(),
-                        frames: corrected.frames(),
-                        seconds: started.elapsed().as_secs_f64(),
-                    };
+                    let result = BlockResult::done(
+                        subject.clone(),
+                        path.clone(),
+                        written.clone(),
+                        &model,
+                        (&block.recording, corrected),
+                        started,
+                    );
                     let state = DoneState {
                         key: keys[i].clone(),
                         output: written,
@@ -486,16 +520,7 @@ fn run_in_pool(
                     }
                     Err(e) => {
                         events(BatchEvent::Failed(path.clone(), e.clone()));
-                        BlockResult {
-                            subject,
-                            path: path.clone(),
-                            output: None,
-                            status: "failed".into(),
-                            error: Some(e),
-                            complete: Vec::new(),
-                            frames: 0,
-                            seconds: started.elapsed().as_secs_f64(),
-                        }
+                        BlockResult::failed(subject, path.clone(), e, started)
                     }
                 }
             };
@@ -939,37 +964,18 @@ pub fn run_phase(
                         let (written, _) =
                             pipeline::store_block(&mut block, &rec, &output, &info, opts.backup)?;
                         events(BatchEvent::Stored(written.clone()));
-                        Ok(BlockResult {
-                            subject: subject.clone(),
-                            path: path.clone(),
-                            output: Some(written),
-                            status: "done".into(),
-                            error: None,
-                            complete: model
-                                .rigid_bodies
-                                .iter()
-                                .map(|bd| BodyComplete {
-                                    body: bd.name.clone(),
-                                    before: complete_share(&block.recording, &bd.markers),
-                                    after: complete_share(&rec, &bd.markers),
-                                })
-                                .collect(),
-                            frames: rec.frames(),
-                            seconds: started.elapsed().as_secs_f64(),
-                        })
+                        Ok(BlockResult::done(
+                            subject.clone(),
+                            path.clone(),
+                            written,
+                            &model,
+                            (&block.recording, &rec),
+                            started,
+                        ))
                     })();
                     let result = r.unwrap_or_else(|e| {
                         events(BatchEvent::Failed(path.clone(), e.to_string()));
-                        BlockResult {
-                            subject,
-                            path: path.clone(),
-                            output: None,
-                            status: "failed".into(),
-                            error: Some(e.to_string()),
-                            complete: Vec::new(),
-                            frames: 0,
-                            seconds: started.elapsed().as_secs_f64(),
-                        }
+                        BlockResult::failed(subject, path.clone(), e.to_string(), started)
                     });
                     let piece = work.join("apply").join(format!("{i:05}.json"));
                     let _ = write_json(&piece, &result);
