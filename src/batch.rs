@@ -654,30 +654,13 @@ pub fn markdown(report: &BatchReport, chart: Option<&str>) -> String {
     w(String::new());
     w(format!("| subject | {} |", bodies.join(" | ")));
     w(format!("|---|{}", "---|".repeat(bodies.len())));
-    let mut subjects: Vec<&str> = report.blocks.iter().map(|b| b.subject.as_str()).collect();
-    subjects.dedup();
-    for s in subjects {
-        let blocks: Vec<&BlockResult> = report
-            .blocks
+    for (s, means) in subject_means(report).1 {
+        let cells: Vec<String> = means
             .iter()
-            .filter(|b| b.subject == s && !b.complete.is_empty())
-            .collect();
-        let cells: Vec<String> = bodies
-            .iter()
-            .map(|name| {
-                let (mut a, mut b, mut n) = (0.0, 0.0, 0.0);
-                for blk in &blocks {
-                    if let Some(c) = blk.complete.iter().find(|c| &c.body == name) {
-                        a += c.before;
-                        b += c.after;
-                        n += 1.0;
-                    }
-                }
-                if n > 0.0 {
-                    format!("{:.1} -> {:.1}", a / n * 100.0, b / n * 100.0)
-                } else {
-                    String::new()
-                }
+            .map(|m| {
+                m.map_or(String::new(), |(a, b)| {
+                    format!("{:.1} -> {:.1}", a * 100.0, b * 100.0)
+                })
             })
             .collect();
         w(format!("| {s} | {} |", cells.join(" | ")));
@@ -999,8 +982,9 @@ mod erased_json {
     }
 }
 
-/// A subject's name and, per rigid body, its mean complete-frame share (before, after).
-pub type SubjectMeans = (String, Vec<(f64, f64)>);
+/// A subject's name and, per rigid body, its mean complete-frame share (before, after);
+/// None where none of its blocks has one (they all failed).
+pub type SubjectMeans = (String, Vec<Option<(f64, f64)>>);
 
 /// Per subject and rigid body, the mean complete-frame share over its blocks, before and
 /// after (0..1), with the body names: what the report's tables and chart show.
@@ -1030,11 +1014,13 @@ pub fn subject_means(report: &BatchReport) -> (Vec<String>, Vec<SubjectMeans>) {
                         .flat_map(|b| b.complete.iter().filter(|c| &c.body == name))
                         .map(|c| (c.before, c.after))
                         .collect();
-                    let n = v.len().max(1) as f64;
-                    (
-                        v.iter().map(|x| x.0).sum::<f64>() / n,
-                        v.iter().map(|x| x.1).sum::<f64>() / n,
-                    )
+                    let n = v.len() as f64;
+                    (!v.is_empty()).then(|| {
+                        (
+                            v.iter().map(|x| x.0).sum::<f64>() / n,
+                            v.iter().map(|x| x.1).sum::<f64>() / n,
+                        )
+                    })
                 })
                 .collect();
             (s, means)
@@ -1067,9 +1053,9 @@ pub fn svg_chart(report: &BatchReport) -> String {
     }
     for (g, (subject, means)) in rows.iter().enumerate() {
         let x0 = left + g as f64 * group_w + gap / 2.0;
-        for (j, (before, after)) in means.iter().enumerate() {
+        for (j, (before, after)) in means.iter().map(|m| m.unwrap_or((0.0, 0.0))).enumerate() {
             let [r, gg, b] = colours[j % colours.len()];
-            for (k, (v, opacity)) in [(*before, 0.35), (*after, 1.0)].into_iter().enumerate() {
+            for (k, (v, opacity)) in [(before, 0.35), (after, 1.0)].into_iter().enumerate() {
                 let h = plot_h * v.clamp(0.0, 1.0);
                 s += &format!(
                     "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{bar}\" height=\"{h:.1}\" fill=\"rgb({r},{gg},{b})\" fill-opacity=\"{opacity}\"><title>{subject} {}: {} {:.1} %</title></rect>\n",
