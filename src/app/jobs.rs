@@ -4,8 +4,38 @@
 //! at its next check (between stages) and its result is thrown away.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicUsize, Ordering};
 use std::sync::mpsc;
+
+/// Worker threads still running, cancelled ones included (the UI lets go of a cancelled job
+/// at once, but its thread winds down on its own, and one holding a graphics device must not
+/// be cut off by the process ending).
+static LIVE_WORKERS: AtomicUsize = AtomicUsize::new(0);
+
+/// Counts a worker as live until it is dropped (also when the work panics).
+struct Live;
+
+impl Drop for Live {
+    fn drop(&mut self) {
+        LIVE_WORKERS.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+pub fn live_workers() -> usize {
+    LIVE_WORKERS.load(Ordering::SeqCst)
+}
+
+/// Waits until no worker runs, at most `timeout`; returns whether they all ended.
+pub fn wait_for_workers(timeout: std::time::Duration) -> bool {
+    let t = std::time::Instant::now();
+    while live_workers() > 0 {
+        if t.elapsed() > timeout {
+            return false;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    true
+}
 
 /// Shared between the UI and a worker.
 #[derive(Clone, Default)]
@@ -64,7 +94,9 @@ impl<T: Send + 'static> Job<T> {
         let (tx, rx) = mpsc::channel();
         let progress = Progress::default();
         let p = progress.clone();
+        LIVE_WORKERS.fetch_add(1, Ordering::SeqCst);
         std::thread::spawn(move || {
+            let _live = Live;
             let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(&p)))
                 .unwrap_or_else(|_| Err("the job stopped on an internal error".into()));
             let _ = tx.send(result);

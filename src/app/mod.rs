@@ -256,6 +256,21 @@ impl MocapApp {
         (self.movie.from_s, self.movie.to_s, self.movie.size_px) = (from_s, to_s, size_px);
     }
 
+    /// Worker threads still running, cancelled ones included (tests wait for them).
+    pub fn background_workers(&self) -> usize {
+        jobs::live_workers()
+    }
+
+    /// Marks the running job cancelled (its worker stops at its next check).
+    fn cancel_work(&mut self) {
+        match &self.work {
+            Some(Work::Load(j)) => j.progress.cancel(),
+            Some(Work::Stages(j)) => j.progress.cancel(),
+            Some(Work::Movie(j)) => j.progress.cancel(),
+            None => {}
+        }
+    }
+
     /// Queues a command as a click would (tests drive the app this way too).
     pub fn push(&mut self, cmd: Command) {
         self.commands.push(cmd);
@@ -1312,6 +1327,14 @@ impl eframe::App for MocapApp {
         if let Some((_, _, ui_s)) = &mut self.frame_stats {
             *ui_s += ui_start.elapsed().as_secs_f64();
         }
+    }
+
+    /// Closing the window cancels the running job and waits (a few seconds at most) for the
+    /// workers to stop: an export holds a graphics device that must be released before the
+    /// process ends.
+    fn on_exit(&mut self) {
+        self.cancel_work();
+        jobs::wait_for_workers(std::time::Duration::from_secs(10));
     }
 
     /// The panels' colour: the panels draw no fill of their own.
