@@ -37,7 +37,7 @@ fn missing_or_bad_share(rec: &mocapfix::model::Recording, model: &MarkerModel) -
         if valid == 0 {
             continue;
         }
-        let (bad, _) = classify(rec, nr, pp.z_bad, pp.good_percentile);
+        let (bad, _) = classify(rec, nr, &model.params.distance, pp);
         todo += rec.frames() - valid + bad.iter().filter(|b| **b).count();
         total += rec.frames();
     }

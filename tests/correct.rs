@@ -270,7 +270,7 @@ fn the_pipeline_scenario_scores_the_whole_correction() {
         all["filled"].as_u64().unwrap() > within["filled"].as_u64().unwrap(),
         "{all}"
     );
-    assert_eq!(all["stages"].as_array().unwrap().len(), 7);
+    assert_eq!(all["stages"].as_array().unwrap().len(), 9);
     // No mask: a one-line error naming the option.
     let out = mocapfix()
         .args(["validate", "--scenario", "pipeline"])
@@ -341,11 +341,24 @@ fn non_rigid_stages_fill_the_knee_and_arm_and_the_learned_stage_the_dead_knee() 
     }
     // The output file has the left knee (28) almost everywhere, and the dead right knee (22)
     // from the learned stage, mirrored from the left leg.
-    assert!(measured_share(&out.join("d.c3d"), 27) > 0.95);
-    assert!(measured_share(&out.join("d.c3d"), 21) > 0.95);
+    let (left, right) = (
+        measured_share(&out.join("d.c3d"), 27),
+        measured_share(&out.join("d.c3d"), 21),
+    );
+    // The right knee is learned from the right foot, wherever the foot is there: the demo
+    // hides a whole foot for seconds now and then, which the body stage leaves missing (it
+    // refuses estimates it cannot trust).
+    let foot = (22..26)
+        .map(|m| measured_share(&out.join("d.c3d"), m))
+        .fold(1.0f64, f64::min);
+    assert!(
+        left > 0.95 && right > 0.8 && right >= foot - 0.02,
+        "left {left}, right {right}, right foot {foot}"
+    );
     let learned = &r["learned"][0][0];
     assert_eq!(learned["map"], "left leg to right leg");
-    assert!(learned["filled"].as_u64().unwrap() > 14_000, "{learned}");
+    // All but where the right foot is hidden for seconds (see above).
+    assert!(learned["filled"].as_u64().unwrap() > 12_000, "{learned}");
     assert!(learned["offset_mm"].is_null());
 }
 
@@ -425,7 +438,11 @@ fn a_subject_whose_knee_is_dead_everywhere_can_learn_it_from_other_subjects() {
         l[0]["map"].as_str().unwrap().contains("other people"),
         "{l:?}"
     );
-    assert!(l[0]["filled"].as_u64().unwrap() > 2 * 9000, "{l:?}");
+    // Both blocks' knee, but where the demo hides the whole right foot for seconds.
+    assert!(
+        l[0]["filled"].as_u64().unwrap() > 2 * 9000 * 95 / 100,
+        "{l:?}"
+    );
     for b in ["b1", "b2"] {
         let truth = s2.join(format!("{b}.truth.c3d"));
         let (n, med) = median_error_of_fills(
@@ -435,7 +452,10 @@ fn a_subject_whose_knee_is_dead_everywhere_can_learn_it_from_other_subjects() {
             21,
         );
         eprintln!("{b}: {n} fills, median {med:.1} mm");
-        assert!(n > 9000, "{b}: {n} fills");
+        assert!(
+            n > 8000,
+            "{b}: {n} fills (of 9000 frames, the right foot hidden in some)"
+        );
         assert!(med < 40.0, "{b}: median {med:.1} mm from other people");
     }
 }

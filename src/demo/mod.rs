@@ -88,6 +88,8 @@ pub struct DemoEvents {
     pub jumps: Vec<JumpEvent>,
     /// What the person did: `("stop" | "reach", 0-based frame)`.
     pub behaviour: Vec<(String, usize)>,
+    /// Share of the frames with the right arm more than half out.
+    pub reach_fraction: f64,
 }
 
 pub struct Demo {
@@ -126,27 +128,40 @@ fn cell_centre(c: (i32, i32)) -> (f64, f64) {
     )
 }
 
-/// A slowly wandering value (Ornstein-Uhlenbeck), for head turns and soft tissue.
+/// A slowly wandering value, for head turns and soft tissue: an Ornstein-Uhlenbeck process
+/// smoothed by two first-order low-passes (time constant `SMOOTH_S`), so that it has no
+/// frame-to-frame jitter (a bare OU process is rough at every scale: a head turned by one
+/// jumped about a millimetre from frame to frame, which no real body does and which hid
+/// LED jumps among the truth's own steps).
 struct Wander {
-    value: f64,
+    raw: f64,
+    smooth: [f64; 2],
     decay: f64,
     noise: f64,
+    alpha: f64,
 }
+
+/// Time constant of the wander's smoothing, s.
+const SMOOTH_S: f64 = 0.08;
 
 impl Wander {
     fn new(sd: f64, tau_s: f64, dt: f64) -> Self {
         let decay = (-dt / tau_s).exp();
         Wander {
-            value: 0.0,
+            raw: 0.0,
+            smooth: [0.0; 2],
             decay,
             noise: sd * (1.0 - decay * decay).sqrt(),
+            alpha: 1.0 - (-dt / SMOOTH_S).exp(),
         }
     }
 
     fn step(&mut self, rng: &mut impl Rng) -> f64 {
         let n: f64 = rng.sample(rand_distr::StandardNormal);
-        self.value = self.value * self.decay + self.noise * n;
-        self.value
+        self.raw = self.raw * self.decay + self.noise * n;
+        self.smooth[0] += self.alpha * (self.raw - self.smooth[0]);
+        self.smooth[1] += self.alpha * (self.smooth[0] - self.smooth[1]);
+        self.smooth[1]
     }
 }
 
@@ -161,7 +176,9 @@ struct Walker {
     target: (i32, i32),
     stop_left_s: f64,
     reach_at_s: Option<(f64, f64)>,
+    /// How far the arm is out (0..1), smoothed; `reach_lag` is the first smoothing stage.
     reach: f64,
+    reach_lag: f64,
     reach_dir: f64,
     reach_elapsed_s: f64,
 }
@@ -180,6 +197,7 @@ impl Walker {
             stop_left_s: 1.0,
             reach_at_s: None,
             reach: 0.0,
+            reach_lag: 0.0,
             reach_dir: 0.0,
             reach_elapsed_s: 0.0,
         };
@@ -208,28 +226,25 @@ impl Walker {
     }
 
     fn step(&mut self, dt: f64, rng: &mut impl Rng) {
+        // Reaching: the arm goes out and comes back smoothly (two low-passes of a 0/1 goal),
+        // while stopped (a short reach) or while walking slowly (feeling the way, seconds).
+        if let Some((delay, hold)) = self.reach_at_s {
+            self.reach_elapsed_s += dt;
+            if self.reach_elapsed_s > delay + hold {
+                self.reach_at_s = None;
+            }
+        }
+        let goal = match self.reach_at_s {
+            Some((delay, _)) if self.reach_elapsed_s >= delay => 1.0,
+            _ => 0.0,
+        };
+        let a = 1.0 - (-dt / REACH_SMOOTH_S).exp();
+        self.reach_lag += a * (goal - self.reach_lag);
+        self.reach += a * (self.reach_lag - self.reach);
         if self.stop_left_s > 0.0 {
             self.stop_left_s -= dt;
             self.speed = (self.speed - 1500.0 * dt).max(0.0);
-            if let Some((start, hold)) = self.reach_at_s {
-                self.reach_elapsed_s += dt;
-                let t = self.reach_elapsed_s - start;
-                let ramp = 0.6;
-                self.reach = if t < 0.0 {
-                    0.0
-                } else if t < ramp {
-                    0.5 - 0.5 * (PI * t / ramp).cos()
-                } else if t < ramp + hold {
-                    1.0
-                } else if t < 2.0 * ramp + hold {
-                    0.5 + 0.5 * (PI * (t - ramp - hold) / ramp).cos()
-                } else {
-                    0.0
-                };
-            }
         } else {
-            self.reach = 0.0;
-            self.reach_at_s = None;
             let goal = cell_centre(self.target);
             let (dx, dy) = (goal.0 - self.pos.0, goal.1 - self.pos.1);
             let dist = dx.hypot(dy);
@@ -239,12 +254,17 @@ impl Walker {
                 self.target = self.next_cell(rng);
                 if rng.random_bool(0.3) {
                     self.stop_left_s = rng.random_range(1.5..4.0);
-                    if rng.random_bool(0.6) {
+                    if self.reach_at_s.is_none() && rng.random_bool(0.6) {
                         let hold = rng.random_range(0.4..1.2);
                         self.reach_at_s = Some((rng.random_range(0.1..0.3), hold));
                         self.reach_elapsed_s = 0.0;
                         self.reach_dir = rng.random_range(-0.6..0.3);
                     }
+                } else if self.reach_at_s.is_none() && rng.random_bool(0.1) {
+                    // Feeling the way ahead while walking on, for seconds.
+                    self.reach_at_s = Some((0.0, rng.random_range(2.0..7.0)));
+                    self.reach_elapsed_s = 0.0;
+                    self.reach_dir = rng.random_range(-0.4..0.2);
                 }
             }
             let want = dy.atan2(dx);
@@ -255,7 +275,9 @@ impl Walker {
                 0.25
             } else {
                 1.0 - 0.5 * err.abs()
-            } * WALK_SPEED_MM_S;
+            } * WALK_SPEED_MM_S
+                // Slower with the arm out.
+                * (1.0 - 0.4 * self.reach);
             let accel = 900.0 * dt;
             self.speed += (desired - self.speed).clamp(-accel, accel);
         }
@@ -267,6 +289,9 @@ impl Walker {
         self.phase = (self.phase + self.speed * dt / stride).fract();
     }
 }
+
+/// Time constant of each of the reach's two smoothing stages, s.
+const REACH_SMOOTH_S: f64 = 0.15;
 
 fn wrap_angle(a: f64) -> f64 {
     (a + PI).rem_euclid(TAU) - PI
@@ -289,12 +314,11 @@ fn leg_angles(p: f64, s: f64, amplitude: f64) -> (f64, f64, f64) {
 /// The true marker positions of one frame, Z-up, millimetres.
 fn pose_markers(w: &Walker, wander: &[f64; 4], out: &mut [Vector3<f64>; 32]) {
     let s = (w.speed / WALK_SPEED_MM_S).clamp(0.0, 1.5);
-    let stride = STRIDE_MM * s.sqrt().max(0.2);
-    let amplitude = if s > 0.0 {
-        stride / ((THIGH_MM + SHANK_MM) * TAU)
-    } else {
-        0.0
-    };
+    // The hip swing goes to zero with the speed, continuously (the stride's floor of 0.2 is
+    // for the phase advance only: with it here the legs snapped by centimetres in one frame
+    // whenever the walker started or stopped).
+    let swing = if s >= 0.25 { s.sqrt() } else { 2.0 * s };
+    let amplitude = STRIDE_MM * swing / ((THIGH_MM + SHANK_MM) * TAU);
     let rp = w.phase;
     let lp = (w.phase + 0.5).fract();
     let legs = [
@@ -440,13 +464,15 @@ pub fn generate(cfg: &DemoConfig) -> Demo {
     let mut obs_pos = Vec::with_capacity(frames * 32);
     let mut markers = [Vector3::zeros(); 32];
     let mut behaviour = Vec::new();
+    let mut reaching_frames = 0usize;
     for frame in 0..frames {
-        let (was_stopped, was_reaching) = (walker.stop_left_s > 0.0, walker.reach > 0.0);
+        let (was_stopped, was_reaching) = (walker.stop_left_s > 0.0, walker.reach > 0.5);
         walker.step(dt, &mut rng);
         if walker.stop_left_s > 0.0 && !was_stopped {
             behaviour.push(("stop".to_owned(), frame));
         }
-        if walker.reach > 0.0 && !was_reaching {
+        reaching_frames += (walker.reach > 0.5) as usize;
+        if walker.reach > 0.5 && !was_reaching {
             behaviour.push(("reach".to_owned(), frame));
         }
         let wv = [
@@ -482,6 +508,7 @@ pub fn generate(cfg: &DemoConfig) -> Demo {
         up: cfg.up.to_string(),
         dead_markers: cfg.dead_markers.iter().map(|m| m.one_based()).collect(),
         behaviour,
+        reach_fraction: reaching_frames as f64 / frames as f64,
         ..Default::default()
     };
     let gap_len = LogNormal::new((0.08 * rate).ln(), 1.3).unwrap_or_else(|_| unreachable!());
@@ -545,8 +572,25 @@ pub fn generate(cfg: &DemoConfig) -> Demo {
             }
             f += len;
         }
+        // Now and then a body is hidden for seconds (the person turned away, an arm over
+        // the head): what the temporal bridges cannot span.
+        let per_s = if body.name == "Hand" { 0.012 } else { 0.006 };
+        let lambda = per_s * cfg.occlusion_scale / rate;
+        let mut f = 0usize;
+        while lambda > 0.0 && f < frames {
+            let u: f64 = rng.random_range(f64::EPSILON..1.0);
+            f += (-u.ln() / lambda) as usize + 1;
+            if f >= frames {
+                break;
+            }
+            let len = (rng.random_range(1.5..6.0) * rate) as usize;
+            for &m in &body.markers {
+                hide(&mut events, m.0, f, len);
+            }
+            f += len;
+        }
     }
-    // Gross LED jumps: a marker reports a point 8-40 cm away for a moment.
+    // LED jumps: a marker reports a point 2-40 cm away (log-uniform) for a moment.
     let n_jumps = (cfg.jumps_per_minute * cfg.seconds / 60.0).round() as usize;
     for _ in 0..n_jumps {
         let m = loop {
@@ -563,7 +607,7 @@ pub fn generate(cfg: &DemoConfig) -> Demo {
             rng.sample::<f64, _>(rand_distr::StandardNormal),
         )
         .normalize();
-        let off = dir * rng.random_range(80.0..400.0);
+        let off = dir * 20.0 * 20.0f64.powf(rng.random::<f64>());
         events.jumps.push(JumpEvent {
             marker: MarkerIndex(m).one_based(),
             start_frame: start,
@@ -840,11 +884,20 @@ mod tests {
             "gaps of a second or more"
         );
         assert!(!d.events.jumps.is_empty());
-        // Hands lose more than heads.
+        // Hands lose more than heads (over two minutes: a head may be hidden for seconds).
+        let long = generate(&DemoConfig {
+            seconds: 120.0,
+            ..DemoConfig::default()
+        });
         let frac = |ms: std::ops::Range<usize>| {
-            missing_fraction(rec, &ms.map(MarkerIndex).collect::<Vec<_>>())
+            missing_fraction(&long.recording, &ms.map(MarkerIndex).collect::<Vec<_>>())
         };
-        assert!(frac(15..20) > frac(0..7));
+        assert!(
+            frac(15..20) > frac(0..7),
+            "hand {} head {}",
+            frac(15..20),
+            frac(0..7)
+        );
         // A jump shows in the observation and not in the truth.
         let j = &d.events.jumps[0];
         let f = j.start_frame;

@@ -315,7 +315,7 @@ mod tests {
     use crate::demo::{DemoConfig, generate};
     use crate::engine::stage::{BlockAt, Unattended};
     use crate::engine::stages::within::correct_within;
-    use crate::engine::stages::{outlier, pca, posture};
+    use crate::engine::stages::{outlier, pca, posture, spike};
     use crate::model::stats::median;
     use crate::model::{FillMethod, MarkerModel};
 
@@ -390,7 +390,10 @@ mod tests {
             ..Default::default()
         });
         let model = MarkerModel::audiomaze32();
-        let (rigid, _) = correct_within(&demo.recording, &model);
+        // As correct runs them: LED jumps found by their steps first, then the rigid bodies.
+        let mut spiked = vec![vec![demo.recording.clone()]];
+        crate::engine::run::run(&mut spiked, &model, &[&spike::STAGE], &Unattended).unwrap();
+        let (rigid, _) = correct_within(&spiked[0][0], &model);
         let (out, report) = correct_nonrigid(&rigid, &model);
         let mut by_stage: Vec<(FillMethod, Vec<f64>)> =
             [FillMethod::Spline, FillMethod::SamePosture, FillMethod::Pca]
@@ -428,20 +431,26 @@ mod tests {
         assert!(posture.len() > 1000, "{} posture fills", posture.len());
         let med = median(posture).unwrap();
         assert!(med < 15.0, "same-posture fills: median {med:.1} mm");
-        // Every LED jump on a non-rigid marker that the demo made is caught by one check.
-        let jumps_caught = flagged_measured.iter().filter(|&&e| e > 50.0).count();
-        let jumps = (0..rigid.frames())
+        // Every LED jump on a non-rigid marker that the demo made is caught by one check
+        // (the spike stage or a distance).
+        let input = &demo.recording;
+        let jump_samples: Vec<(usize, MarkerIndex)> = (0..input.frames())
             .flat_map(|f| model.non_rigid.iter().map(move |nr| (f, nr.marker)))
             .filter(|&(f, m)| {
-                rigid.provenance(f, m).is_measured()
+                input.provenance(f, m).is_measured()
                     && error_mm(
-                        rigid.position_mm(f, m).unwrap(),
+                        input.position_mm(f, m).unwrap(),
                         demo.truth.position_mm(f, m).unwrap(),
                     ) > 50.0
             })
+            .collect();
+        let jumps = jump_samples.len();
+        let jumps_caught = jump_samples
+            .iter()
+            .filter(|&&(f, m)| !out.provenance(f, m).is_measured())
             .count();
         eprintln!(
-            "LED jumps on non-rigid markers: {jumps} samples, {jumps_caught} caught; {} measured samples replaced in all",
+            "LED jumps on non-rigid markers: {jumps} samples, {jumps_caught} caught; {} measured samples replaced after the spike and within stages",
             flagged_measured.len()
         );
         assert!(

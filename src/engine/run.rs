@@ -418,7 +418,7 @@ mod tests {
     fn study() -> Vec<Vec<Recording>> {
         let d = |seed| {
             generate(&DemoConfig {
-                seconds: 4.0,
+                seconds: 10.0,
                 seed,
                 ..Default::default()
             })

@@ -151,15 +151,47 @@ impl GapMethod {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DistanceParams {
-    /// A sample farther than this many times the median distance is bad.
+    /// How non-rigid samples are judged by their distances (the outlier stage, and the
+    /// posture stage's bad samples): `robust` learns each connection's distance from the
+    /// data and flags only on stable ones; `reference` is the reference pipeline's fixed
+    /// ratios (`outlier_factor` x the median distance to a body's centroid; a z-score of the
+    /// neighbour distance above `posture.z_bad`), kept as a named preset.
+    pub rule: DistanceRule,
+    /// Robust rule: a sample is bad when a stable connection's distance is farther from its
+    /// median than this many robust standard deviations (1.4826 x MAD) ...
+    pub robust_k: f64,
+    /// ... and than this, mm.
+    pub floor_mm: f64,
+    /// Robust rule: a connection is stable when its robust standard deviation is at most
+    /// this share of its median distance (a shoulder to the torso: yes; an elbow to the
+    /// torso, which follows the posture: no).
+    pub stable_ratio: f64,
+    /// Robust rule: the range a connection's distance keeps is learned on all but this
+    /// share of its samples at each end; a sample is judged by how far it lies outside.
+    pub envelope_share: f64,
+    /// Reference rule: a sample farther than this many times the median distance is bad.
     pub outlier_factor: f64,
     /// Bad samples in runs up to this long are spline-interpolated, in seconds.
     pub max_spline_gap_s: f64,
 }
 
+/// How non-rigid samples are judged by their distances (see [`DistanceParams::rule`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DistanceRule {
+    #[default]
+    Robust,
+    Reference,
+}
+
 impl Default for DistanceParams {
     fn default() -> Self {
         DistanceParams {
+            rule: DistanceRule::Robust,
+            robust_k: 8.0,
+            floor_mm: 20.0,
+            stable_ratio: 0.05,
+            envelope_share: 0.001,
             outlier_factor: 1.5,
             max_spline_gap_s: 0.25,
         }
@@ -203,6 +235,53 @@ impl Default for PostureParams {
     }
 }
 
+/// The spike stage: LED jumps found by steps against the markers around a marker.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SpikeParams {
+    pub enabled: bool,
+    /// A step counts beyond the median plus this many robust standard deviations (1.4826 x
+    /// MAD) of the marker's relative second differences.
+    pub k: f64,
+    /// ... and never below this, mm.
+    pub floor_mm: f64,
+    /// Longest jump removed; a longer excursion is taken for a false step and left, s.
+    pub max_jump_s: f64,
+}
+
+impl Default for SpikeParams {
+    fn default() -> Self {
+        SpikeParams {
+            enabled: true,
+            k: 20.0,
+            floor_mm: 5.0,
+            max_jump_s: 0.5,
+        }
+    }
+}
+
+/// The body stage: rigid bodies still missing, from the rest of the person.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BodyParams {
+    pub enabled: bool,
+    /// Stretches where a body was seen hidden to choose its estimator.
+    pub trials: usize,
+    /// A body whose better estimator erred more than this on those stretches (median, mm) is
+    /// left missing.
+    pub max_trial_mm: f64,
+}
+
+impl Default for BodyParams {
+    fn default() -> Self {
+        BodyParams {
+            enabled: true,
+            trials: 8,
+            max_trial_mm: 50.0,
+        }
+    }
+}
+
 /// Learned recovery of a dead marker.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -232,8 +311,10 @@ impl Default for LearnedParams {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
+    pub spike: SpikeParams,
     pub rigid: RigidParams,
     pub distance: DistanceParams,
+    pub body: BodyParams,
     pub posture: PostureParams,
     pub learned: LearnedParams,
 }
@@ -294,6 +375,14 @@ impl Params {
             );
         }
         positive("distance.outlier_factor", self.distance.outlier_factor)?;
+        positive("distance.robust_k", self.distance.robust_k)?;
+        if !(self.distance.floor_mm.is_finite() && self.distance.floor_mm >= 0.0) {
+            return bad("distance.floor_mm", "must be >= 0".into());
+        }
+        positive("distance.stable_ratio", self.distance.stable_ratio)?;
+        if !(0.0..0.5).contains(&self.distance.envelope_share) {
+            return bad("distance.envelope_share", "must be in [0, 0.5)".into());
+        }
         positive("distance.max_spline_gap_s", self.distance.max_spline_gap_s)?;
         positive("posture.z_bad", self.posture.z_bad)?;
         percentile("posture.good_percentile", self.posture.good_percentile)?;
@@ -310,6 +399,15 @@ impl Params {
         if !(self.posture.smooth_hz.is_finite() && self.posture.smooth_hz >= 0.0) {
             return bad("posture.smooth_hz", "must be >= 0 (0: no smoothing)".into());
         }
+        positive("spike.k", self.spike.k)?;
+        if !(self.spike.floor_mm.is_finite() && self.spike.floor_mm >= 0.0) {
+            return bad("spike.floor_mm", "must be >= 0".into());
+        }
+        positive("spike.max_jump_s", self.spike.max_jump_s)?;
+        if !(1..=100).contains(&self.body.trials) {
+            return bad("body.trials", "must be 1 to 100".into());
+        }
+        positive("body.max_trial_mm", self.body.max_trial_mm)?;
         percentile("learned.keep_percentile", self.learned.keep_percentile)?;
         if !(1..=16).contains(&self.learned.ensemble) {
             return bad("learned.ensemble", "must be 1 to 16 networks".into());

@@ -44,10 +44,15 @@ pub enum FillMethod {
     Pca = 8,
     /// Learned (neural network) recovery of a dead marker.
     Learned = 9,
+    /// A step against the markers around it (an LED jump).
+    Spike = 10,
+    /// A rigid body's pose from the rest of the person (a PCA over the body plan), then its
+    /// template: long occlusions of a whole body.
+    Body = 11,
 }
 
 impl FillMethod {
-    pub const ALL: [FillMethod; 9] = [
+    pub const ALL: [FillMethod; 11] = [
         FillMethod::RigidWithin,
         FillMethod::RigidBetween,
         FillMethod::RigidAcross,
@@ -57,6 +62,8 @@ impl FillMethod {
         FillMethod::SamePosture,
         FillMethod::Pca,
         FillMethod::Learned,
+        FillMethod::Spike,
+        FillMethod::Body,
     ];
 
     pub fn from_number(n: u8) -> Option<FillMethod> {
@@ -74,6 +81,8 @@ impl FillMethod {
             FillMethod::SamePosture => "same posture",
             FillMethod::Pca => "pca",
             FillMethod::Learned => "learned",
+            FillMethod::Spike => "spike",
+            FillMethod::Body => "body from the others",
         }
     }
 }
@@ -228,7 +237,9 @@ mod tests {
         // Written into every corrected .set: the text users' files carry.
         assert_eq!(
             legend(),
-            "0 missing, 1 measured, 16+s filled by stage s, 32+s replaced by stage s, 48+s removed by stage s; stages: 1 rigid within block, 2 rigid between blocks, 3 rigid across subjects, 4 spline, 5 pose interpolation, 6 distance outlier, 7 same posture, 8 pca, 9 learned"
+            "0 missing, 1 measured, 16+s filled by stage s, 32+s replaced by stage s, 48+s removed by stage s; stages: 1 rigid within block, 2 rigid between blocks, 3 rigid across subjects, 4 spline, 5 pose interpolation, 6 distance outlier, 7 same posture, 8 pca, 9 learned, 10 spike, 11 body from the others"
         );
+        assert_eq!(Provenance::removed(FillMethod::Spike).code(), 58);
+        assert_eq!(Provenance::filled(FillMethod::Body).code(), 27);
     }
 }

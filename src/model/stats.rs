@@ -152,6 +152,56 @@ pub fn median(values: &mut [f64]) -> Option<f64> {
     Some(values[mid])
 }
 
+/// A robust centre and spread of `values`: the median and 1.4826 x the median absolute
+/// deviation (the standard deviation, for normal data, that outliers do not move). None
+/// when empty.
+pub fn robust_spread(values: &[f64]) -> Option<(f64, f64)> {
+    let mut v = values.to_vec();
+    let med = median(&mut v)?;
+    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+    Some((med, 1.4826 * median(&mut dev)?))
+}
+
+/// A distance learned from the data: its robust centre and spread (see [`robust_spread`])
+/// and the range it kept on all but `share` of the samples at each end. A posture that
+/// holds for a while (an arm raised for a fifth of the recording) lies inside the range; an
+/// LED jump, a few samples far outside it, does not.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Envelope {
+    pub median: f64,
+    pub spread: f64,
+    pub lo: f64,
+    pub hi: f64,
+}
+
+impl Envelope {
+    /// None when `values` is empty.
+    pub fn learn(values: &[f64], share: f64) -> Option<Envelope> {
+        let (median, spread) = robust_spread(values)?;
+        let mut v = values.to_vec();
+        v.sort_by(f64::total_cmp);
+        let at = |q: f64| v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+        Some(Envelope {
+            median,
+            spread,
+            lo: at(share),
+            hi: at(1.0 - share),
+        })
+    }
+
+    /// Whether the spread is at most `ratio` of the distance (a shoulder to the torso: yes;
+    /// an elbow to the torso's centroid, which follows the posture: no).
+    pub fn is_stable(&self, ratio: f64) -> bool {
+        self.spread <= ratio * self.median
+    }
+
+    /// Whether `x` lies outside the range by more than `k` spreads and `floor`.
+    pub fn outside(&self, x: f64, k: f64, floor: f64) -> bool {
+        let tol = (k * self.spread).max(floor);
+        x < self.lo - tol || x > self.hi + tol
+    }
+}
+
 /// The state of a marker over a span of frames, worst first: what the coverage strip shows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 #[repr(u8)]

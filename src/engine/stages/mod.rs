@@ -8,19 +8,23 @@
 //! `model/provenance.rs`).
 
 pub mod between;
+pub mod body;
 pub mod learned;
 pub mod outlier;
 pub mod pca;
 pub mod posture;
+pub mod spike;
 pub mod within;
 
 use super::stage::Stage;
 
 /// Every stage, in run order.
 pub static CATALOGUE: &[&Stage] = &[
+    &spike::STAGE,
     &within::STAGE,
     &between::BETWEEN,
     &between::ACROSS,
+    &body::STAGE,
     &outlier::STAGE,
     &posture::STAGE,
     &pca::STAGE,
@@ -89,7 +93,12 @@ mod tests {
         assert!(e.contains("\"rigid\"") && e.contains(&names()), "{e}");
         assert!(parse_list(" , ").is_err());
         let upto: Vec<&str> = up_to(&posture::STAGE).iter().map(|s| s.name).collect();
-        assert_eq!(upto, ["within", "between", "across", "outlier", "posture"]);
+        assert_eq!(
+            upto,
+            [
+                "spike", "within", "between", "across", "body", "outlier", "posture"
+            ]
+        );
     }
 
     #[test]
@@ -105,7 +114,7 @@ mod tests {
                 m.name()
             );
         }
-        let sections = ["rigid", "distance", "posture", "learned"];
+        let sections = ["spike", "rigid", "distance", "body", "posture", "learned"];
         for s in CATALOGUE {
             assert!(!s.help.is_empty() && !s.title.is_empty(), "{}", s.name);
             assert!(s.params.iter().all(|p| sections.contains(p)), "{}", s.name);

@@ -84,6 +84,15 @@ impl PcaSums {
             .first()
             .and_then(|n| n.bodies.first().copied())
             .unwrap_or(0);
+        Self::with_reference(rec, poses, reference)
+    }
+
+    /// [`PcaSums::new`] in the frame of rigid body `reference`.
+    pub fn with_reference(
+        rec: &Recording,
+        poses: &[BodyPoses],
+        reference: usize,
+    ) -> Option<PcaSums> {
         if poses.len() <= reference || rec.frames() == 0 {
             return None;
         }
@@ -138,6 +147,11 @@ impl PcaSums {
 
     /// The PCA model, or None with too few rows.
     pub fn model(&self) -> Option<PcaModel> {
+        self.model_keeping(PCA_VARIANCE)
+    }
+
+    /// [`PcaSums::model`] keeping the components that explain `variance` (a share).
+    pub fn model_keeping(&self, variance: f64) -> Option<PcaModel> {
         let d = self.sum.len();
         if self.n < (d as f64).max(10.0) {
             return None;
@@ -154,7 +168,7 @@ impl PcaSums {
         for &i in &order {
             kept.push(i);
             acc += eig.eigenvalues[i].max(0.0);
-            if total <= 0.0 || acc / total >= PCA_VARIANCE {
+            if total <= 0.0 || acc / total >= variance {
                 break;
             }
         }

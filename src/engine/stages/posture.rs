@@ -1,6 +1,7 @@
 //! The same-posture stage of non-rigid markers: samples whose distance to their two
-//! connecting markers is off (z-score above `posture.z_bad`) are removed, and every missing
-//! run is filled from the frames where the body was in the same posture.
+//! connecting markers is off are removed (robust rule: far outside that distance's own
+//! spread, when it is stable; reference rule: z-score above `posture.z_bad`), and every
+//! missing run is filled from the frames where the body was in the same posture.
 //!
 //! Same posture, as the reference pipeline describes it, made fast: the posture of a frame is
 //! a compact feature (for each posture body but the reference, its centroid and a point 100 mm
@@ -16,7 +17,8 @@ use crate::engine::bodies::{BodyPoses, centroid};
 use crate::engine::nonrigid::{NonRigidStages, fill_run, fill_runs, per_marker};
 use crate::engine::position;
 use crate::engine::stage::{BlockContext, BlockStage, Report, Run, Stage, StageError};
-use crate::model::marker_model::{NonRigidMarker, PostureParams};
+use crate::model::marker_model::{DistanceParams, DistanceRule, NonRigidMarker, PostureParams};
+use crate::model::stats::Envelope;
 use crate::model::{FillMethod, MarkerIndex, MarkerModel, Provenance, Recording};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Point3, Vector3};
@@ -25,9 +27,9 @@ use std::num::NonZero;
 pub static STAGE: Stage = Stage {
     name: "posture",
     title: "non-rigid markers: bad samples removed, gaps filled from the same posture",
-    help: "A non-rigid marker's sample whose geometric-mean distance to its two neighbours has a z-score above posture.z_bad is removed; every missing run is then filled with the marker's position, in the reference body's frame, in the frames where the body was in the nearest posture (posture.max_neighbours donors outside posture.exclude_window_s), low-passed at posture.smooth_hz and blended onto the measured ends.",
+    help: "A non-rigid marker's sample whose geometric-mean distance to its two neighbours is off is removed (distance.rule robust: beyond distance.robust_k robust standard deviations and distance.floor_mm of that distance's median, when it is stable; reference: a z-score above posture.z_bad); every missing run is then filled with the marker's position, in the reference body's frame, in the frames where the body was in the nearest posture (posture.max_neighbours donors outside posture.exclude_window_s), low-passed at posture.smooth_hz and blended onto the measured ends.",
     writes: &[FillMethod::SamePosture],
-    params: &["posture"],
+    params: &["posture", "distance"],
     report_key: "nonrigid",
     keeps_rigid: true,
     keeps_measured: false,
@@ -88,19 +90,25 @@ pub fn neighbour_distance(rec: &Recording, nr: &NonRigidMarker) -> Vec<Option<f6
         .collect()
 }
 
-/// Which frames of a non-rigid marker are bad (z-score of the geometric-mean distance above
-/// `z_bad`) and which good (measured, below the `good_percentile` of that distance).
+/// Which frames of a non-rigid marker are bad and which good (measured, below the
+/// `good_percentile` of the geometric-mean distance to its two neighbours). Bad: with the
+/// robust rule (`distance.rule`), that distance outside the range it kept (see
+/// [`Envelope`]) by more than `distance.robust_k` robust standard deviations and
+/// `distance.floor_mm`, when the connection is stable (`distance.stable_ratio`); with the reference rule, its z-score
+/// above `posture.z_bad`.
 pub fn classify(
     rec: &Recording,
     nr: &NonRigidMarker,
-    z_bad: f64,
-    good_percentile: f64,
+    dp: &DistanceParams,
+    pp: &PostureParams,
 ) -> (Vec<bool>, Vec<bool>) {
+    let (z_bad, good_percentile) = (pp.z_bad, pp.good_percentile);
     let g = neighbour_distance(rec, nr);
     let values: Vec<f64> = g.iter().flatten().copied().collect();
     let n = values.len().max(1) as f64;
     let mean = values.iter().sum::<f64>() / n;
     let sd = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let robust = Envelope::learn(&values, dp.envelope_share);
     let mut sorted = values.clone();
     sorted.sort_by(f64::total_cmp);
     let limit = sorted
@@ -109,7 +117,15 @@ pub fn classify(
         .unwrap_or(f64::INFINITY);
     let bad = g
         .iter()
-        .map(|v| v.is_some_and(|v| sd > 0.0 && (v - mean) / sd > z_bad))
+        .map(|v| {
+            v.is_some_and(|v| match (dp.rule, robust) {
+                (DistanceRule::Reference, _) => sd > 0.0 && (v - mean) / sd > z_bad,
+                (DistanceRule::Robust, Some(env)) => {
+                    env.is_stable(dp.stable_ratio) && env.outside(v, dp.robust_k, dp.floor_mm)
+                }
+                (DistanceRule::Robust, None) => false,
+            })
+        })
         .collect();
     let good = g
         .iter()
@@ -305,7 +321,7 @@ pub fn indexes(
         .non_rigid
         .iter()
         .map(|nr| {
-            let (_, good) = classify(rec, nr, pp.z_bad, pp.good_percentile);
+            let (_, good) = classify(rec, nr, &model.params.distance, pp);
             PostureIndex::new(rec, model, poses, nr, &good)
         })
         .collect()
@@ -326,7 +342,7 @@ impl BlockStage for Posture {
             |_, _, _| Some(()),
             |rec, poses, _, nr, r| {
                 let m = nr.marker;
-                let (bad, good) = classify(rec, nr, pp.z_bad, pp.good_percentile);
+                let (bad, good) = classify(rec, nr, &model.params.distance, pp);
                 for (f, _) in bad.iter().enumerate().filter(|(_, b)| **b) {
                     rec.set(
                         f,

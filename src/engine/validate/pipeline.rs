@@ -120,6 +120,10 @@ pub struct MarkerScore {
     pub filled: usize,
     pub good: usize,
     pub good_moved: usize,
+    pub jump_samples: usize,
+    pub jumps_repaired: usize,
+    /// Jump samples the correction changed at all (detected), repaired or not.
+    pub jumps_changed: usize,
     pub measured_ended_missing: usize,
 }
 
@@ -295,9 +299,16 @@ pub fn score(
             if jumped[f * markers + m] {
                 let seen = obs.position_mm(f, mi).map_or(0.0, |p| distance_mm(p, t64));
                 if seen >= opts.jump_mm.0 {
-                    s.jump_samples += 1;
+                    ms.jump_samples += 1;
+                    let changed = match (out, obs.position_mm(f, mi)) {
+                        (Some(p), Some(o)) => {
+                            distance_mm(p, [o[0] as f64, o[1] as f64, o[2] as f64]) > opts.moved_mm
+                        }
+                        _ => true,
+                    };
+                    ms.jumps_changed += changed as usize;
                     match out {
-                        Some(p) if distance_mm(p, t64) < opts.repaired_mm => s.jumps_repaired += 1,
+                        Some(p) if distance_mm(p, t64) < opts.repaired_mm => ms.jumps_repaired += 1,
                         None => s.jumps_removed += 1,
                         _ => {}
                     }
@@ -317,6 +328,8 @@ pub fn score(
         s.filled += ms.filled;
         s.good += ms.good;
         s.good_moved += ms.good_moved;
+        s.jump_samples += ms.jump_samples;
+        s.jumps_repaired += ms.jumps_repaired;
         s.measured_ended_missing += ms.measured_ended_missing;
         if ms.good > 0 {
             let share = ms.good_moved as f64 / ms.good as f64;

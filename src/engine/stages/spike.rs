@@ -1,0 +1,355 @@
+//! The spike stage: LED jumps found on every marker, rigid and non-rigid, by their steps
+//! against the markers around it, and removed (the stages after it fill them).
+//!
+//! A jump displaces a marker by a constant offset for a few frames: its position relative to
+//! any marker it moves with (the other markers of its rigid body; a non-rigid marker's two
+//! neighbours and the markers of the bodies it connects) steps away and back. Relative
+//! positions change slowly (a cluster turning, a joint bending), so their second difference
+//! over three frames is small, and a step shows there as a pair of opposite spikes, whatever
+//! its direction: unlike distances, which a displacement across the connection hardly
+//! changes, and unlike the fit residual, which a body of three markers cannot attribute. A
+//! spike counts for the marker only when it shows against most of its partners (a partner's
+//! own jump shows against that partner alone). The spikes' steps, summed twice over each run
+//! of measured frames (the displacement's velocity reset outside the steps), rebuild the
+//! displacement; frames displaced by more than half the
+//! threshold from the run's usual value, in excursions no longer than `spike.max_jump_s`, are
+//! the jump. Threshold per marker from its own data: the median plus `spike.k` (20) robust
+//! standard deviations (1.4826 x MAD) of the spike sizes, never below `spike.floor_mm` (the
+//! BeMoBIL rule for velocities, applied to relative accelerations).
+
+use crate::engine::position;
+use crate::engine::stage::{
+    BlockAt, BlockContext, BlockStage, Report, Run, Section, Stage, StageError, Table, check, same,
+};
+use crate::model::marker_model::SpikeParams;
+use crate::model::stats::median;
+use crate::model::{FillMethod, MarkerIndex, MarkerModel, Provenance, Recording};
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::Serialize;
+
+pub static STAGE: Stage = Stage {
+    name: "spike",
+    title: "LED jumps on every marker, found by their steps against the markers around them, removed",
+    help: "A marker's position relative to each marker it moves with (its rigid body's other markers; a non-rigid marker's neighbours and connecting bodies) changes slowly; a jump shows as a pair of opposite steps in it. Steps against most partners, above spike.k robust standard deviations of the marker's own (at least spike.floor_mm), in excursions up to spike.max_jump_s, are removed for the stages after to fill.",
+    writes: &[FillMethod::Spike],
+    params: &["spike"],
+    report_key: "spike",
+    keeps_rigid: false,
+    keeps_measured: false,
+    run: Run::Block(&Spike),
+};
+
+struct Spike;
+
+/// What the spike stage found on one marker.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct SpikeMarkerReport {
+    /// 1-based.
+    pub marker: usize,
+    pub label: String,
+    /// The spike threshold found for it, mm.
+    pub threshold_mm: Option<f64>,
+    pub jumps: usize,
+    pub removed: usize,
+}
+
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct SpikeReport {
+    pub markers: Vec<SpikeMarkerReport>,
+}
+
+impl Report for SpikeReport {
+    fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).unwrap_or_default()
+    }
+
+    fn sections(&self, _: BlockAt) -> Vec<Section> {
+        let found: Vec<&SpikeMarkerReport> = self.markers.iter().filter(|m| m.jumps > 0).collect();
+        if found.is_empty() {
+            return vec![Section::Line("spike: no LED jump found".into())];
+        }
+        let mut t = Table::new(&["LED jumps", "jumps", "samples removed", "threshold mm"]);
+        for m in found {
+            t.row(
+                vec![
+                    format!("{} {}", m.marker, m.label),
+                    m.jumps.to_string(),
+                    m.removed.to_string(),
+                    m.threshold_mm.map_or("-".into(), |t| format!("{t:.1}")),
+                ],
+                None,
+            );
+        }
+        vec![Section::Table(t)]
+    }
+
+    fn merge(&mut self, later: &dyn Report) -> bool {
+        same::<SpikeReport>(later).is_some_and(|l| {
+            self.markers.extend(l.markers.iter().cloned());
+            true
+        })
+    }
+}
+
+/// The markers a marker moves with: its rigid body's others; for a non-rigid marker its
+/// neighbours and the markers of the bodies it connects.
+pub fn partners(model: &MarkerModel, m: MarkerIndex) -> Vec<MarkerIndex> {
+    if let Some(b) = model.body_of(m) {
+        return model.rigid_bodies[b]
+            .markers
+            .iter()
+            .copied()
+            .filter(|&x| x != m)
+            .collect();
+    }
+    let Some(nr) = model.non_rigid.iter().find(|n| n.marker == m) else {
+        return Vec::new();
+    };
+    let mut out: Vec<MarkerIndex> = nr.neighbours.to_vec();
+    for &b in &nr.bodies {
+        out.extend(model.rigid_bodies[b].markers.iter().copied());
+    }
+    out.sort_by_key(|x| x.0);
+    out.dedup();
+    out.retain(|&x| x != m);
+    out
+}
+
+fn measured(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Vector3<f64>> {
+    rec.provenance(f, m)
+        .is_measured()
+        .then(|| position(rec, f, m).map(|p| p.coords))
+        .flatten()
+}
+
+/// Jump segments (half-open frame ranges) and the threshold used (None when the marker has
+/// too few measured frames with partners).
+pub type Jumps = (Vec<(usize, usize)>, Option<f64>);
+
+/// The jumps of marker `m` against `partners`.
+pub fn find_jumps(
+    rec: &Recording,
+    m: MarkerIndex,
+    partners: &[MarkerIndex],
+    p: &SpikeParams,
+) -> Jumps {
+    let n = rec.frames();
+    if n < 3 || partners.is_empty() {
+        return (Vec::new(), None);
+    }
+    // Per frame f (1..n-1) with m measured at f-1, f, f+1: the second difference of m's
+    // position relative to each partner measured there too.
+    let rel = |f: usize, j: MarkerIndex| -> Option<Vector3<f64>> {
+        Some(measured(rec, f, m)? - measured(rec, f, j)?)
+    };
+    // The world second difference of a marker at f (for the one-partner tie-break).
+    let acc = |f: usize, j: MarkerIndex| -> Option<f64> {
+        Some(
+            (measured(rec, f + 1, j)? - 2.0 * measured(rec, f, j)? + measured(rec, f - 1, j)?)
+                .norm(),
+        )
+    };
+    let d2: Vec<Vec<(MarkerIndex, Vector3<f64>)>> = (0..n)
+        .into_par_iter()
+        .map(|f| {
+            if f == 0 || f + 1 >= n {
+                return Vec::new();
+            }
+            partners
+                .iter()
+                .filter_map(|&j| Some((j, rel(f + 1, j)? - 2.0 * rel(f, j)? + rel(f - 1, j)?)))
+                .collect()
+        })
+        .collect();
+    let mut sizes: Vec<f64> = d2.iter().flatten().map(|(_, v)| v.norm()).collect();
+    if sizes.len() < 50 {
+        return (Vec::new(), None);
+    }
+    let med = median(&mut sizes).unwrap_or(0.0);
+    let mut dev: Vec<f64> = sizes.iter().map(|s| (s - med).abs()).collect();
+    let mad = median(&mut dev).unwrap_or(0.0);
+    let thr = (med + p.k * 1.4826 * mad).max(p.floor_mm);
+    // The marker's own step at f: the median of its flagged partners' second differences,
+    // when most partners (at least two) show it. With one partner seen, the step is the
+    // marker's when its own world second difference is the larger of the two (a jump
+    // dwarfs the body's acceleration; otherwise the step is left to the partner's own
+    // search).
+    let step: Vec<Option<Vector3<f64>>> = d2
+        .iter()
+        .enumerate()
+        .map(|(f, ds)| {
+            let flagged: Vec<&Vector3<f64>> = ds
+                .iter()
+                .map(|(_, v)| v)
+                .filter(|v| v.norm() > thr)
+                .collect();
+            if let [(j, v)] = ds.as_slice() {
+                let mine = v.norm() > thr && acc(f, m)? > acc(f, *j)?;
+                return mine.then_some(*v);
+            }
+            if ds.len() < 2 || flagged.len() * 2 <= ds.len() {
+                return None;
+            }
+            let mut c: [Vec<f64>; 3] = Default::default();
+            for v in &flagged {
+                for k in 0..3 {
+                    c[k].push(v[k]);
+                }
+            }
+            let [x, y, z] = &mut c;
+            Some(Vector3::new(median(x)?, median(y)?, median(z)?))
+        })
+        .collect();
+    let max_len = ((p.max_jump_s * rec.rate_hz()).ceil() as usize).max(1);
+    let mut out = Vec::new();
+    // Each run of measured frames: the displacement rebuilt from the steps.
+    let mut f = 0;
+    while f < n {
+        if measured(rec, f, m).is_none() {
+            f += 1;
+            continue;
+        }
+        let start = f;
+        while f < n && measured(rec, f, m).is_some() {
+            f += 1;
+        }
+        let end = f;
+        if !(start + 1..end).any(|g| step[g].is_some()) {
+            continue;
+        }
+        let mut velocity = Vector3::zeros();
+        let mut disp = vec![Vector3::zeros(); end - start];
+        // A displacement is constant outside the steps: its velocity only lives within a run
+        // of step frames (so that the steps' small errors cannot drift the rest of the run).
+        for g in start + 1..end {
+            match step[g - 1] {
+                Some(s) => velocity += s,
+                None => velocity = Vector3::zeros(),
+            }
+            disp[g - start] = disp[g - start - 1] + velocity;
+        }
+        let mut c: [Vec<f64>; 3] = Default::default();
+        for v in &disp {
+            for k in 0..3 {
+                c[k].push(v[k]);
+            }
+        }
+        let [x, y, z] = &mut c;
+        let base = Vector3::new(
+            median(x).unwrap_or(0.0),
+            median(y).unwrap_or(0.0),
+            median(z).unwrap_or(0.0),
+        );
+        let off: Vec<bool> = disp.iter().map(|v| (v - base).norm() > thr / 2.0).collect();
+        let mut g = 0;
+        while g < off.len() {
+            if !off[g] {
+                g += 1;
+                continue;
+            }
+            let a = g;
+            while g < off.len() && off[g] {
+                g += 1;
+            }
+            if g - a <= max_len {
+                out.push((start + a, start + g));
+            }
+        }
+    }
+    (out, Some(thr))
+}
+
+impl BlockStage for Spike {
+    fn run(&self, rec: &mut Recording, cx: &BlockContext) -> Result<Box<dyn Report>, StageError> {
+        let model = cx.model;
+        let p = &model.params.spike;
+        let mut report = SpikeReport::default();
+        if !p.enabled {
+            return Ok(Box::new(report));
+        }
+        let ms: Vec<MarkerIndex> = (0..rec.markers()).map(MarkerIndex).collect();
+        check(cx.control)?;
+        cx.control.progress(0.0, "finding steps");
+        // Found on the recording as it came in, every marker against the same partners.
+        let found: Vec<Jumps> = ms
+            .iter()
+            .map(|&m| find_jumps(rec, m, &partners(model, m), p))
+            .collect();
+        for (&m, (segments, thr)) in ms.iter().zip(found) {
+            let mut r = SpikeMarkerReport {
+                marker: m.one_based(),
+                label: model.label(m),
+                threshold_mm: thr,
+                jumps: segments.len(),
+                removed: 0,
+            };
+            for (a, b) in segments {
+                for f in a..b {
+                    rec.set(f, m, [f32::NAN; 3], Provenance::removed(FillMethod::Spike));
+                    r.removed += 1;
+                }
+            }
+            report.markers.push(r);
+        }
+        Ok(Box::new(report))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate};
+
+    #[test]
+    fn a_jump_in_any_direction_is_found_on_a_three_marker_body_and_a_non_rigid_marker() {
+        let model = MarkerModel::audiomaze32();
+        let truth = generate(&DemoConfig {
+            seconds: 10.0,
+            seed: 5,
+            ..Default::default()
+        })
+        .truth;
+        let p = SpikeParams::default();
+        // Nothing on the truth: no false jump anywhere.
+        for m in 0..32 {
+            let m = MarkerIndex(m);
+            let (j, _) = find_jumps(&truth, m, &partners(&model, m), &p);
+            assert!(j.is_empty(), "marker {}: {j:?}", m.one_based());
+        }
+        // A 25 mm jump of hand marker 16 (Hand has five markers) for 12 frames, and of the
+        // right elbow (13, non-rigid) for 3 frames, across and along.
+        for (m, len, dir) in [
+            (15usize, 12usize, [0.0f32, 0.0, 1.0]),
+            (12, 3, [1.0, 0.0, 0.0]),
+        ] {
+            let mut rec = truth.clone();
+            let mi = MarkerIndex(m);
+            for f in 2000..2000 + len {
+                let q = rec.position_mm(f, mi).unwrap();
+                rec.set(
+                    f,
+                    mi,
+                    [
+                        q[0] + 25.0 * dir[0],
+                        q[1] + 25.0 * dir[1],
+                        q[2] + 25.0 * dir[2],
+                    ],
+                    Provenance::MEASURED,
+                );
+            }
+            let (j, thr) = find_jumps(&rec, mi, &partners(&model, mi), &p);
+            assert_eq!(
+                j,
+                vec![(2000, 2000 + len)],
+                "marker {}, threshold {thr:?}",
+                m + 1
+            );
+            // Its partners are not blamed.
+            for q in partners(&model, mi) {
+                let (jq, _) = find_jumps(&rec, q, &partners(&model, q), &p);
+                assert!(jq.is_empty(), "partner {} blamed: {jq:?}", q.one_based());
+            }
+        }
+    }
+}
