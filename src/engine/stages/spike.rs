@@ -9,11 +9,11 @@
 //! its direction: unlike distances, which a displacement across the connection hardly
 //! changes, and unlike the fit residual, which a body of three markers cannot attribute. A
 //! spike counts for the marker only when it shows against most of its partners (a partner's
-//! own jump shows against that partner alone). The spikes' steps, summed twice over each run
-//! of measured frames (the displacement's velocity reset outside the steps), rebuild the
-//! displacement; frames displaced by more than half the
-//! threshold from the run's usual value, in excursions no longer than `spike.max_jump_s`, are
-//! the jump. Threshold per marker from its own data: the median plus `spike.k` (20) robust
+//! own jump shows against that partner alone) and the marker itself accelerates far more than
+//! them. The spikes' steps, summed twice over each cluster of step frames, give each step's
+//! change of displacement; a step and its return (opposite changes) no farther apart than
+//! `spike.max_jump_s` are a jump, as is a step without return near either end of a run of
+//! measured frames (the marker was hidden across the other end). Threshold per marker from its own data: the median plus `spike.k` (20) robust
 //! standard deviations (1.4826 x MAD) of the spike sizes, never below `spike.floor_mm` (the
 //! BeMoBIL rule for velocities, applied to relative accelerations).
 
@@ -123,6 +123,14 @@ fn measured(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Vector3<f64>> {
         .flatten()
 }
 
+/// A step is the marker's only if its world second difference exceeds its partners' median
+/// by this factor.
+const OWN_ACCELERATION_RATIO: f64 = 2.0;
+
+/// A cluster of step frames is a step only if the velocity change it leaves is at most this
+/// share of its displacement change.
+const STEP_VELOCITY_SHARE: f64 = 0.5;
+
 /// Jump segments (half-open frame ranges) and the threshold used (None when the marker has
 /// too few measured frames with partners).
 pub type Jumps = (Vec<(usize, usize)>, Option<f64>);
@@ -171,10 +179,9 @@ pub fn find_jumps(
     let mad = median(&mut dev).unwrap_or(0.0);
     let thr = (med + p.k * 1.4826 * mad).max(p.floor_mm);
     // The marker's own step at f: the median of its flagged partners' second differences,
-    // when most partners (at least two) show it. With one partner seen, the step is the
-    // marker's when its own world second difference is the larger of the two (a jump
-    // dwarfs the body's acceleration; otherwise the step is left to the partner's own
-    // search).
+    // when most partners show it and the marker's own world second difference is more than
+    // `OWN_ACCELERATION_RATIO` times its partners' median (with one partner seen, that
+    // decides which of the two jumped).
     let step: Vec<Option<Vector3<f64>>> = d2
         .iter()
         .enumerate()
@@ -184,11 +191,21 @@ pub fn find_jumps(
                 .map(|(_, v)| v)
                 .filter(|v| v.norm() > thr)
                 .collect();
-            if let [(j, v)] = ds.as_slice() {
-                let mine = v.norm() > thr && acc(f, m)? > acc(f, *j)?;
-                return mine.then_some(*v);
+            if ds.is_empty() || flagged.is_empty() {
+                return None;
             }
-            if ds.len() < 2 || flagged.len() * 2 <= ds.len() {
+            // The marker that jumped accelerates far more than the markers it moves with (a
+            // 20 mm step against a body's few mm per frame squared); a fast limb whose
+            // markers all accelerate is not a jump, however few partners are seen.
+            let own = acc(f, m)?;
+            let mut others: Vec<f64> = ds.iter().filter_map(|(j, _)| acc(f, *j)).collect();
+            if own <= OWN_ACCELERATION_RATIO * median(&mut others)? {
+                return None;
+            }
+            if let [(_, v)] = ds.as_slice() {
+                return (v.norm() > thr).then_some(*v);
+            }
+            if flagged.len() * 2 <= ds.len() {
                 return None;
             }
             let mut c: [Vec<f64>; 3] = Default::default();
@@ -229,34 +246,80 @@ pub fn find_jumps(
             }
             disp[g - start] = disp[g - start - 1] + velocity;
         }
-        let mut c: [Vec<f64>; 3] = Default::default();
-        for v in &disp {
-            for k in 0..3 {
-                c[k].push(v[k]);
-            }
-        }
-        let [x, y, z] = &mut c;
-        let base = Vector3::new(
-            median(x).unwrap_or(0.0),
-            median(y).unwrap_or(0.0),
-            median(z).unwrap_or(0.0),
-        );
-        let off: Vec<bool> = disp.iter().map(|v| (v - base).norm() > thr / 2.0).collect();
-        let mut g = 0;
-        while g < off.len() {
-            if !off[g] {
-                g += 1;
+        let at = |g: usize| disp[g - start];
+        // Step events: clusters of consecutive step frames h0..=h1, each changing the
+        // displacement by `d` from frame h0 + 1 on. A cluster whose net change is nil (a
+        // jump of one or two frames) holds its excursion inside.
+        let mut events: Vec<(usize, Vector3<f64>)> = Vec::new();
+        let mut h = start;
+        while h < end {
+            if step[h].is_none() {
+                h += 1;
                 continue;
             }
-            let a = g;
-            while g < off.len() && off[g] {
-                g += 1;
+            let h0 = h;
+            while h < end && step[h].is_some() {
+                h += 1;
             }
-            if g - a <= max_len {
-                out.push((start + a, start + g));
+            let h1 = (h - 1).min(end.saturating_sub(2));
+            if h1 < h0 || h1 + 1 >= end {
+                continue;
+            }
+            let d = at(h1 + 1) - at(h0);
+            // A step leaves the velocity as it found it (+J then -J); an acceleration the
+            // partners do not share (a skin marker on a fast limb) does not.
+            let dv: Vector3<f64> = (h0..=h1).filter_map(|g| step[g]).sum();
+            if dv.norm() > STEP_VELOCITY_SHARE * d.norm().max(thr) {
+                continue;
+            }
+            if d.norm() < thr / 2.0 {
+                let inside: Vec<usize> = (h0 + 1..=h1)
+                    .filter(|&g| (at(g) - at(h0)).norm() > thr / 2.0)
+                    .collect();
+                if let (Some(&x), Some(&y)) = (inside.first(), inside.last()) {
+                    out.push((x, y + 1));
+                }
+            } else {
+                events.push((h0 + 1, d));
             }
         }
+        // A jump is a step and its return: pairs of events with opposite changes, no farther
+        // apart than `spike.max_jump_s`, found by the steps alone (so that the steps' small
+        // errors elsewhere in the run cannot shift what counts as displaced). A step with no
+        // return near the run's start or end is a jump the marker was hidden across.
+        let mut used = vec![false; events.len()];
+        for i in 0..events.len() {
+            if used[i] {
+                continue;
+            }
+            let (pi, di) = events[i];
+            let partner = (i + 1..events.len()).find(|&j| {
+                !used[j]
+                    && events[j].0 - pi <= max_len
+                    && (di + events[j].1).norm() < (thr / 2.0).max(0.2 * di.norm())
+            });
+            if let Some(j) = partner {
+                used[i] = true;
+                used[j] = true;
+                out.push((pi, events[j].0));
+            }
+        }
+        for (i, &(pi, _)) in events.iter().enumerate() {
+            if used[i] {
+                continue;
+            }
+            let (head, tail) = (pi - start, end - pi);
+            let side = match (head <= max_len, tail <= max_len) {
+                (true, true) if head <= tail => Some((start, pi)),
+                (true, true) => Some((pi, end)),
+                (true, false) => Some((start, pi)),
+                (false, true) => Some((pi, end)),
+                (false, false) => None,
+            };
+            out.extend(side);
+        }
     }
+    out.sort_unstable();
     (out, Some(thr))
 }
 
@@ -351,5 +414,48 @@ mod tests {
                 assert!(jq.is_empty(), "partner {} blamed: {jq:?}", q.one_based());
             }
         }
+    }
+
+    #[test]
+    fn a_jump_the_marker_is_hidden_across_is_found_and_a_smooth_push_is_not() {
+        let model = MarkerModel::audiomaze32();
+        let truth = generate(&DemoConfig {
+            seconds: 10.0,
+            seed: 5,
+            ..Default::default()
+        })
+        .truth;
+        let p = SpikeParams::default();
+        let m = MarkerIndex(2); // a head marker: six partners
+        let shift = |rec: &mut Recording, f: usize, by: [f32; 3]| {
+            let q = rec.position_mm(f, m).unwrap();
+            rec.set(
+                f,
+                m,
+                [q[0] + by[0], q[1] + by[1], q[2] + by[2]],
+                Provenance::MEASURED,
+            );
+        };
+        // A 60 mm jump from frame 3000 until the marker is hidden at 3010 (for 100 frames):
+        // its return is never seen, its start is.
+        let mut rec = truth.clone();
+        for f in 3000..3010 {
+            shift(&mut rec, f, [0.0, 60.0, 0.0]);
+        }
+        for f in 3010..3110 {
+            rec.set_missing(f, m);
+        }
+        let (j, thr) = find_jumps(&rec, m, &partners(&model, m), &p);
+        assert_eq!(j, vec![(3000, 3010)], "threshold {thr:?}");
+        // A smooth push of the marker alone (30 mm over 40 frames and back, a skin marker
+        // pushed by a sleeve) is no jump.
+        let mut rec = truth.clone();
+        for f in 4000..4080 {
+            let x = (f - 4000) as f32 / 80.0;
+            let bump = 30.0 * (std::f32::consts::PI * x).sin().powi(2);
+            shift(&mut rec, f, [bump, 0.0, 0.0]);
+        }
+        let (j, thr) = find_jumps(&rec, m, &partners(&model, m), &p);
+        assert!(j.is_empty(), "{j:?}, threshold {thr:?}");
     }
 }
