@@ -185,12 +185,13 @@ fn pipeline(args: &Args) -> Result<()> {
             );
             outln!(
                 out,
-                "  hidden {} samples: filled {:.1} % ({:.1} % of those another body supports); fill error median / p90 mm: rigid-body markers {}, non-rigid {}",
+                "  hidden {} samples: filled {:.1} % ({:.1} % of those another body supports); fill error median / p90 mm: rigid-body markers {}, non-rigid {}; mean absolute error per coordinate {} mm",
                 s.hidden,
                 pct(s.filled, s.hidden),
                 pct(s.supported_filled, s.supported),
                 err(&s.fill_rigid),
-                err(&s.fill_nonrigid)
+                err(&s.fill_nonrigid),
+                mm(s.fill_mae_per_coordinate_mm)
             );
             outln!(
                 out,

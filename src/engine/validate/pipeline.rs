@@ -145,6 +145,9 @@ pub struct PipelineScore {
     /// Errors of the filled samples against the truth: markers of rigid bodies, non-rigid.
     pub fill_rigid: ErrorSummary,
     pub fill_nonrigid: ErrorSummary,
+    /// The mean absolute error per coordinate of every filled hidden sample (x, y and z
+    /// counted apart), mm: the LWPCA benchmark's measure (Kieu et al. 2022).
+    pub fill_mae_per_coordinate_mm: Option<f64>,
     /// Samples displaced by the added jumps (by at least the smallest jump, and seen).
     pub jump_samples: usize,
     /// Of those, within `repaired_mm` of the truth after the correction.
@@ -257,6 +260,7 @@ pub fn score(
         ..Default::default()
     };
     let (mut fill_rigid, mut fill_nonrigid) = (Vec::new(), Vec::new());
+    let (mut abs_sum, mut abs_n) = (0.0f64, 0usize);
     let body_seen = |f: usize, except: Option<usize>| {
         model.rigid_bodies.iter().enumerate().any(|(b, body)| {
             Some(b) != except && body.markers.iter().filter(|&&m| obs.is_valid(f, m)).count() >= 3
@@ -285,6 +289,8 @@ pub fn score(
                     ms.filled += 1;
                     s.supported_filled += supported as usize;
                     let e = distance_mm(p, t64);
+                    abs_sum += (0..3).map(|k| (p[k] as f64 - t64[k]).abs()).sum::<f64>();
+                    abs_n += 3;
                     if body.is_some() {
                         fill_rigid.push(e);
                     } else {
@@ -344,6 +350,7 @@ pub fn score(
     s.good_moved_share = s.good_moved as f64 / s.good.max(1) as f64;
     s.fill_rigid = ErrorSummary::of(fill_rigid);
     s.fill_nonrigid = ErrorSummary::of(fill_nonrigid);
+    s.fill_mae_per_coordinate_mm = (abs_n > 0).then(|| abs_sum / abs_n as f64);
     s
 }
 
@@ -398,6 +405,7 @@ mod tests {
         );
         assert_eq!(none.hidden, hidden);
         assert!(none.jump_samples > 0);
+        assert_eq!(none.fill_mae_per_coordinate_mm, None);
         // The within stage fills most of the rigid markers' gaps (and none of the non-rigid
         // ones) and repairs jumps on them.
         let model = MarkerModel::audiomaze32();
@@ -416,6 +424,9 @@ mod tests {
         );
         assert_eq!(s.fill_nonrigid.n, 0);
         assert!(s.fill_rigid.median_mm.unwrap() < 5.0, "{:?}", s.fill_rigid);
+        // Per coordinate, the error is at most the 3D error (and above nothing).
+        let mae = s.fill_mae_per_coordinate_mm.unwrap();
+        assert!(mae > 0.0 && mae < s.fill_rigid.p90_mm.unwrap(), "{mae}");
         assert!(s.jumps_repaired > 0);
         assert_eq!(s.stages, ["within"]);
     }
