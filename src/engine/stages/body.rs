@@ -19,7 +19,7 @@ use crate::engine::rigid::fit_rigid;
 use crate::engine::stage::{
     BlockAt, BlockContext, BlockStage, Report, Run, Section, Stage, StageError, Table, check, same,
 };
-use crate::model::{FillMethod, MarkerModel, Provenance, Recording};
+use crate::model::{FillMethod, MarkerIndex, MarkerModel, Provenance, Recording};
 use nalgebra::{Isometry3, Point3};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -156,8 +156,8 @@ pub enum BodyEstimator {
 
 /// The pose of body `b` at frame `f` from the rest of the person by the PCA: the first
 /// reference body (not `b`) seen at `f` estimates the missing markers, and `b`'s template is
-/// fitted to its markers (measured where valid, estimated elsewhere; with `hide`, all of
-/// `b`'s markers are estimated, as validation needs). With the reference used.
+/// fitted to its markers (measured where valid, estimated elsewhere; the markers in `hide`
+/// are estimated even where seen, as the stage's trials need). With the reference used.
 #[allow(clippy::too_many_arguments)]
 pub fn pca_pose(
     rec: &Recording,
@@ -167,7 +167,7 @@ pub fn pca_pose(
     b: usize,
     order: &[usize],
     f: usize,
-    hide: bool,
+    hide: &[MarkerIndex],
 ) -> Option<(Isometry3<f64>, usize)> {
     let ms = &model.rigid_bodies[b].markers;
     let template = &poses[b].template;
@@ -178,7 +178,7 @@ pub fn pca_pose(
     let missing: Vec<bool> = pca
         .markers
         .iter()
-        .map(|&m| !rec.is_valid(f, m) || (hide && ms.contains(&m)))
+        .map(|&m| !rec.is_valid(f, m) || hide.contains(&m))
         .collect();
     let estimated = pca.reconstruct(rec, poses, f, &missing)?;
     let (body, world): (Vec<Point3<f64>>, Vec<Point3<f64>>) = ms
@@ -186,7 +186,7 @@ pub fn pca_pose(
         .enumerate()
         .filter_map(|(k, &m)| {
             let in_body = template.markers_in_body.get(k).copied().flatten()?;
-            let seen = if hide { None } else { position(rec, f, m) };
+            let seen = position(rec, f, m).filter(|_| !hide.contains(&m));
             let world = seen.or_else(|| {
                 let j = pca.markers.iter().position(|&x| x == m)?;
                 estimated[j]
@@ -299,7 +299,7 @@ pub fn gap_poses(
     b: usize,
     gap: (usize, usize),
     estimator: BodyEstimator,
-    hide: bool,
+    hide: &[MarkerIndex],
 ) -> Vec<Option<(Isometry3<f64>, usize)>> {
     let (a, z) = gap;
     let order = reference_order(poses, b);
@@ -355,15 +355,29 @@ pub fn try_estimators(
     let ms = &model.rigid_bodies[b].markers;
     let template = &poses[b].template;
     let seen = |f: usize| poses[b].world_from_body[f].is_some();
-    let mut lens: Vec<usize> = gaps.iter().map(|(a, z)| z - a).collect();
-    lens.sort_unstable();
+    // Each trial copies a real gap: its length and which of the body's markers were missing
+    // in its middle (two of three hand markers seen is not the whole hand hidden).
+    let mut lens: Vec<(usize, Vec<MarkerIndex>)> = gaps
+        .iter()
+        .map(|&(a, z)| {
+            let mid = (a + z) / 2;
+            let missing: Vec<MarkerIndex> = ms
+                .iter()
+                .copied()
+                .filter(|&m| !rec.is_valid(mid, m))
+                .collect();
+            (z - a, missing)
+        })
+        .collect();
+    lens.sort();
     let mut errs: [Vec<f64>; 2] = Default::default();
     let mut done = 0;
     for i in 0..trials {
         if lens.is_empty() {
             break;
         }
-        let len = lens[i * lens.len() / trials];
+        let (len, pattern) = &lens[i * lens.len() / trials];
+        let len = *len;
         // A stretch of seen frames (ends included), spread over the recording.
         let start = (i * n / trials..n.saturating_sub(len + 1))
             .find(|&s| s > 0 && (s - 1..s + len + 1).all(seen));
@@ -386,10 +400,10 @@ pub fn try_estimators(
             .into_iter()
             .enumerate()
         {
-            let got = gap_poses(rec, model, &hidden, &models, b, (a, z), est, true);
+            let got = gap_poses(rec, model, &hidden, &models, b, (a, z), est, pattern);
             for (f, p) in (a..z).zip(got) {
                 let Some((pose, _)) = p else { continue };
-                for (j, &m) in ms.iter().enumerate() {
+                for (j, &m) in ms.iter().enumerate().filter(|(_, m)| pattern.contains(m)) {
                     let (Some(in_body), Some(truth)) = (
                         template.markers_in_body.get(j).copied().flatten(),
                         position(rec, f, m),
@@ -426,8 +440,7 @@ pub fn fill_body(
     let r: &Recording = rec;
     let mut estimates: HashMap<usize, (Isometry3<f64>, usize)> = HashMap::new();
     for gap in body_gaps(poses, b) {
-        for (f, p) in
-            (gap.0..gap.1).zip(gap_poses(r, model, poses, models, b, gap, estimator, false))
+        for (f, p) in (gap.0..gap.1).zip(gap_poses(r, model, poses, models, b, gap, estimator, &[]))
         {
             if let Some(p) = p {
                 estimates.insert(f, p);
@@ -571,7 +584,6 @@ mod tests {
     use crate::demo::{DemoConfig, generate};
     use crate::engine::stage::Unattended;
     use crate::engine::stages::within;
-    use crate::model::MarkerIndex;
     use crate::model::stats::median;
 
     /// A whole body hidden for 4 s (longer than any gap the within stage bridges) is filled
