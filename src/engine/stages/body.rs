@@ -129,18 +129,41 @@ pub struct BodyModels {
 }
 
 impl BodyModels {
-    pub fn new(rec: &Recording, model: &MarkerModel, poses: &[BodyPoses]) -> BodyModels {
-        let mut order: Vec<usize> = (0..model.rigid_bodies.len()).collect();
-        order.sort_by_key(|&b| std::cmp::Reverse(model.rigid_bodies[b].markers.len()));
-        let models = order
-            .into_par_iter()
-            .filter_map(|r| {
-                let m = PcaSums::with_reference(rec, poses, r)?.model()?;
-                (m.markers.len() <= 64).then_some((r, m))
+    /// The models of `sums`, with the frames `lo..hi` left out of them (none: `0..0`).
+    pub fn from_sums(
+        rec: &Recording,
+        poses: &[BodyPoses],
+        sums: &[(usize, PcaSums)],
+        (lo, hi): (usize, usize),
+    ) -> BodyModels {
+        let models = sums
+            .iter()
+            .filter_map(|(r, s)| {
+                let m = if lo < hi {
+                    s.without(rec, poses, lo, hi).model()
+                } else {
+                    s.model()
+                };
+                Some((*r, m?))
             })
             .collect();
         BodyModels { models }
     }
+}
+
+/// The PCA sums of every rigid body that can be a reference, largest body first.
+pub fn body_sums(
+    rec: &Recording,
+    model: &MarkerModel,
+    poses: &[BodyPoses],
+) -> Vec<(usize, PcaSums)> {
+    let mut order: Vec<usize> = (0..model.rigid_bodies.len()).collect();
+    order.sort_by_key(|&b| std::cmp::Reverse(model.rigid_bodies[b].markers.len()));
+    order
+        .into_par_iter()
+        .filter_map(|r| Some((r, PcaSums::with_reference(rec, poses, r)?)))
+        .filter(|(_, s)| s.markers.len() <= 64)
+        .collect()
 }
 
 /// How a body's pose is estimated in the frames where it cannot be fitted.
@@ -274,15 +297,6 @@ pub fn relative_poses(
         .collect()
 }
 
-/// The body the PCA stage works in (the first non-rigid marker's first connecting body: the
-/// torso).
-pub fn pca_reference(model: &MarkerModel) -> Option<usize> {
-    model
-        .non_rigid
-        .first()
-        .and_then(|n| n.bodies.first().copied())
-}
-
 /// The runs of frames where body `b` has no pose.
 pub fn body_gaps(poses: &[BodyPoses], b: usize) -> Vec<(usize, usize)> {
     crate::engine::interp::missing_runs(&poses[b].world_from_body)
@@ -308,7 +322,7 @@ pub fn gap_poses(
         // a limb's frame the rest of the body turns with the limb, which no linear model
         // follows.
         BodyEstimator::Pca => {
-            let first = pca_reference(model);
+            let first = super::pca::reference_body(model);
             let mut pca_order: Vec<usize> = first.into_iter().filter(|&r| r != b).collect();
             pca_order.extend(order.iter().copied().filter(|&r| Some(r) != first));
             (a..z)
@@ -386,12 +400,7 @@ pub fn try_estimators(
         };
         let z = a + len;
         // The PCA models without the stretch; the body's pose hidden there.
-        let models = BodyModels {
-            models: sums
-                .iter()
-                .filter_map(|(r, s)| Some((*r, s.without(rec, poses, a, z).model()?)))
-                .collect(),
-        };
+        let models = BodyModels::from_sums(rec, poses, sums, (a, z));
         let mut hidden = poses.to_vec();
         for f in a..z {
             hidden[b].world_from_body[f] = None;
@@ -506,19 +515,8 @@ impl BlockStage for BodyStage {
         check(cx.control)?;
         cx.control.progress(0.0, "models of the body plan");
         let poses = cx.poses.get(rec, model).to_vec();
-        let mut order: Vec<usize> = (0..model.rigid_bodies.len()).collect();
-        order.sort_by_key(|&b| std::cmp::Reverse(model.rigid_bodies[b].markers.len()));
-        let sums: Vec<(usize, PcaSums)> = order
-            .into_par_iter()
-            .filter_map(|r| Some((r, PcaSums::with_reference(rec, &poses, r)?)))
-            .filter(|(_, s)| s.markers.len() <= 64)
-            .collect();
-        let models = BodyModels {
-            models: sums
-                .iter()
-                .filter_map(|(r, s)| Some((*r, s.model()?)))
-                .collect(),
-        };
+        let sums = body_sums(rec, model, &poses);
+        let models = BodyModels::from_sums(rec, &poses, &sums, (0, 0));
         report.components = models
             .models
             .iter()

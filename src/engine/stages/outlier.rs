@@ -26,7 +26,7 @@ use crate::model::{FillMethod, MarkerIndex, Provenance, Recording};
 pub static STAGE: Stage = Stage {
     name: "outlier",
     title: "non-rigid markers: samples too far from a connecting body removed, short gaps bridged by spline",
-    help: "A non-rigid marker's sample whose distance to a stable connection (a connecting body's centroid, a neighbour) is farther from that distance's median than distance.robust_k robust standard deviations and distance.floor_mm is removed (distance.rule reference: farther from a body's centroid than distance.outlier_factor x the median); gaps up to distance.max_spline_gap_s are then bridged by a natural cubic spline of the marker's own trajectory.",
+    help: "A non-rigid marker's sample whose distance to a stable connection (a connecting body's centroid, a neighbour) lies outside the range that distance keeps by more than distance.robust_k robust standard deviations and distance.floor_mm is removed (distance.rule reference: farther from a body's centroid than distance.outlier_factor x the median); gaps up to distance.max_spline_gap_s are then bridged by a natural cubic spline of the marker's own trajectory.",
     writes: &[FillMethod::DistanceOutlier, FillMethod::Spline],
     params: &["distance"],
     report_key: "nonrigid",
@@ -68,6 +68,13 @@ pub fn body_distance(
     (d, med)
 }
 
+/// The robust rule's learned distance of a connection; None when it has no values or is not
+/// stable (a connection that follows the posture, an elbow to the torso, never flags). A
+/// sample flags when `env.outside(x, dp.robust_k, dp.floor_mm)`.
+pub fn stable_envelope(values: &[f64], dp: &DistanceParams) -> Option<Envelope> {
+    Envelope::learn(values, dp.envelope_share).filter(|e| e.is_stable(dp.stable_ratio))
+}
+
 /// The samples of a non-rigid marker whose distances say they are wrong (see the module
 /// notes for the two rules).
 pub fn distance_outliers(
@@ -98,13 +105,9 @@ pub fn distance_outliers(
                 Box::new(move |x| x > tol)
             }
             DistanceRule::Robust => {
-                let Some(env) = Envelope::learn(&values, dp.envelope_share) else {
+                let Some(env) = stable_envelope(&values, dp) else {
                     continue;
                 };
-                // A connection that follows the posture (an elbow to the torso) never flags.
-                if !env.is_stable(dp.stable_ratio) {
-                    continue;
-                }
                 let (k, floor) = (dp.robust_k, dp.floor_mm);
                 Box::new(move |x| env.outside(x, k, floor))
             }

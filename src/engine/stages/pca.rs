@@ -49,6 +49,15 @@ pub struct PcaSums {
     pub rows: Vec<usize>,
 }
 
+/// The body the PCA works in: the first non-rigid marker's first connecting body (the
+/// torso).
+pub fn reference_body(model: &MarkerModel) -> Option<usize> {
+    model
+        .non_rigid
+        .first()
+        .and_then(|n| n.bodies.first().copied())
+}
+
 /// Frames used for the PCA sums at most (evenly spaced complete frames).
 const PCA_FRAMES: usize = 50_000;
 /// Share of the variance the kept components explain.
@@ -79,12 +88,7 @@ impl PcaSums {
     /// Sums over the complete frames (every covered marker valid). Markers valid in less than
     /// half the frames are not covered (a dead marker has nothing to learn from).
     pub fn new(rec: &Recording, model: &MarkerModel, poses: &[BodyPoses]) -> Option<PcaSums> {
-        let reference = model
-            .non_rigid
-            .first()
-            .and_then(|n| n.bodies.first().copied())
-            .unwrap_or(0);
-        Self::with_reference(rec, poses, reference)
+        Self::with_reference(rec, poses, reference_body(model).unwrap_or(0))
     }
 
     /// [`PcaSums::new`] in the frame of rigid body `reference`.

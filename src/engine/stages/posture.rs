@@ -18,7 +18,6 @@ use crate::engine::nonrigid::{NonRigidStages, fill_run, fill_runs, per_marker};
 use crate::engine::position;
 use crate::engine::stage::{BlockContext, BlockStage, Report, Run, Stage, StageError};
 use crate::model::marker_model::{DistanceParams, DistanceRule, NonRigidMarker, PostureParams};
-use crate::model::stats::Envelope;
 use crate::model::{FillMethod, MarkerIndex, MarkerModel, Provenance, Recording};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Point3, Vector3};
@@ -27,7 +26,7 @@ use std::num::NonZero;
 pub static STAGE: Stage = Stage {
     name: "posture",
     title: "non-rigid markers: bad samples removed, gaps filled from the same posture",
-    help: "A non-rigid marker's sample whose geometric-mean distance to its two neighbours is off is removed (distance.rule robust: beyond distance.robust_k robust standard deviations and distance.floor_mm of that distance's median, when it is stable; reference: a z-score above posture.z_bad); every missing run is then filled with the marker's position, in the reference body's frame, in the frames where the body was in the nearest posture (posture.max_neighbours donors outside posture.exclude_window_s), low-passed at posture.smooth_hz and blended onto the measured ends.",
+    help: "A non-rigid marker's sample whose geometric-mean distance to its two neighbours is off is removed (distance.rule robust: outside the range that distance keeps by more than distance.robust_k robust standard deviations and distance.floor_mm, when it is stable; reference: a z-score above posture.z_bad); every missing run is then filled with the marker's position, in the reference body's frame, in the frames where the body was in the nearest posture (posture.max_neighbours donors outside posture.exclude_window_s), low-passed at posture.smooth_hz and blended onto the measured ends.",
     writes: &[FillMethod::SamePosture],
     params: &["posture", "distance"],
     report_key: "nonrigid",
@@ -93,7 +92,7 @@ pub fn neighbour_distance(rec: &Recording, nr: &NonRigidMarker) -> Vec<Option<f6
 /// Which frames of a non-rigid marker are bad and which good (measured, below the
 /// `good_percentile` of the geometric-mean distance to its two neighbours). Bad: with the
 /// robust rule (`distance.rule`), that distance outside the range it kept (see
-/// [`Envelope`]) by more than `distance.robust_k` robust standard deviations and
+/// [`Envelope`](crate::model::stats::Envelope)) by more than `distance.robust_k` robust standard deviations and
 /// `distance.floor_mm`, when the connection is stable (`distance.stable_ratio`); with the reference rule, its z-score
 /// above `posture.z_bad`.
 pub fn classify(
@@ -108,7 +107,7 @@ pub fn classify(
     let n = values.len().max(1) as f64;
     let mean = values.iter().sum::<f64>() / n;
     let sd = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let robust = Envelope::learn(&values, dp.envelope_share);
+    let robust = super::outlier::stable_envelope(&values, dp);
     let mut sorted = values.clone();
     sorted.sort_by(f64::total_cmp);
     let limit = sorted
@@ -120,9 +119,7 @@ pub fn classify(
         .map(|v| {
             v.is_some_and(|v| match (dp.rule, robust) {
                 (DistanceRule::Reference, _) => sd > 0.0 && (v - mean) / sd > z_bad,
-                (DistanceRule::Robust, Some(env)) => {
-                    env.is_stable(dp.stable_ratio) && env.outside(v, dp.robust_k, dp.floor_mm)
-                }
+                (DistanceRule::Robust, Some(env)) => env.outside(v, dp.robust_k, dp.floor_mm),
                 (DistanceRule::Robust, None) => false,
             })
         })

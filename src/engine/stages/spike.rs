@@ -22,7 +22,7 @@ use crate::engine::stage::{
     BlockAt, BlockContext, BlockStage, Report, Run, Section, Stage, StageError, Table, check, same,
 };
 use crate::model::marker_model::SpikeParams;
-use crate::model::stats::median;
+use crate::model::stats::{median, robust_spread};
 use crate::model::{FillMethod, MarkerIndex, MarkerModel, Provenance, Recording};
 use nalgebra::Vector3;
 use rayon::prelude::*;
@@ -170,14 +170,12 @@ pub fn find_jumps(
                 .collect()
         })
         .collect();
-    let mut sizes: Vec<f64> = d2.iter().flatten().map(|(_, v)| v.norm()).collect();
+    let sizes: Vec<f64> = d2.iter().flatten().map(|(_, v)| v.norm()).collect();
     if sizes.len() < 50 {
         return (Vec::new(), None);
     }
-    let med = median(&mut sizes).unwrap_or(0.0);
-    let mut dev: Vec<f64> = sizes.iter().map(|s| (s - med).abs()).collect();
-    let mad = median(&mut dev).unwrap_or(0.0);
-    let thr = (med + p.k * 1.4826 * mad).max(p.floor_mm);
+    let (med, spread) = robust_spread(&sizes).unwrap_or((0.0, 0.0));
+    let thr = (med + p.k * spread).max(p.floor_mm);
     // The marker's own step at f: the median of its flagged partners' second differences,
     // when most partners show it and the marker's own world second difference is more than
     // `OWN_ACCELERATION_RATIO` times its partners' median (with one partner seen, that
@@ -364,15 +362,31 @@ mod tests {
     use super::*;
     use crate::demo::{DemoConfig, generate};
 
-    #[test]
-    fn a_jump_in_any_direction_is_found_on_a_three_marker_body_and_a_non_rigid_marker() {
-        let model = MarkerModel::audiomaze32();
-        let truth = generate(&DemoConfig {
+    /// Ten seconds of the demo's truth (no jump anywhere).
+    fn truth() -> Recording {
+        generate(&DemoConfig {
             seconds: 10.0,
             seed: 5,
             ..Default::default()
         })
-        .truth;
+        .truth
+    }
+
+    /// Moves marker `m` by `by` mm at frame `f`, keeping it measured.
+    fn shift(rec: &mut Recording, f: usize, m: MarkerIndex, by: [f32; 3]) {
+        let q = rec.position_mm(f, m).unwrap();
+        rec.set(
+            f,
+            m,
+            [q[0] + by[0], q[1] + by[1], q[2] + by[2]],
+            Provenance::MEASURED,
+        );
+    }
+
+    #[test]
+    fn a_jump_in_any_direction_is_found_on_a_three_marker_body_and_a_non_rigid_marker() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
         let p = SpikeParams::default();
         // Nothing on the truth: no false jump anywhere.
         for m in 0..32 {
@@ -389,17 +403,7 @@ mod tests {
             let mut rec = truth.clone();
             let mi = MarkerIndex(m);
             for f in 2000..2000 + len {
-                let q = rec.position_mm(f, mi).unwrap();
-                rec.set(
-                    f,
-                    mi,
-                    [
-                        q[0] + 25.0 * dir[0],
-                        q[1] + 25.0 * dir[1],
-                        q[2] + 25.0 * dir[2],
-                    ],
-                    Provenance::MEASURED,
-                );
+                shift(&mut rec, f, mi, dir.map(|d| 25.0 * d));
             }
             let (j, thr) = find_jumps(&rec, mi, &partners(&model, mi), &p);
             assert_eq!(
@@ -419,28 +423,14 @@ mod tests {
     #[test]
     fn a_jump_the_marker_is_hidden_across_is_found_and_a_smooth_push_is_not() {
         let model = MarkerModel::audiomaze32();
-        let truth = generate(&DemoConfig {
-            seconds: 10.0,
-            seed: 5,
-            ..Default::default()
-        })
-        .truth;
+        let truth = truth();
         let p = SpikeParams::default();
         let m = MarkerIndex(2); // a head marker: six partners
-        let shift = |rec: &mut Recording, f: usize, by: [f32; 3]| {
-            let q = rec.position_mm(f, m).unwrap();
-            rec.set(
-                f,
-                m,
-                [q[0] + by[0], q[1] + by[1], q[2] + by[2]],
-                Provenance::MEASURED,
-            );
-        };
         // A 60 mm jump from frame 3000 until the marker is hidden at 3010 (for 100 frames):
         // its return is never seen, its start is.
         let mut rec = truth.clone();
         for f in 3000..3010 {
-            shift(&mut rec, f, [0.0, 60.0, 0.0]);
+            shift(&mut rec, f, m, [0.0, 60.0, 0.0]);
         }
         for f in 3010..3110 {
             rec.set_missing(f, m);
@@ -453,7 +443,7 @@ mod tests {
         for f in 4000..4080 {
             let x = (f - 4000) as f32 / 80.0;
             let bump = 30.0 * (std::f32::consts::PI * x).sin().powi(2);
-            shift(&mut rec, f, [bump, 0.0, 0.0]);
+            shift(&mut rec, f, m, [bump, 0.0, 0.0]);
         }
         let (j, thr) = find_jumps(&rec, m, &partners(&model, m), &p);
         assert!(j.is_empty(), "{j:?}, threshold {thr:?}");
