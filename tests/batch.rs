@@ -326,7 +326,8 @@ fn dead_markers_are_filled_between_blocks_and_across_subjects() {
 }
 
 /// The cluster's way (docs/slurm.md), run locally: map per block as array tasks, reduce,
-/// apply per block, report. The stored files are byte for byte those of one `batch` run.
+/// apply per block, report. The stored files are byte for byte those of one `batch` run
+/// without the expected-error estimate, which the phases do not make (and say so).
 #[test]
 fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
     let dir = tempfile::tempdir().unwrap();
@@ -342,7 +343,14 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
         dir.path().join("work"),
     );
     let s = study.to_str().unwrap();
-    let r = batch(&[s, "--output-dir", one.to_str().unwrap(), "--stages", stages]);
+    let r = batch(&[
+        s,
+        "--output-dir",
+        one.to_str().unwrap(),
+        "--stages",
+        stages,
+        "--no-expected-error",
+    ]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let phase = |p: &str, index: Option<usize>| {
         let i = index.map(|i| i.to_string());
@@ -361,11 +369,11 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
             args.extend(["--index", i.as_str()]);
         }
         let r = batch(&args);
-        assert!(
-            r.status.success(),
-            "phase {p} {index:?}: {}",
-            String::from_utf8_lossy(&r.stderr)
-        );
+        let stderr = String::from_utf8_lossy(&r.stderr);
+        assert!(r.status.success(), "phase {p} {index:?}: {stderr}");
+        if p == "apply" {
+            assert!(stderr.contains("expected error"), "{stderr}");
+        }
     };
     // Reduce before every map task has run is refused, naming the missing block.
     phase("map", Some(0));

@@ -92,7 +92,39 @@ fn in_place_on_a_set_keeps_the_raw_data_and_a_backup() {
         "{} NaN coordinates vs {missing_raw} missing samples",
         nan(corrected)
     );
-    assert!(new.audiomaze("phaseSpaceCorrectionInfo").is_some());
+    let info = new.audiomaze("phaseSpaceCorrectionInfo").unwrap();
+    // The expected error of every fill, single T x M: NaN where measured, a value in mm
+    // where filled (codes 16-31) or replaced (32-47).
+    let codes = match &info.field("provenance").unwrap().kind {
+        mocapfix::io::mat::Kind::Numeric { real, .. } => real.to_f64(),
+        _ => panic!("provenance is numeric"),
+    };
+    let expected = info
+        .field("expectedErrorMm")
+        .expect("expectedErrorMm stored");
+    assert_eq!(expected.class(), Some(mocapfix::io::mat::Class::Single));
+    assert_eq!(expected.dims, info.field("provenance").unwrap().dims);
+    let e = match &expected.kind {
+        mocapfix::io::mat::Kind::Numeric { real, .. } => real.to_f32(),
+        _ => panic!("expectedErrorMm is numeric"),
+    };
+    let filled: Vec<f32> = codes
+        .iter()
+        .zip(&e)
+        .filter(|(c, _)| (16.0..48.0).contains(*c))
+        .map(|(_, e)| *e)
+        .collect();
+    assert!(!filled.is_empty());
+    let with = filled
+        .iter()
+        .filter(|e| e.is_finite() && **e >= 0.0)
+        .count();
+    assert!(
+        with * 10 >= filled.len() * 9,
+        "{with} of {} fills estimated",
+        filled.len()
+    );
+    assert!(codes.iter().zip(&e).all(|(c, e)| *c != 1.0 || e.is_nan()));
     let r: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     let bodies = r["within"][0][0]["bodies"].as_array().unwrap();
     assert_eq!(bodies.len(), 5);

@@ -793,8 +793,9 @@ impl MocapApp {
                     lo: i as f64 / n as f64,
                     width: 1.0 / n as f64,
                 };
-                let report = crate::engine::run::run(&mut recs, &model, &[stage], &share)
-                    .map_err(|e| format!("{}: {e}", stage.name))?;
+                let report =
+                    crate::engine::expected::run_estimated(&mut recs, &model, &[stage], &share)
+                        .map_err(|e| format!("{}: {e}", stage.name))?;
                 let seconds = report.timing.iter().map(|(_, t)| t).sum();
                 let report = std::sync::Arc::new(report);
                 for (d, &a) in at.iter().enumerate() {

@@ -21,6 +21,7 @@ pub(super) struct Args {
     pub backup: bool,
     pub force: bool,
     pub phase: Option<(Phase, PathBuf, Option<usize>)>,
+    pub overrides: mocapfix::model::ParamOverrides,
 }
 
 pub(super) fn run(args: &Args) -> Result<()> {
@@ -34,6 +35,7 @@ pub(super) fn run(args: &Args) -> Result<()> {
         output: args.output.clone(),
         backup: args.backup,
         force: args.force,
+        overrides: args.overrides.clone(),
     };
     eprintln!(
         "{}: {} subjects, {} blocks",
@@ -80,6 +82,11 @@ pub(super) fn run(args: &Args) -> Result<()> {
     let report = match &args.phase {
         None => run_batch(study_path, &study, &opts, &events)?,
         Some((p, work, index)) => {
+            if *p == Phase::Apply && args.overrides.expected_enabled != Some(false) {
+                eprintln!(
+                    "note: the cluster's phases do not estimate the fills' expected error (it reruns the whole plan on each block's own occlusions, which the phases do not split yet): run batch without --phase for it, or pass --no-expected-error to say so"
+                );
+            }
             let blocks = run_phase(*p, &study, &opts, work, *index, &events)?;
             storing.finish_and_clear();
             loading.finish_and_clear();

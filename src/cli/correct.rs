@@ -17,6 +17,7 @@ pub(super) struct Args {
     pub report: Option<PathBuf>,
     pub backup: bool,
     pub save_learned: Option<PathBuf>,
+    pub overrides: mocapfix::model::ParamOverrides,
 }
 
 pub(super) fn run(args: &Args) -> Result<()> {
@@ -28,6 +29,7 @@ pub(super) fn run(args: &Args) -> Result<()> {
         output: args.output.clone(),
         backup: args.backup,
         save_networks: args.save_learned.clone(),
+        overrides: args.overrides.clone(),
     };
     let done = correct(&study, &opts, &Unattended)?;
     for note in &done.notes {

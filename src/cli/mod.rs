@@ -100,6 +100,8 @@ pub enum Command {
         /// Save the networks the learned stage trains into this folder (BLOCK.MAP.safetensors, with the normalisation and the marker model beside)
         #[arg(long)]
         save_learned: Option<PathBuf>,
+        #[command(flatten)]
+        expected: ExpectedArgs,
     },
     /// Measure the correction methods' error by hiding measured samples and filling them
     Validate(validate::Args),
@@ -188,6 +190,8 @@ pub enum Command {
         /// With map or apply: only this block (0-based, in study order; a job array's task id)
         #[arg(long, requires = "phase")]
         index: Option<usize>,
+        #[command(flatten)]
+        expected: ExpectedArgs,
     },
     /// Open files in the desktop app
     Open { files: Vec<PathBuf> },
@@ -224,6 +228,31 @@ impl OutputArgs {
             (Some(d), _) => Output::Dir(d.clone()),
             (None, _) => Output::InPlace,
         }
+    }
+}
+
+/// The expected error of the fills (params.expected in a model file).
+#[derive(Args, Debug, Clone, Default)]
+pub struct ExpectedArgs {
+    /// Do not estimate the expected error of the fills (it reruns the stages on the recording's own occlusion pattern; without it, replacements are not checked against it either)
+    #[arg(long, conflicts_with = "max_expected_error_mm")]
+    no_expected_error: bool,
+    /// Leave fills whose expected error is above this missing (and keep the measurement where a replacement is), mm; the report says how many
+    #[arg(long, value_name = "MM")]
+    max_expected_error_mm: Option<f64>,
+}
+
+impl ExpectedArgs {
+    fn overrides(&self) -> Result<mocapfix::model::ParamOverrides> {
+        if let Some(x) = self.max_expected_error_mm
+            && !(x.is_finite() && x > 0.0)
+        {
+            bail!("--max-expected-error-mm must be a positive number of mm, got {x}");
+        }
+        Ok(mocapfix::model::ParamOverrides {
+            expected_enabled: self.no_expected_error.then_some(false),
+            max_expected_error_mm: self.max_expected_error_mm,
+        })
     }
 }
 
@@ -380,6 +409,7 @@ pub fn run(cli: Cli) -> Result<()> {
             output,
             report,
             save_learned,
+            expected,
         }) => correct::run(&correct::Args {
             inputs,
             load,
@@ -388,6 +418,7 @@ pub fn run(cli: Cli) -> Result<()> {
             report,
             backup: !output.no_backup,
             save_learned,
+            overrides: expected.overrides()?,
         }),
         Some(Command::Validate(args)) => validate::run(&args),
         Some(Command::Batch {
@@ -401,6 +432,7 @@ pub fn run(cli: Cli) -> Result<()> {
             phase,
             work,
             index,
+            expected,
         }) => batch::run(&batch::Args {
             study,
             load,
@@ -411,6 +443,7 @@ pub fn run(cli: Cli) -> Result<()> {
             backup: !output.no_backup,
             force,
             phase: phase.zip(work).map(|(p, w)| (p, w, index)),
+            overrides: expected.overrides()?,
         }),
         Some(Command::Export {
             file,

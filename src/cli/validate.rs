@@ -40,6 +40,9 @@ pub struct Args {
     /// The pipeline scenario: the stages run, as for correct
     #[arg(long, default_value = "all")]
     stages: String,
+    /// The pipeline scenario: the expected error of the fills, as for correct
+    #[command(flatten)]
+    expected: super::ExpectedArgs,
 }
 
 fn mm(v: Option<f64>) -> String {
@@ -174,6 +177,7 @@ fn pipeline(args: &Args) -> Result<()> {
         args.load.model()?.as_ref(),
         &plan,
         &opts,
+        &args.expected.overrides()?,
         &mut |file, s| {
             let mut out = String::new();
             outln!(
@@ -211,6 +215,16 @@ fn pipeline(args: &Args) -> Result<()> {
                 100.0 * s.worst_marker_moved_share,
                 s.measured_ended_missing
             );
+            if let Some(share) = s.calibrated_share {
+                outln!(
+                    out,
+                    "  expected error: {:.1} % of the fills carry one; within a factor of 1.5 of the actual median error in {:.0} % of {} marker x gap length classes (with fills from >= {} gaps)",
+                    pct(s.filled_with_expected, s.filled),
+                    100.0 * share,
+                    s.calibration_rows_judged,
+                    mocapfix::engine::validate::pipeline::CALIBRATION_MIN_GAPS
+                );
+            }
             if printed.is_ok() {
                 printed = print_stdout(&out);
             }

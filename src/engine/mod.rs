@@ -6,9 +6,12 @@
 //!   [`bodies`] (a body's template from a block, per-frame fits, poses), [`interp`]
 //!   (splines, PCHIP, the low-pass), [`nonrigid`] (the non-rigid stages' report and gap
 //!   fills), [`learned`] (the network recovery of a dead marker).
+//! - [`expected`]: the expected error of every fill, from reruns of the plan on the
+//!   recording's own occlusion pattern, and the decisions it allows.
 //! - [`validate`]: the knock-out harness, which scores the stages' own estimators.
 
 pub mod bodies;
+pub mod expected;
 pub mod interp;
 pub mod learned;
 pub mod nonrigid;

@@ -78,6 +78,9 @@ pub struct RunReport {
     /// The stages in the order they ran, with their wall time (s).
     pub timing: Vec<(&'static Stage, f64)>,
     pub keyed: Vec<Keyed>,
+    /// The expected errors of the fills, when the plan ran through
+    /// [`super::expected::run_estimated`] with the estimate on.
+    pub expected: Option<super::expected::ExpectedReport>,
 }
 
 impl RunReport {
@@ -111,6 +114,7 @@ impl RunReport {
         self.keyed
             .iter()
             .filter_map(|k| Some((k.key, k.reports.at(at)?.sections(at))))
+            .chain(self.expected.iter().map(|e| ("expected", e.sections(at))))
             .filter(|(_, s)| !s.is_empty())
             .collect()
     }
@@ -139,6 +143,10 @@ impl RunReport {
         for k in &self.keyed {
             out.insert(k.key.into(), k.reports.to_json());
         }
+        out.insert(
+            "expected".into(),
+            serde_json::to_value(&self.expected).unwrap_or_default(),
+        );
         out
     }
 }

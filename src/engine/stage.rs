@@ -90,10 +90,13 @@ pub struct Share<'a> {
 
 impl Control for Share<'_> {
     fn progress(&self, fraction: f64, message: &str) {
-        self.outer.progress(
-            self.lo + self.width * fraction.clamp(0.0, 1.0),
-            &format!("{}: {message}", self.prefix),
-        );
+        let at = self.lo + self.width * fraction.clamp(0.0, 1.0);
+        if self.prefix.is_empty() {
+            self.outer.progress(at, message);
+        } else {
+            self.outer
+                .progress(at, &format!("{}: {message}", self.prefix));
+        }
     }
 
     fn cancelled(&self) -> bool {

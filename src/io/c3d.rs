@@ -19,6 +19,8 @@ use std::io::Write;
 use std::path::Path;
 
 const BLOCK: usize = 512;
+/// The residual's step in float files, mm: 0.5 mm steps reach 127.5 mm in the word's byte.
+const RESIDUAL_STEP_MM: f64 = 0.5;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Processor {
@@ -607,7 +609,7 @@ pub fn encode_as(rec: &Recording, units: LengthUnit, storage: Storage) -> Result
                 1.0
             }
         }
-        _ => -1.0,
+        _ => -(RESIDUAL_STEP_MM * per_unit) as f32,
     };
 
     let build = |data_start_block: u16| {
@@ -701,12 +703,30 @@ pub fn encode_as(rec: &Recording, units: LengthUnit, storage: Storage) -> Result
     section.resize(param_blocks * BLOCK, 0);
     out.extend_from_slice(&section);
     // Data.
+    // The residual word's low byte times |POINT:SCALE| is the residual in the file's units:
+    // measured samples say one step, fills their expected error (at least one step, at most
+    // 255), fills without one 0 (interpolated, as Vicon and QTM write them).
+    let residual_step = match storage {
+        Storage::IntelInteger => scale as f64,
+        _ => RESIDUAL_STEP_MM * per_unit,
+    };
+    let expected = rec.expected_errors_mm();
+    let markers = rec.markers();
     for f in 0..frames {
         let pos = rec.frame_mm(f);
         let prov = rec.frame_provenance(f);
-        for (xyz, pr) in pos.iter().zip(prov) {
+        for (k, (xyz, pr)) in pos.iter().zip(prov).enumerate() {
             let (xyz, residual) = if pr.has_value() {
-                let r = if pr.is_measured() { 1i16 } else { 0 };
+                let e = expected
+                    .map(|e| e[f * markers + k])
+                    .filter(|e| e.is_finite() && !pr.is_measured());
+                let r = match e {
+                    _ if pr.is_measured() => 1i16,
+                    Some(e) => (e as f64 * per_unit / residual_step)
+                        .round()
+                        .clamp(1.0, 255.0) as i16,
+                    None => 0,
+                };
                 (xyz.map(|v| v as f64 * per_unit), r)
             } else {
                 ([0.0f64; 3], -1i16)
@@ -807,6 +827,56 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn residuals_carry_the_expected_error_of_fills() {
+        let mut r = sample();
+        let (frames, markers) = (r.frames(), r.markers());
+        let mut e = vec![f32::NAN; frames * markers];
+        e[2 * markers + 2] = 7.3; // the spline fill at frame 2, marker 3
+        r.set_expected_errors_mm(Some(e)).unwrap();
+        // The residual word of frame f, point k (floats: 16 bytes a point; integers: 8).
+        let residual = |bytes: &[u8], f: usize, k: usize, float: bool| -> f64 {
+            let start = (u16::from_le_bytes([bytes[16], bytes[17]]) as usize - 1) * BLOCK;
+            let size = if float { 16 } else { 8 };
+            let o = start + (f * markers + k) * size + size / 4 * 3;
+            if float {
+                f32::from_le_bytes(bytes[o..o + 4].try_into().unwrap()) as f64
+            } else {
+                i16::from_le_bytes([bytes[o], bytes[o + 1]]) as f64
+            }
+        };
+        for (units, storage) in [
+            (LengthUnit::Millimetres, Storage::IntelFloat),
+            (LengthUnit::Metres, Storage::IntelFloat),
+            (LengthUnit::Millimetres, Storage::IntelInteger),
+        ] {
+            let bytes = encode_as(&r, units, storage).unwrap();
+            let float = storage == Storage::IntelFloat;
+            let back = parse(&bytes, &LoadOptions::default()).unwrap();
+            // |SCALE| in mm: the residual's step.
+            let step_mm = if float {
+                RESIDUAL_STEP_MM
+            } else {
+                let max = r.positions_mm().iter().flatten().filter(|v| v.is_finite());
+                max.fold(0.0f64, |m, &v| m.max(v.abs() as f64)) / 32000.0
+            };
+            // The fill: its expected error in steps; a measured sample one step, the
+            // missing one -1.
+            let fill = residual(&bytes, 2, 2, float) * step_mm;
+            assert!(
+                (fill - 7.3).abs() <= step_mm / 2.0 + 1e-4,
+                "{units:?} {storage:?}: {fill}"
+            );
+            assert_eq!(residual(&bytes, 0, 0, float), 1.0);
+            assert_eq!(residual(&bytes, 1, 1, float), -1.0);
+            // Positions unchanged by the residuals.
+            assert_eq!(
+                back.position_mm(2, MarkerIndex(2)).map(|p| p[0].round()),
+                Some(1.0)
+            );
         }
     }
 

@@ -138,6 +138,14 @@ pub fn parse(text: &str, opts: &LoadOptions) -> Result<Recording, String> {
                     extra: None,
                 };
                 i += 3;
+                // mocapfix's own expected-error column (written with corrected data): it
+                // describes fills, which a CSV cannot mark, so it is not read back.
+                if header
+                    .get(i)
+                    .is_some_and(|h| h.eq_ignore_ascii_case(&format!("{label}_err_mm")))
+                {
+                    i += 1;
+                }
                 if let Some((base, suffix)) = header.get(i).and_then(|h| split_suffix(h))
                     && base == label
                 {
@@ -283,8 +291,14 @@ pub fn write_to(
     writeln!(w, "# rate_hz: {}", rec.rate_hz())?;
     writeln!(w, "# units: {}", units.symbol())?;
     write!(w, "frame{d}time_s")?;
+    // With expected errors, each marker has a fourth column: the fill's expected error in mm
+    // (empty where measured or missing).
+    let expected = rec.expected_errors_mm();
     for l in rec.labels() {
         write!(w, "{d}{l}_x{d}{l}_y{d}{l}_z")?;
+        if expected.is_some() {
+            write!(w, "{d}{l}_err_mm")?;
+        }
     }
     writeln!(w)?;
     let per = 1.0 / units.mm_per_unit();
@@ -301,6 +315,13 @@ pub fn write_to(
                     }
                 }
                 None => w.write_all(&[delimiter, delimiter, delimiter])?,
+            }
+            if let Some(e) = expected {
+                w.write_all(&[delimiter])?;
+                let e = e[f * rec.markers() + m];
+                if e.is_finite() {
+                    w.write_all(buf.format(e).as_bytes())?;
+                }
             }
         }
         w.write_all(b"\n")?;
@@ -343,6 +364,35 @@ mod tests {
             let p = back.position_mm(1, MarkerIndex(0)).unwrap();
             assert!((p[0] - 1400.5).abs() < 1e-3, "{p:?}");
         }
+    }
+
+    #[test]
+    fn expected_errors_get_their_own_column() {
+        let mut r = sample();
+        r.set_expected_errors_mm(Some(vec![f32::NAN, f32::NAN, 4.5, f32::NAN]))
+            .unwrap();
+        let mut out = Vec::new();
+        write_to(&r, LengthUnit::Millimetres, b',', &mut out).unwrap();
+        let text = std::str::from_utf8(&out).unwrap();
+        let lines: Vec<&str> = text.lines().filter(|l| !l.starts_with('#')).collect();
+        assert_eq!(
+            lines[0],
+            "frame,time_s,a_x,a_y,a_z,a_err_mm,b_x,b_y,b_z,b_err_mm"
+        );
+        assert!(lines[2].split(',').nth(5) == Some("4.5"), "{}", lines[2]);
+        assert_eq!(lines[1].split(',').nth(5), Some(""));
+        // Read back: the same positions, the column taken for what it is (no warning).
+        let back = parse(text, &LoadOptions::default()).unwrap();
+        assert_eq!(back.labels(), r.labels());
+        assert!(
+            back.source.warnings.is_empty(),
+            "{:?}",
+            back.source.warnings
+        );
+        assert_eq!(
+            back.position_mm(1, MarkerIndex(0)),
+            r.position_mm(1, MarkerIndex(0))
+        );
     }
 
     #[test]

@@ -677,22 +677,34 @@ impl CorrectionInfo {
             ],
         );
         let legend = crate::model::provenance::legend();
-        Array::struct_1x1(
-            "",
-            vec![
-                (
-                    "mocapfixVersion".into(),
-                    Array::text("", env!("CARGO_PKG_VERSION")),
-                ),
-                ("date".into(), Array::text("", &utc_now_iso8601())),
-                ("stages".into(), Array::text("", &self.stages.join(","))),
-                ("model".into(), Array::text("", &self.model_toml)),
-                ("parameters".into(), Array::text("", &self.params_toml)),
-                ("provenance".into(), Array::uint8("", vec![t, m], &codes)),
-                ("provenanceLegend".into(), Array::text("", &legend)),
-                ("counts".into(), summary),
-            ],
-        )
+        // single [T x M], column-major, NaN where none was estimated (measured samples,
+        // missing ones): the expected error of each fill, mm.
+        let expected = rec.expected_errors_mm().map(|e| {
+            let mut v = vec![f32::NAN; t * m];
+            for f in 0..t {
+                for k in 0..m {
+                    v[f + t * k] = e[f * m + k];
+                }
+            }
+            Array::single("", vec![t, m], &v)
+        });
+        let mut fields = vec![
+            (
+                "mocapfixVersion".into(),
+                Array::text("", env!("CARGO_PKG_VERSION")),
+            ),
+            ("date".into(), Array::text("", &utc_now_iso8601())),
+            ("stages".into(), Array::text("", &self.stages.join(","))),
+            ("model".into(), Array::text("", &self.model_toml)),
+            ("parameters".into(), Array::text("", &self.params_toml)),
+            ("provenance".into(), Array::uint8("", vec![t, m], &codes)),
+            ("provenanceLegend".into(), Array::text("", &legend)),
+            ("counts".into(), summary),
+        ];
+        if let Some(e) = expected {
+            fields.push(("expectedErrorMm".into(), e));
+        }
+        Array::struct_1x1("", fields)
     }
 }
 

@@ -282,6 +282,42 @@ impl Default for BodyParams {
     }
 }
 
+/// The expected error of every fill: the plan run once more on the recording with its own
+/// occlusion pattern laid over it again (shifted in time), so measured samples are hidden as
+/// the real gaps hid others, and the fills scored against what was measured.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExpectedParams {
+    pub enabled: bool,
+    /// Reruns with the pattern shifted differently (each costs one more run of the plan).
+    /// On the pipeline scenario 1 / 2 / 3 reruns put 83 / 92 / 94 % of the demo's marker x
+    /// gap-length classes within a factor of 1.5 of the actual error (docs/validation.md).
+    pub reruns: usize,
+    /// LED jumps added per minute of recording in a rerun, to measure replacements.
+    pub jumps_per_minute: f64,
+    /// Seed of the shifts and jumps.
+    pub seed: u64,
+    /// A replacement of a measured sample is kept only if it moved the sample farther than
+    /// this many times its expected error (else the measurement could not be told wrong).
+    pub replace_ratio: f64,
+    /// Fills expected to err more than this stay missing (and replacements revert to the
+    /// measurement), mm; none when absent.
+    pub max_mm: Option<f64>,
+}
+
+impl Default for ExpectedParams {
+    fn default() -> Self {
+        ExpectedParams {
+            enabled: true,
+            reruns: 2,
+            jumps_per_minute: 20.0,
+            seed: 1,
+            replace_ratio: 1.0,
+            max_mm: None,
+        }
+    }
+}
+
 /// Learned recovery of a dead marker.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -307,6 +343,28 @@ impl Default for LearnedParams {
     }
 }
 
+/// Parameters given on the command line over the model's (`--no-expected-error`,
+/// `--max-expected-error-mm`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ParamOverrides {
+    pub expected_enabled: Option<bool>,
+    pub max_expected_error_mm: Option<f64>,
+}
+
+impl ParamOverrides {
+    /// Sets them in `model`'s parameters, checked like a model file's.
+    pub fn apply(&self, model: &mut MarkerModel) -> Result<(), ModelError> {
+        if let Some(on) = self.expected_enabled {
+            model.params.expected.enabled = on;
+        }
+        if let Some(x) = self.max_expected_error_mm {
+            model.params.expected.max_mm = Some(x);
+            model.params.expected.enabled = true;
+        }
+        model.params.validate()
+    }
+}
+
 /// Every threshold of every stage. Defaults are those of the reference pipeline.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -317,6 +375,7 @@ pub struct Params {
     pub body: BodyParams,
     pub posture: PostureParams,
     pub learned: LearnedParams,
+    pub expected: ExpectedParams,
 }
 
 impl Params {
@@ -408,6 +467,18 @@ impl Params {
             return bad("body.trials", "must be 1 to 100".into());
         }
         positive("body.max_trial_mm", self.body.max_trial_mm)?;
+        if !(1..=10).contains(&self.expected.reruns) {
+            return bad("expected.reruns", "must be 1 to 10".into());
+        }
+        if !(self.expected.jumps_per_minute.is_finite() && self.expected.jumps_per_minute >= 0.0) {
+            return bad("expected.jumps_per_minute", "must be >= 0".into());
+        }
+        if !(self.expected.replace_ratio.is_finite() && self.expected.replace_ratio >= 0.0) {
+            return bad("expected.replace_ratio", "must be >= 0".into());
+        }
+        if let Some(x) = self.expected.max_mm {
+            positive("expected.max_mm", x)?;
+        }
         percentile("learned.keep_percentile", self.learned.keep_percentile)?;
         if !(1..=16).contains(&self.learned.ensemble) {
             return bad("learned.ensemble", "must be 1 to 16 networks".into());

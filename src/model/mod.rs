@@ -14,7 +14,9 @@ pub mod units;
 
 pub use axes::{Axis, SignedAxis, UpAxisEstimate, UpAxisMethod};
 pub use index::MarkerIndex;
-pub use marker_model::{GapMethod, MarkerModel, ModelError, Params};
+pub use marker_model::{
+    ExpectedParams, GapMethod, MarkerModel, ModelError, ParamOverrides, Params,
+};
 pub use provenance::{FillMethod, Provenance, ProvenanceKind};
 pub use recording::{Recording, RecordingError, SourceInfo};
 pub use units::LengthUnit;

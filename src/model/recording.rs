@@ -75,6 +75,10 @@ pub struct Recording {
     labels: Vec<String>,
     positions_mm: Vec<[f32; 3]>,
     provenance: Vec<Provenance>,
+    /// The expected error of each sample's value, mm (frame-major like the positions; NaN
+    /// where none was estimated, for example a measured sample). None until a correction
+    /// estimates it (`engine::expected`); any later change of a sample forgets its entry.
+    expected_error_mm: Option<Vec<f32>>,
     pub source: SourceInfo,
 }
 
@@ -94,6 +98,7 @@ impl Recording {
             rate_hz,
             positions_mm: vec![[f32::NAN; 3]; n],
             provenance: vec![Provenance::MISSING; n],
+            expected_error_mm: None,
             labels,
             source,
         })
@@ -137,6 +142,7 @@ impl Recording {
             labels,
             positions_mm,
             provenance,
+            expected_error_mm: None,
             source,
         })
     }
@@ -225,6 +231,9 @@ impl Recording {
         provenance: Provenance,
     ) {
         let i = self.at(frame, marker);
+        if let Some(e) = &mut self.expected_error_mm {
+            e[i] = f32::NAN;
+        }
         if provenance.has_value() && position_mm.iter().all(|v| v.is_finite()) {
             self.positions_mm[i] = position_mm;
             self.provenance[i] = provenance;
@@ -241,6 +250,36 @@ impl Recording {
     /// Marks a sample missing (for example an invalid flag in the source file).
     pub fn set_missing(&mut self, frame: usize, marker: MarkerIndex) {
         self.set(frame, marker, [f32::NAN; 3], Provenance::MISSING);
+    }
+
+    /// A sample's expected error, mm, where one was estimated.
+    pub fn expected_error_mm(&self, frame: usize, marker: MarkerIndex) -> Option<f32> {
+        let e = self.expected_error_mm.as_ref()?[self.at(frame, marker)];
+        e.is_finite().then_some(e)
+    }
+
+    /// Every sample's expected error (frame-major, NaN where none), if any was estimated.
+    pub fn expected_errors_mm(&self) -> Option<&[f32]> {
+        self.expected_error_mm.as_deref()
+    }
+
+    /// Sets the expected errors of every sample (frame-major, NaN where none), or forgets
+    /// them (`None`).
+    pub fn set_expected_errors_mm(
+        &mut self,
+        errors_mm: Option<Vec<f32>>,
+    ) -> Result<(), RecordingError> {
+        if let Some(e) = &errors_mm
+            && e.len() != self.positions_mm.len()
+        {
+            return Err(RecordingError::Mismatch(format!(
+                "{} expected errors for {} samples",
+                e.len(),
+                self.positions_mm.len()
+            )));
+        }
+        self.expected_error_mm = errors_mm;
+        Ok(())
     }
 
     /// The raw frame-major positions (NaN where missing).
@@ -279,6 +318,28 @@ impl Recording {
                 self.provenance[to] = src.provenance[from];
             }
         }
+        match &src.expected_error_mm {
+            Some(e) => {
+                let n = self.positions_mm.len();
+                let mine = self
+                    .expected_error_mm
+                    .get_or_insert_with(|| vec![f32::NAN; n]);
+                for f in 0..src.frames() {
+                    for (i, &c) in columns.iter().enumerate() {
+                        mine[f * self.labels.len() + c.0] = e[src.at(f, MarkerIndex(i))];
+                    }
+                }
+            }
+            None => {
+                if let Some(mine) = &mut self.expected_error_mm {
+                    for f in 0..src.frames() {
+                        for &c in columns {
+                            mine[f * self.labels.len() + c.0] = f32::NAN;
+                        }
+                    }
+                }
+            }
+        }
         Ok(())
     }
 
@@ -293,6 +354,10 @@ impl Recording {
             labels: self.labels.clone(),
             positions_mm: self.positions_mm[a * m..b.max(a) * m].to_vec(),
             provenance: self.provenance[a * m..b.max(a) * m].to_vec(),
+            expected_error_mm: self
+                .expected_error_mm
+                .as_ref()
+                .map(|e| e[a * m..b.max(a) * m].to_vec()),
             source,
         }
     }
@@ -321,6 +386,12 @@ impl Recording {
             labels: markers.iter().map(|&m| self.labels[m.0].clone()).collect(),
             positions_mm: positions,
             provenance,
+            expected_error_mm: self.expected_error_mm.as_ref().map(|e| {
+                (0..frames)
+                    .flat_map(|f| markers.iter().map(move |&m| (f, m)))
+                    .map(|(f, m)| e[self.at(f, m)])
+                    .collect()
+            }),
             source,
         }
     }

@@ -45,6 +45,8 @@ pub struct BatchOptions {
     pub backup: bool,
     /// Redo finished blocks too.
     pub force: bool,
+    /// Parameters set over the model's.
+    pub overrides: crate::model::ParamOverrides,
 }
 
 /// Progress events for a terminal or a log.
@@ -94,15 +96,21 @@ impl Control for StageEvents<'_> {
 
 /// The model of a run: the one given, else the first block's default, for every block.
 fn study_model(study: &StudyPaths, opts: &BatchOptions) -> Result<MarkerModel, WorkflowError> {
-    if let Some(m) = &opts.model {
-        return Ok(m.clone());
-    }
-    let (_, _, first) = study
-        .blocks()
-        .into_iter()
-        .next()
-        .ok_or_else(|| WorkflowError::Input("no blocks".into()))?;
-    Ok(open(first, &opts.load, None)?.model()?.clone())
+    let mut model = match &opts.model {
+        Some(m) => m.clone(),
+        None => {
+            let (_, _, first) = study
+                .blocks()
+                .into_iter()
+                .next()
+                .ok_or_else(|| WorkflowError::Input("no blocks".into()))?;
+            open(first, &opts.load, None)?.model()?.clone()
+        }
+    };
+    opts.overrides
+        .apply(&mut model)
+        .map_err(|e| WorkflowError::Input(e.to_string()))?;
+    Ok(model)
 }
 
 /// The widest scope of the plan's stages: what a block's result depends on.
@@ -251,7 +259,7 @@ fn run_in_pool(
             events,
             last: Mutex::new(String::new()),
         };
-        match run(&mut grouped, &model, &opts.plan, &control) {
+        match crate::engine::expected::run_estimated(&mut grouped, &model, &opts.plan, &control) {
             Ok(r) => {
                 stage_report = serde_json::Value::Object(r.to_json());
                 stage_s = StudyReport::stage_times(&r);

@@ -6,10 +6,11 @@ use super::open::open_study;
 use super::report::{BlockResult, StudyReport};
 use super::store::{Output, correction_info, save_artefacts, store_block};
 use super::study::StudyPaths;
-use crate::engine::run::{RunReport, run};
+use crate::engine::expected::run_estimated;
+use crate::engine::run::RunReport;
 use crate::engine::stage::{BlockAt, Control, Stage};
 use crate::io::{IoError, LoadOptions};
-use crate::model::MarkerModel;
+use crate::model::{MarkerModel, ParamOverrides};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -24,6 +25,8 @@ pub struct CorrectOptions {
     pub backup: bool,
     /// Where to save the networks the learned stage trains.
     pub save_networks: Option<PathBuf>,
+    /// Parameters set over the model's.
+    pub overrides: ParamOverrides,
 }
 
 /// What a correction did.
@@ -59,14 +62,17 @@ pub fn correct(
     if let Output::Dir(d) = &opts.output {
         std::fs::create_dir_all(d).map_err(|e| IoError::os(d, e))?;
     }
-    let (mut blocks, model) = open_study(study, &opts.load, opts.model.as_ref())?;
+    let (mut blocks, mut model) = open_study(study, &opts.load, opts.model.as_ref())?;
+    opts.overrides
+        .apply(&mut model)
+        .map_err(|e| WorkflowError::Input(e.to_string()))?;
     let load_s = t0.elapsed().as_secs_f64();
     let mut recordings: Vec<Vec<_>> = blocks
         .iter()
         .map(|s| s.iter().map(|b| b.recording.clone()).collect())
         .collect();
     let t1 = Instant::now();
-    let run_report = run(&mut recordings, &model, &opts.plan, control)?;
+    let run_report = run_estimated(&mut recordings, &model, &opts.plan, control)?;
     let networks = match &opts.save_networks {
         Some(dir) => save_artefacts(&run_report, study, dir)?,
         None => Vec::new(),

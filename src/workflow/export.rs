@@ -393,7 +393,12 @@ pub fn export_file(
     let mut study = vec![vec![before.clone()]];
     let t0 = Instant::now();
     if !plan.is_empty() {
-        crate::engine::run::run(&mut study, &model, plan, &crate::engine::stage::Unattended)?;
+        crate::engine::expected::run_estimated(
+            &mut study,
+            &model,
+            plan,
+            &crate::engine::stage::Unattended,
+        )?;
     }
     let stages_s = t0.elapsed().as_secs_f64();
     let after = study.remove(0).remove(0);

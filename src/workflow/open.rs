@@ -41,7 +41,7 @@ pub(super) enum FileData {
     /// The parsed .set file and its mocap array (which holds the file's recording).
     Set(Box<SetFile>, Box<Mocap>),
     /// Any other format: its recording (all its markers, in file order).
-    Other(Recording),
+    Other(Box<Recording>),
 }
 
 impl FileData {
@@ -87,7 +87,7 @@ pub fn open(
         mocap.recording.source.path = Some(path.to_owned());
         FileData::Set(Box::new(set), Box::new(mocap))
     } else {
-        FileData::Other(io::load(path, &opts)?)
+        FileData::Other(Box::new(io::load(path, &opts)?))
     };
     let read = file.recording();
     let (model, source) = match model {

@@ -142,6 +142,7 @@ pub fn rows_json(results: &[FileValidation]) -> serde_json::Value {
 
 /// The pipeline scenario over files: each truth file (complete recordings) hidden with each
 /// mask file's occlusions and corrected by `plan` (see `engine::validate::pipeline`).
+#[allow(clippy::too_many_arguments)]
 pub fn pipeline_files(
     files: &[PathBuf],
     masks: &[PathBuf],
@@ -149,6 +150,7 @@ pub fn pipeline_files(
     model: Option<&MarkerModel>,
     plan: &[&'static crate::engine::stage::Stage],
     opts: &crate::engine::validate::pipeline::PipelineOptions,
+    overrides: &crate::model::ParamOverrides,
     on_score: &mut dyn FnMut(&Path, &crate::engine::validate::pipeline::PipelineScore),
 ) -> Result<Vec<(PathBuf, crate::engine::validate::pipeline::PipelineScore)>, WorkflowError> {
     use crate::engine::validate::pipeline::{OcclusionMask, pipeline_trial};
@@ -170,7 +172,10 @@ pub fn pipeline_files(
     let mut out = Vec::new();
     for file in files {
         let block = open(file, load, model)?;
-        let m = block.model()?.clone();
+        let mut m = block.model()?.clone();
+        overrides
+            .apply(&mut m)
+            .map_err(|e| WorkflowError::Input(e.to_string()))?;
         for mask in &masks {
             let s = pipeline_trial(&block.recording, &m, mask, plan, opts)?;
             on_score(file, &s);

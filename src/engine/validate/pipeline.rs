@@ -7,7 +7,6 @@
 //! correction moved or deleted.
 
 use super::aggregate::distance_mm;
-use crate::engine::run::run;
 use crate::engine::stage::{Stage, StageError, Unattended};
 use crate::model::{MarkerIndex, MarkerModel, Recording};
 use rand::{Rng, SeedableRng};
@@ -165,6 +164,39 @@ pub struct PipelineScore {
     /// Samples seen (good or jumped) that are missing after the correction.
     pub measured_ended_missing: usize,
     pub per_marker: Vec<MarkerScore>,
+    /// Filled hidden samples that carry an expected error.
+    pub filled_with_expected: usize,
+    /// Expected against actual error, per marker and gap length class.
+    pub calibration: Vec<CalibrationRow>,
+    /// Of the calibration rows with fills from at least [`CALIBRATION_MIN_GAPS`] gaps, the
+    /// share whose median expected error is within a factor of 1.5 of the median actual.
+    pub calibrated_share: Option<f64>,
+    /// How many rows that share is of.
+    pub calibration_rows_judged: usize,
+}
+
+/// A calibration row counts with fills from this many gaps.
+pub const CALIBRATION_MIN_GAPS: usize = 3;
+/// Errors below this count as this in the calibration's ratio, mm: under a millimetre a
+/// factor of 1.5 is measurement noise, not a prediction.
+pub const CALIBRATION_FLOOR_MM: f64 = 1.0;
+
+/// Expected against actual error of the filled hidden samples of one marker in one gap
+/// length class.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct CalibrationRow {
+    /// 1-based.
+    pub marker: usize,
+    pub label: String,
+    pub class: &'static str,
+    /// The method that filled most of the samples.
+    pub method: Option<crate::model::FillMethod>,
+    pub gaps: usize,
+    pub samples: usize,
+    pub expected_median_mm: f64,
+    pub actual_median_mm: f64,
+    /// Expected over actual.
+    pub ratio: f64,
 }
 
 /// The observation of a trial: `truth` hidden by `mask` (from a random start, wrapping round
@@ -176,33 +208,53 @@ pub fn observe(
     opts: &PipelineOptions,
 ) -> (Recording, Vec<bool>) {
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let (frames, markers) = (truth.frames(), truth.markers());
     let mut obs = truth.clone();
-    let columns = mask.columns(truth);
     let start = if mask.frames > 0 {
         rng.random_range(0..mask.frames)
     } else {
         0
     };
-    if mask.frames > 0 && mask.markers > 0 {
-        for f in 0..frames {
-            let mf = (start + f) % mask.frames;
-            for (m, &c) in columns.iter().enumerate() {
-                if mask.missing[mf * mask.markers + c] {
-                    obs.set_missing(f, MarkerIndex(m));
-                }
+    hide(&mut obs, mask, start);
+    let jumped = add_jumps(&mut obs, opts.jumps, opts.jump_mm, &mut rng);
+    (obs, jumped)
+}
+
+/// Hides every sample of `rec` that `mask` has missing, frame `f` taking the mask's frame
+/// `(start + f) mod mask.frames`.
+pub fn hide(rec: &mut Recording, mask: &OcclusionMask, start: usize) {
+    if mask.frames == 0 || mask.markers == 0 {
+        return;
+    }
+    let columns = mask.columns(rec);
+    for f in 0..rec.frames() {
+        let mf = (start + f) % mask.frames;
+        for (m, &c) in columns.iter().enumerate() {
+            if mask.missing[mf * mask.markers + c] {
+                rec.set_missing(f, MarkerIndex(m));
             }
         }
     }
+}
+
+/// Displaces `jumps` random stretches of 1 to 30 frames of random markers by a random
+/// vector of `jump_mm.0..jump_mm.1` (log-uniform). Returns, per sample, whether a jump
+/// displaced it.
+pub fn add_jumps(
+    rec: &mut Recording,
+    jumps: usize,
+    jump_mm: (f64, f64),
+    rng: &mut ChaCha8Rng,
+) -> Vec<bool> {
+    let (frames, markers) = (rec.frames(), rec.markers());
     let mut jumped = vec![false; frames * markers];
-    for _ in 0..opts.jumps {
+    for _ in 0..jumps {
         if frames < 2 || markers == 0 {
             break;
         }
         let m = MarkerIndex(rng.random_range(0..markers));
         let len = rng.random_range(1..=30usize).min(frames);
         let a = rng.random_range(0..frames - len + 1);
-        let (lo, hi) = opts.jump_mm;
+        let (lo, hi) = jump_mm;
         let size = lo * (hi / lo).powf(rng.random::<f64>());
         let dir = loop {
             let v = [
@@ -216,15 +268,15 @@ pub fn observe(
             }
         };
         for f in a..a + len {
-            if let Some(p) = obs.position_mm(f, m) {
+            if let Some(p) = rec.position_mm(f, m) {
                 let q = [0, 1, 2].map(|k| p[k] + (dir[k] * size) as f32);
-                let pr = obs.provenance(f, m);
-                obs.set(f, m, q, pr);
+                let pr = rec.provenance(f, m);
+                rec.set(f, m, q, pr);
                 jumped[f * markers + m.0] = true;
             }
         }
     }
-    (obs, jumped)
+    jumped
 }
 
 /// Runs one pipeline trial: observe, correct with `plan`, score.
@@ -237,7 +289,7 @@ pub fn pipeline_trial(
 ) -> Result<PipelineScore, StageError> {
     let (obs, jumped) = observe(truth, mask, opts);
     let mut study = vec![vec![obs.clone()]];
-    run(&mut study, model, plan, &Unattended)?;
+    crate::engine::expected::run_estimated(&mut study, model, plan, &Unattended)?;
     let corrected = study.remove(0).remove(0);
     let mut s = score(truth, &obs, &corrected, &jumped, model, opts);
     s.mask = mask.source.clone();
@@ -351,7 +403,97 @@ pub fn score(
     s.fill_rigid = ErrorSummary::of(fill_rigid);
     s.fill_nonrigid = ErrorSummary::of(fill_nonrigid);
     s.fill_mae_per_coordinate_mm = (abs_n > 0).then(|| abs_sum / abs_n as f64);
+    calibrate(&mut s, truth, obs, corrected, model);
     s
+}
+
+/// Compares the expected errors the correction gave its fills of hidden samples with their
+/// actual errors, per marker and gap length class.
+fn calibrate(
+    s: &mut PipelineScore,
+    truth: &Recording,
+    obs: &Recording,
+    corrected: &Recording,
+    model: &MarkerModel,
+) {
+    use crate::engine::expected::{CLASS_NAMES, class_of, gaps};
+    if corrected.expected_errors_mm().is_none() {
+        return;
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    for m in 0..truth.markers() {
+        let mi = MarkerIndex(m);
+        // [class] -> (gaps, expected, actual)
+        let mut by_class: Vec<(usize, Vec<f64>, Vec<f64>)> =
+            vec![(0, Vec::new(), Vec::new()); CLASS_NAMES.len()];
+        let mut methods: Vec<std::collections::BTreeMap<u8, usize>> =
+            vec![Default::default(); CLASS_NAMES.len()];
+        for (a, len) in gaps(corrected, mi) {
+            let c = class_of(len, corrected.rate_hz());
+            let before = by_class[c].1.len();
+            for f in a..a + len {
+                let (Some(t), Some(p), Some(e)) = (
+                    truth.position_mm(f, mi),
+                    corrected.position_mm(f, mi),
+                    corrected.expected_error_mm(f, mi),
+                ) else {
+                    continue;
+                };
+                if obs.is_valid(f, mi) {
+                    continue;
+                }
+                s.filled_with_expected += 1;
+                if let crate::model::ProvenanceKind::Filled(x)
+                | crate::model::ProvenanceKind::Replaced(x) = corrected.provenance(f, mi).kind()
+                {
+                    *methods[c].entry(x as u8).or_default() += 1;
+                }
+                by_class[c].1.push(e as f64);
+                by_class[c]
+                    .2
+                    .push(distance_mm(p, [t[0] as f64, t[1] as f64, t[2] as f64]));
+            }
+            if by_class[c].1.len() > before {
+                by_class[c].0 += 1;
+            }
+        }
+        for (c, (n_gaps, mut expected, mut actual)) in by_class.into_iter().enumerate() {
+            if expected.is_empty() {
+                continue;
+            }
+            let (e, a) = (median(&mut expected), median(&mut actual));
+            s.calibration.push(CalibrationRow {
+                marker: mi.one_based(),
+                label: model.label(mi),
+                class: CLASS_NAMES[c],
+                method: methods[c]
+                    .iter()
+                    .max_by_key(|(_, n)| **n)
+                    .and_then(|(x, _)| crate::model::FillMethod::from_number(*x)),
+                gaps: n_gaps,
+                samples: expected.len(),
+                expected_median_mm: e,
+                actual_median_mm: a,
+                ratio: e.max(CALIBRATION_FLOOR_MM) / a.max(CALIBRATION_FLOOR_MM),
+            });
+        }
+    }
+    let judged: Vec<&CalibrationRow> = s
+        .calibration
+        .iter()
+        .filter(|r| r.gaps >= CALIBRATION_MIN_GAPS)
+        .collect();
+    s.calibration_rows_judged = judged.len();
+    s.calibrated_share = (!judged.is_empty()).then(|| {
+        judged
+            .iter()
+            .filter(|r| r.ratio <= 1.5 && r.ratio >= 1.0 / 1.5)
+            .count() as f64
+            / judged.len() as f64
+    });
 }
 
 #[cfg(test)]

@@ -1,0 +1,845 @@
+//! The expected error of every fill, estimated on the recording itself.
+//!
+//! A fill's error cannot be measured where it is made (the truth is missing there), but the
+//! same plan can be run where the truth is known. The recording's own occlusion pattern
+//! (every marker's missing frames, simultaneous occlusions kept together) is laid over it
+//! once more, shifted in time, so that measured samples are hidden as the real gaps hid
+//! others, and LED jumps are added. The plan runs on that copy as it ran on the recording
+//! (the stages' own estimators, nothing else), and every fill or replacement of a hidden or
+//! jumped sample is scored against the measurement. The errors are pooled by marker, fill
+//! method and gap length class; a fill of the real run takes the median of the narrowest
+//! pool with enough evidence: the marker's own, then its rigid body's (or the non-rigid
+//! markers'), then every marker's with that method, then every fill of that gap length.
+//!
+//! Two decisions follow from it (issue 16). A replacement of a measured sample is kept only
+//! if it moved the sample farther than `replace_ratio` times its expected error; otherwise
+//! the measurement cannot be told wrong and comes back. With `max_mm`, a fill expected to
+//! err more stays missing and a replacement reverts to the measurement.
+//!
+//! No leakage: a rerun hides only samples that were measured and kept by the real run, and
+//! scores against those measurements; the real gaps have no truth to leak. The trial copy
+//! has both the real gaps and the shifted ones, so its gaps are somewhat more crowded than
+//! the real ones: the estimate leans to the pessimistic side (docs/validation.md measures
+//! how far).
+
+use super::run::{RunReport, run};
+use super::stage::{BlockAt, Control, Section, Share, Stage, StageError, Table, check};
+use super::validate::pipeline::{OcclusionMask, add_jumps, hide};
+use crate::model::{
+    ExpectedParams, FillMethod, MarkerIndex, MarkerModel, Provenance, ProvenanceKind, Recording,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::collections::HashMap;
+use std::time::Instant;
+
+/// Upper ends of the gap length classes, s; the last class is open.
+pub const CLASS_LIMITS_S: [f64; 4] = [0.1, 0.5, 2.0, 8.0];
+/// The classes' names, for reports.
+pub const CLASS_NAMES: [&str; 5] = ["< 0.1 s", "0.1-0.5 s", "0.5-2 s", "2-8 s", ">= 8 s"];
+
+/// The class of a gap of `frames` frames at `rate_hz`.
+pub fn class_of(frames: usize, rate_hz: f64) -> usize {
+    let s = frames as f64 / rate_hz;
+    CLASS_LIMITS_S
+        .iter()
+        .position(|&l| s < l)
+        .unwrap_or(CLASS_LIMITS_S.len())
+}
+
+/// A pool qualifies with errors from at least this many gaps ...
+const MIN_RUNS: usize = 3;
+/// ... and this many samples.
+const MIN_SAMPLES: usize = 10;
+/// Range of displacements of the added jumps, mm (those of the pipeline scenario).
+const JUMP_MM: (f64, f64) = (20.0, 400.0);
+
+/// Where a fill's expected error came from: how narrow the pool was.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Level {
+    /// The marker's own fills by the method, gap length class alike.
+    Marker,
+    /// Its rigid body's markers (or the non-rigid markers).
+    Group,
+    /// Every marker's fills by the method.
+    Method,
+    /// Every fill of that gap length class.
+    Class,
+    /// No pool had enough evidence: the narrowest with any fill by the method, else the
+    /// method's fills of the longest shorter class (which may underestimate). A method
+    /// never seen in the reruns (the learned fill of a marker dead all along) gets none.
+    Weak,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Key {
+    Marker(usize, FillMethod, usize),
+    Group(usize, FillMethod, usize),
+    Method(FillMethod, usize),
+    Class(usize),
+}
+
+#[derive(Default)]
+struct Pool {
+    errors_mm: Vec<f32>,
+    /// Distinct occlusions that gave errors (rerun, first frame): a whole body hidden at
+    /// once is one piece of evidence, not one per marker.
+    events: std::collections::HashSet<(usize, usize)>,
+}
+
+fn median_of(v: &mut [f32]) -> f32 {
+    v.sort_by(f32::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Pools of trial errors and what each qualifying pool predicts.
+#[derive(Default)]
+struct Pools {
+    pools: HashMap<Key, Pool>,
+    /// Reruns scored so far.
+    reruns: usize,
+}
+
+const NON_RIGID: usize = usize::MAX;
+
+impl Pools {
+    fn add_run(
+        &mut self,
+        model: &MarkerModel,
+        event: (usize, usize),
+        m: usize,
+        method: FillMethod,
+        class: usize,
+        e: &[f32],
+    ) {
+        if e.is_empty() {
+            return;
+        }
+        let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
+        for key in [
+            Key::Marker(m, method, class),
+            Key::Group(group, method, class),
+            Key::Method(method, class),
+            Key::Class(class),
+        ] {
+            let p = self.pools.entry(key).or_default();
+            p.errors_mm.extend_from_slice(e);
+            p.events.insert(event);
+        }
+    }
+
+    /// What each pool predicts (the median of its errors, as the calibration judges the
+    /// fills: the median over an occlusion's medians measured worse on the real files),
+    /// and whether it qualifies.
+    fn medians(&mut self) -> HashMap<Key, (f32, bool)> {
+        self.pools
+            .iter_mut()
+            .filter(|(_, p)| !p.errors_mm.is_empty())
+            .map(|(k, p)| {
+                let ok = p.events.len() >= MIN_RUNS && p.errors_mm.len() >= MIN_SAMPLES;
+                (*k, (median_of(&mut p.errors_mm), ok))
+            })
+            .collect()
+    }
+}
+
+fn lookup(
+    medians: &HashMap<Key, (f32, bool)>,
+    model: &MarkerModel,
+    m: usize,
+    method: FillMethod,
+    class: usize,
+) -> Option<(f32, Level)> {
+    let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
+    let keys = [
+        (Key::Marker(m, method, class), Level::Marker),
+        (Key::Group(group, method, class), Level::Group),
+        (Key::Method(method, class), Level::Method),
+        (Key::Class(class), Level::Class),
+    ];
+    keys.iter()
+        .find_map(|(k, l)| medians.get(k).filter(|(_, ok)| *ok).map(|&(e, _)| (e, *l)))
+        .or_else(|| {
+            keys[..3]
+                .iter()
+                .find_map(|(k, _)| medians.get(k).map(|&(e, _)| (e, Level::Weak)))
+        })
+        .or_else(|| {
+            (0..class).rev().find_map(|c| {
+                medians
+                    .get(&Key::Method(method, c))
+                    .map(|&(e, _)| (e, Level::Weak))
+            })
+        })
+}
+
+/// The method a sample's value came from, if a stage filled or replaced it.
+fn method_of(p: Provenance) -> Option<FillMethod> {
+    match p.kind() {
+        ProvenanceKind::Filled(m) | ProvenanceKind::Replaced(m) => Some(m),
+        _ => None,
+    }
+}
+
+/// Runs of samples of marker `m` that are not measured in `rec`: (first frame, length).
+pub(crate) fn gaps(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut start = None;
+    for f in 0..=rec.frames() {
+        let gap = f < rec.frames() && !rec.provenance(f, m).is_measured();
+        match (gap, start) {
+            (true, None) => start = Some(f),
+            (false, Some(a)) => {
+                out.push((a, f - a));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+fn distance_mm(a: [f32; 3], b: [f32; 3]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// What the estimate said and did on one marker of a block.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct MarkerExpected {
+    /// 1-based.
+    pub marker: usize,
+    pub label: String,
+    /// Samples this run filled or replaced (after the decisions below).
+    pub estimated: usize,
+    pub median_mm: Option<f32>,
+    pub p90_mm: Option<f32>,
+    /// Fills and replacements no pool qualified for (left without an expected error).
+    pub no_estimate: usize,
+    /// Replacements that moved a sample less than their expected error: reverted.
+    pub reverted: usize,
+    /// Fills over `max_mm`, left missing (replacements over it are counted as reverted).
+    pub over_limit: usize,
+}
+
+/// A pool of trial errors, for the report: one per method and gap length class.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct PoolRow {
+    pub method: FillMethod,
+    pub class: &'static str,
+    pub gaps: usize,
+    pub samples: usize,
+    pub median_mm: f32,
+    pub p90_mm: f32,
+}
+
+/// The estimate on one block.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct BlockExpected {
+    /// Samples measured and kept that the reruns hid or jumped.
+    pub trial_samples: usize,
+    pub pools: Vec<PoolRow>,
+    pub per_marker: Vec<MarkerExpected>,
+    /// How many fills took their estimate from each level of pool.
+    pub by_level: Vec<(Level, usize)>,
+    pub estimated: usize,
+    pub no_estimate: usize,
+    pub reverted: usize,
+    pub over_limit: usize,
+}
+
+/// The estimate on every block of a study, `[s][b]`.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct ExpectedReport {
+    pub reruns: usize,
+    pub max_mm: Option<f64>,
+    pub replace_ratio: f64,
+    pub seconds: f64,
+    pub blocks: Vec<Vec<BlockExpected>>,
+}
+
+impl ExpectedReport {
+    pub fn at(&self, at: BlockAt) -> Option<&BlockExpected> {
+        self.blocks.get(at.subject)?.get(at.block)
+    }
+
+    /// What it says about block `at`, as tables and lines.
+    pub fn sections(&self, at: BlockAt) -> Vec<Section> {
+        let Some(b) = self.at(at) else {
+            return Vec::new();
+        };
+        let mut out = vec![Section::Line(format!(
+            "expected error: {} fills and replacements estimated from {} hidden or jumped samples ({} rerun{}); {} without an estimate; {} replacements reverted (moved less than {} x their expected error){}",
+            b.estimated,
+            b.trial_samples,
+            self.reruns,
+            if self.reruns == 1 { "" } else { "s" },
+            b.no_estimate,
+            b.reverted,
+            self.replace_ratio,
+            match self.max_mm {
+                Some(x) => format!("; {} fills over {x} mm left missing", b.over_limit),
+                None => String::new(),
+            }
+        ))];
+        let mut t = Table::new(&[
+            "marker",
+            "estimated",
+            "median mm",
+            "p90 mm",
+            "no estimate",
+            "reverted",
+            "over limit",
+        ]);
+        let mm = |x: Option<f32>| x.map_or("-".into(), |v| format!("{v:.1}"));
+        for m in b
+            .per_marker
+            .iter()
+            .filter(|m| m.estimated + m.reverted + m.over_limit > 0)
+        {
+            t.row(
+                vec![
+                    format!("{} {}", m.marker, m.label),
+                    m.estimated.to_string(),
+                    mm(m.median_mm),
+                    mm(m.p90_mm),
+                    m.no_estimate.to_string(),
+                    m.reverted.to_string(),
+                    m.over_limit.to_string(),
+                ],
+                None,
+            );
+        }
+        if !t.rows.is_empty() {
+            out.push(Section::Table(t));
+        }
+        out
+    }
+}
+
+/// Runs `plan` over `study` as [`run`] does, then, if the model's `params.expected` asks for
+/// it, estimates the expected error of every sample the plan filled or replaced (stored in
+/// the recordings, [`Recording::expected_error_mm`]) and takes the decisions above. This is
+/// what `correct`, `batch`, the app and the pipeline scenario run.
+pub fn run_estimated(
+    study: &mut [Vec<Recording>],
+    model: &MarkerModel,
+    plan: &[&'static Stage],
+    control: &dyn Control,
+) -> Result<RunReport, StageError> {
+    let params = &model.params.expected;
+    if !params.enabled || plan.is_empty() {
+        return run(study, model, plan, control);
+    }
+    let input: Vec<Vec<Recording>> = study.to_vec();
+    let share = 1.0 / (1.0 + params.reruns as f64);
+    let mut report = run(
+        study,
+        model,
+        plan,
+        &Share {
+            outer: control,
+            prefix: "",
+            lo: 0.0,
+            width: share,
+        },
+    )?;
+    let expected = estimate(
+        &input,
+        study,
+        model,
+        plan,
+        params,
+        &Share {
+            outer: control,
+            prefix: "expected error",
+            lo: share,
+            width: 1.0 - share,
+        },
+    )?;
+    report.expected = Some(expected);
+    control.progress(1.0, "done");
+    Ok(report)
+}
+
+/// Estimates the expected errors of what the plan did to `input` (giving `corrected`), and
+/// takes the decisions, on `corrected` in place.
+pub fn estimate(
+    input: &[Vec<Recording>],
+    corrected: &mut [Vec<Recording>],
+    model: &MarkerModel,
+    plan: &[&'static Stage],
+    params: &ExpectedParams,
+    control: &dyn Control,
+) -> Result<ExpectedReport, StageError> {
+    let t0 = Instant::now();
+    let mut pools: Vec<Vec<Pools>> = input
+        .iter()
+        .map(|s| s.iter().map(|_| Pools::default()).collect())
+        .collect();
+    let mut trial_samples: Vec<Vec<usize>> = input.iter().map(|s| vec![0; s.len()]).collect();
+    for r in 0..params.reruns {
+        check(control)?;
+        let mut jumped: Vec<Vec<Vec<bool>>> = Vec::new();
+        let mut trial: Vec<Vec<Recording>> = Vec::new();
+        for (s, blocks) in input.iter().enumerate() {
+            let (mut js, mut ts) = (Vec::new(), Vec::new());
+            for (b, rec) in blocks.iter().enumerate() {
+                let mut rng = ChaCha8Rng::seed_from_u64(
+                    params
+                        .seed
+                        .wrapping_mul(1_000_003)
+                        .wrapping_add((r * 7919 + s * 104_729 + b) as u64),
+                );
+                let frames = rec.frames();
+                let mut obs = rec.clone();
+                // A shift between a quarter and three quarters of the recording, so that the
+                // pattern falls on other frames than its own.
+                let start = frames / 4 + rng.random_range(0..(frames / 2).max(1));
+                hide(&mut obs, &OcclusionMask::of(rec, "own pattern"), start);
+                let n = (params.jumps_per_minute * rec.duration_s() / 60.0).round() as usize;
+                js.push(add_jumps(&mut obs, n, JUMP_MM, &mut rng));
+                ts.push(obs);
+            }
+            jumped.push(js);
+            trial.push(ts);
+        }
+        let observed = trial.clone();
+        let part = Share {
+            outer: control,
+            prefix: "",
+            lo: r as f64 / params.reruns as f64,
+            width: 1.0 / params.reruns as f64,
+        };
+        run(&mut trial, model, plan, &part)?;
+        for (s, blocks) in input.iter().enumerate() {
+            for (b, rec) in blocks.iter().enumerate() {
+                trial_samples[s][b] += score_trial(
+                    &mut pools[s][b],
+                    model,
+                    rec,
+                    &corrected[s][b],
+                    &observed[s][b],
+                    &trial[s][b],
+                    &jumped[s][b],
+                );
+            }
+        }
+    }
+    let mut blocks = Vec::new();
+    for (s, subject) in input.iter().enumerate() {
+        let mut out = Vec::new();
+        for (b, rec) in subject.iter().enumerate() {
+            let mut be = assign(&mut pools[s][b], model, rec, &mut corrected[s][b], params);
+            be.trial_samples = trial_samples[s][b];
+            out.push(be);
+        }
+        blocks.push(out);
+    }
+    Ok(ExpectedReport {
+        reruns: params.reruns,
+        max_mm: params.max_mm,
+        replace_ratio: params.replace_ratio,
+        seconds: t0.elapsed().as_secs_f64(),
+        blocks,
+    })
+}
+
+/// Adds the errors of one rerun on one block to `pools`; returns how many samples it
+/// scored.
+fn score_trial(
+    pools: &mut Pools,
+    model: &MarkerModel,
+    input: &Recording,
+    corrected: &Recording,
+    observed: &Recording,
+    trial: &Recording,
+    jumped: &[bool],
+) -> usize {
+    let markers = input.markers();
+    let rerun = pools.reruns;
+    pools.reruns += 1;
+    let mut n = 0;
+    for m in 0..markers.min(model.marker_count) {
+        let mi = MarkerIndex(m);
+        for (a, len) in gaps(trial, mi) {
+            let class = class_of(len, input.rate_hz());
+            let mut by_method: Vec<(FillMethod, Vec<f32>)> = Vec::new();
+            for f in a..a + len {
+                let truth_kept = input.provenance(f, mi).is_measured()
+                    && corrected.provenance(f, mi).is_measured();
+                let tried = !observed.is_valid(f, mi) || jumped[f * markers + m];
+                if !(truth_kept && tried) {
+                    continue;
+                }
+                let (Some(method), Some(p), Some(t)) = (
+                    method_of(trial.provenance(f, mi)),
+                    trial.position_mm(f, mi),
+                    input.position_mm(f, mi),
+                ) else {
+                    continue;
+                };
+                let e = distance_mm(p, t);
+                match by_method.iter_mut().find(|(x, _)| *x == method) {
+                    Some((_, v)) => v.push(e),
+                    None => by_method.push((method, vec![e])),
+                }
+            }
+            for (method, e) in by_method {
+                n += e.len();
+                pools.add_run(model, (rerun, a), m, method, class, &e);
+            }
+        }
+    }
+    n
+}
+
+/// Gives every sample the plan filled or replaced in `corrected` its expected error, and
+/// takes the decisions (revert, leave missing).
+fn assign(
+    pools: &mut Pools,
+    model: &MarkerModel,
+    input: &Recording,
+    corrected: &mut Recording,
+    params: &ExpectedParams,
+) -> BlockExpected {
+    let medians = pools.medians();
+    let mut report = BlockExpected::default();
+    let mut rows: Vec<PoolRow> = pools
+        .pools
+        .iter()
+        .filter_map(|(k, p)| match *k {
+            Key::Method(method, class) if !p.errors_mm.is_empty() => {
+                let q = |x: f64| p.errors_mm[((p.errors_mm.len() - 1) as f64 * x).round() as usize];
+                Some(PoolRow {
+                    method,
+                    class: CLASS_NAMES[class],
+                    gaps: p.events.len(),
+                    samples: p.errors_mm.len(),
+                    median_mm: q(0.5),
+                    p90_mm: q(0.9),
+                })
+            }
+            _ => None,
+        })
+        .collect();
+    rows.sort_by_key(|r| {
+        (
+            r.method as u8,
+            CLASS_NAMES.iter().position(|c| *c == r.class),
+        )
+    });
+    report.pools = rows;
+    let (frames, markers) = (corrected.frames(), corrected.markers());
+    let mut errors: Vec<f32> = match input.expected_errors_mm() {
+        Some(e) => e.to_vec(),
+        None => vec![f32::NAN; frames * markers],
+    };
+    let mut levels: HashMap<Level, usize> = HashMap::new();
+    for m in 0..markers {
+        let mi = MarkerIndex(m);
+        let mut row = MarkerExpected {
+            marker: mi.one_based(),
+            label: model.label(mi),
+            ..Default::default()
+        };
+        let mut mine = Vec::new();
+        for (a, len) in gaps(corrected, mi) {
+            let class = class_of(len, corrected.rate_hz());
+            // Consecutive samples by one method, each estimated and judged as a whole.
+            let mut f = a;
+            while f < a + len {
+                let p = corrected.provenance(f, mi);
+                let mut g = f + 1;
+                while g < a + len && corrected.provenance(g, mi) == p {
+                    g += 1;
+                }
+                let changed = (f..g).any(|k| {
+                    input.provenance(k, mi) != p
+                        || input.position_mm(k, mi).map(|x| x.map(f32::to_bits))
+                            != corrected.position_mm(k, mi).map(|x| x.map(f32::to_bits))
+                });
+                if let (Some(method), true, true) = (method_of(p), changed, m < model.marker_count)
+                {
+                    judge(
+                        (f, g),
+                        mi,
+                        p,
+                        lookup(&medians, model, m, method, class),
+                        input,
+                        corrected,
+                        params,
+                        &mut row,
+                        &mut errors,
+                        &mut levels,
+                        &mut mine,
+                    );
+                }
+                f = g;
+            }
+        }
+        mine.sort_by(f32::total_cmp);
+        let q = |x: f64| {
+            (!mine.is_empty()).then(|| mine[((mine.len() - 1) as f64 * x).round() as usize])
+        };
+        row.median_mm = q(0.5);
+        row.p90_mm = q(0.9);
+        report.estimated += row.estimated;
+        report.no_estimate += row.no_estimate;
+        report.reverted += row.reverted;
+        report.over_limit += row.over_limit;
+        report.per_marker.push(row);
+    }
+    let mut by_level: Vec<(Level, usize)> = levels.into_iter().collect();
+    by_level.sort();
+    report.by_level = by_level;
+    // Entries of samples that have no value any more (left missing) are dropped.
+    for (i, e) in errors.iter_mut().enumerate() {
+        if !corrected.provenance_all()[i].has_value() || corrected.provenance_all()[i].is_measured()
+        {
+            *e = f32::NAN;
+        }
+    }
+    // The length always matches: `errors` was made for this recording.
+    let _ = corrected.set_expected_errors_mm(Some(errors));
+    report
+}
+
+/// Estimates and judges one stretch `frames.0..frames.1` of marker `mi`, all with
+/// provenance `p`.
+#[allow(clippy::too_many_arguments)]
+fn judge(
+    frames: (usize, usize),
+    mi: MarkerIndex,
+    p: Provenance,
+    estimate: Option<(f32, Level)>,
+    input: &Recording,
+    corrected: &mut Recording,
+    params: &ExpectedParams,
+    row: &mut MarkerExpected,
+    errors: &mut [f32],
+    levels: &mut HashMap<Level, usize>,
+    mine: &mut Vec<f32>,
+) {
+    let markers = corrected.markers();
+    let n = frames.1 - frames.0;
+    let Some((e, level)) = estimate else {
+        row.no_estimate += n;
+        for f in frames.0..frames.1 {
+            errors[f * markers + mi.0] = f32::NAN;
+        }
+        return;
+    };
+    let replaced = matches!(p.kind(), ProvenanceKind::Replaced(_));
+    let over = params.max_mm.is_some_and(|x| e as f64 > x);
+    let revert = replaced && {
+        let mut moved: Vec<f32> = (frames.0..frames.1)
+            .filter_map(|f| {
+                Some(distance_mm(
+                    corrected.position_mm(f, mi)?,
+                    input.position_mm(f, mi)?,
+                ))
+            })
+            .collect();
+        moved.sort_by(f32::total_cmp);
+        over || moved
+            .get(moved.len() / 2)
+            .is_some_and(|&d| (d as f64) <= params.replace_ratio * e as f64)
+    };
+    if revert {
+        for f in frames.0..frames.1 {
+            if let Some(x) = input.position_mm(f, mi) {
+                corrected.set(f, mi, x, input.provenance(f, mi));
+            }
+            errors[f * markers + mi.0] = f32::NAN;
+        }
+        row.reverted += n;
+        return;
+    }
+    if over {
+        for f in frames.0..frames.1 {
+            corrected.set_missing(f, mi);
+            errors[f * markers + mi.0] = f32::NAN;
+        }
+        row.over_limit += n;
+        return;
+    }
+    for f in frames.0..frames.1 {
+        errors[f * markers + mi.0] = e;
+    }
+    row.estimated += n;
+    mine.extend(std::iter::repeat_n(e, n));
+    *levels.entry(level).or_default() += n;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate};
+    use crate::engine::stage::Unattended;
+    use crate::engine::stages;
+    use crate::model::SourceInfo;
+
+    fn line(frames: usize) -> Recording {
+        let pos = (0..frames).map(|f| [f as f32, 0.0, 1000.0]).collect();
+        Recording::from_positions_mm(
+            100.0,
+            vec!["a".into()],
+            pos,
+            SourceInfo::new("t", crate::model::LengthUnit::Millimetres),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn classes_split_at_their_limits() {
+        assert_eq!(class_of(9, 100.0), 0);
+        assert_eq!(class_of(10, 100.0), 1);
+        assert_eq!(class_of(199, 100.0), 2);
+        assert_eq!(class_of(800, 100.0), 4);
+    }
+
+    #[test]
+    fn a_replacement_within_its_expected_error_reverts_and_a_fill_over_the_limit_goes() {
+        let input = line(100);
+        let mut corrected = input.clone();
+        let spike = Provenance::replaced(FillMethod::Spike);
+        let a = MarkerIndex(0);
+        for f in 10..15 {
+            corrected.set(f, a, [f as f32 + 0.5, 0.0, 1000.0], spike);
+        }
+        for f in 50..55 {
+            corrected.set(f, a, [f as f32, 40.0, 1000.0], spike);
+        }
+        let params = ExpectedParams::default();
+        let (mut row, mut levels, mut mine) = Default::default();
+        let mut errors = vec![f32::NAN; 100];
+        for (lo, hi) in [(10, 15), (50, 55)] {
+            judge(
+                (lo, hi),
+                a,
+                spike,
+                Some((2.0, Level::Marker)),
+                &input,
+                &mut corrected,
+                &params,
+                &mut row,
+                &mut errors,
+                &mut levels,
+                &mut mine,
+            );
+        }
+        // Moved 0.5 mm, expected to err 2 mm: the measurement comes back.
+        assert!((10..15).all(|f| corrected.provenance(f, a).is_measured()));
+        assert_eq!(corrected.position_mm(12, a), input.position_mm(12, a));
+        // Moved 40 mm: kept, with its expected error.
+        assert!((50..55).all(|f| corrected.provenance(f, a) == spike));
+        assert_eq!((row.reverted, row.estimated), (5, 5));
+        assert_eq!(errors[52], 2.0);
+        assert!(errors[12].is_nan());
+
+        // A fill expected to err more than max_mm stays missing.
+        let mut gap = input.clone();
+        let fill = Provenance::filled(FillMethod::Pca);
+        for f in 70..80 {
+            gap.set(f, a, [f as f32, 0.0, 1000.0], fill);
+        }
+        let limited = ExpectedParams {
+            max_mm: Some(20.0),
+            ..Default::default()
+        };
+        let mut row = MarkerExpected::default();
+        judge(
+            (70, 80),
+            a,
+            fill,
+            Some((30.0, Level::Group)),
+            &input,
+            &mut gap,
+            &limited,
+            &mut row,
+            &mut errors,
+            &mut levels,
+            &mut mine,
+        );
+        assert_eq!(row.over_limit, 10);
+        assert!((70..80).all(|f| !gap.is_valid(f, a)));
+        // Without an estimate nothing is decided.
+        let mut row = MarkerExpected::default();
+        let before = corrected.clone();
+        judge(
+            (50, 55),
+            a,
+            spike,
+            None,
+            &input,
+            &mut corrected,
+            &limited,
+            &mut row,
+            &mut errors,
+            &mut levels,
+            &mut mine,
+        );
+        assert_eq!(row.no_estimate, 5);
+        assert_eq!(corrected.positions_mm(), before.positions_mm());
+    }
+
+    #[test]
+    fn every_fill_of_the_demo_gets_an_expected_error_and_no_measured_sample_does() {
+        let demo = generate(&DemoConfig {
+            seconds: 20.0,
+            seed: 7,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let plan = [
+            &stages::spike::STAGE,
+            &stages::within::STAGE,
+            &stages::body::STAGE,
+            &stages::outlier::STAGE,
+            &stages::posture::STAGE,
+            &stages::pca::STAGE,
+        ];
+        let mut study = vec![vec![demo.recording.clone()]];
+        let report = run_estimated(&mut study, &model, &plan, &Unattended).unwrap();
+        let out = &study[0][0];
+        let e = report.expected.as_ref().unwrap();
+        let b = e.at(BlockAt::new(0, 0)).unwrap();
+        assert!(b.trial_samples > 1000, "{}", b.trial_samples);
+        let (mut fills, mut with) = (0, 0);
+        for f in 0..out.frames() {
+            for m in 0..out.markers() {
+                let mi = MarkerIndex(m);
+                let p = out.provenance(f, mi);
+                let x = out.expected_error_mm(f, mi);
+                if p.is_measured() || !p.has_value() {
+                    assert_eq!(x, None, "frame {f} marker {m}: {p:?}");
+                } else if demo.recording.provenance(f, mi) != p {
+                    fills += 1;
+                    with += x.is_some() as usize;
+                }
+            }
+        }
+        assert_eq!(with + b.no_estimate, fills);
+        assert!(with * 100 >= fills * 95, "{with} of {fills}");
+        // The expected errors are those of the fills (rigid clusters a few mm, the whole
+        // head hidden for seconds tens of mm), not zero and not wild.
+        let mut all: Vec<f32> = (0..out.frames() * out.markers())
+            .filter_map(|i| out.expected_error_mm(i / 32, MarkerIndex(i % 32)))
+            .collect();
+        all.sort_by(f32::total_cmp);
+        let median = all[all.len() / 2];
+        assert!(median > 0.05 && median < 20.0, "median {median}");
+        // The decisions are counted per marker and in total.
+        let per: usize = b.per_marker.iter().map(|m| m.estimated).sum();
+        assert_eq!(per, b.estimated);
+        assert!(e.sections(BlockAt::new(0, 0)).len() >= 2);
+        let j = serde_json::to_value(e).unwrap();
+        assert!(
+            j["blocks"][0][0]["pools"]
+                .as_array()
+                .is_some_and(|p| !p.is_empty())
+        );
+    }
+}
