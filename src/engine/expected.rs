@@ -22,6 +22,7 @@
 //! the real ones: the estimate leans to the pessimistic side (docs/validation.md measures
 //! how far).
 
+use super::gpca::{GpcaOptions, candidates};
 use super::run::{RunReport, run};
 use super::stage::{BlockAt, Control, Section, Share, Stage, StageError, Table, check};
 use super::validate::pipeline::{OcclusionMask, add_jumps, hide};
@@ -98,11 +99,18 @@ fn median_of(v: &mut [f32]) -> f32 {
 #[derive(Default)]
 struct Pools {
     pools: HashMap<Key, Pool>,
+    /// The PCA candidate's error minus the stage's, on the samples both filled, keyed by the
+    /// stage's method: the paired comparison that decides between them.
+    pairs: Pools2,
     /// Reruns scored so far.
     reruns: usize,
 }
 
 const NON_RIGID: usize = usize::MAX;
+
+/// Pools without the class-only level (for the paired differences).
+#[derive(Default)]
+struct Pools2(HashMap<Key, Pool>);
 
 impl Pools {
     fn add_run(
@@ -117,32 +125,81 @@ impl Pools {
         if e.is_empty() {
             return;
         }
-        let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
-        for key in [
-            Key::Marker(m, method, class),
-            Key::Group(group, method, class),
-            Key::Method(method, class),
-            Key::Class(class),
-        ] {
-            let p = self.pools.entry(key).or_default();
-            p.errors_mm.extend_from_slice(e);
-            p.events.insert(event);
-        }
+        add_to(&mut self.pools, model, event, m, method, class, e, true);
+    }
+
+    /// What each pool of paired differences says (median, qualifies).
+    fn pair_medians(&mut self) -> HashMap<Key, (f32, bool)> {
+        medians_of(&mut self.pairs.0)
     }
 
     /// What each pool predicts (the median of its errors, as the calibration judges the
     /// fills: the median over an occlusion's medians measured worse on the real files),
     /// and whether it qualifies.
     fn medians(&mut self) -> HashMap<Key, (f32, bool)> {
-        self.pools
-            .iter_mut()
-            .filter(|(_, p)| !p.errors_mm.is_empty())
-            .map(|(k, p)| {
-                let ok = p.events.len() >= MIN_RUNS && p.errors_mm.len() >= MIN_SAMPLES;
-                (*k, (median_of(&mut p.errors_mm), ok))
-            })
-            .collect()
+        medians_of(&mut self.pools)
     }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn add_to(
+    pools: &mut HashMap<Key, Pool>,
+    model: &MarkerModel,
+    event: (usize, usize),
+    m: usize,
+    method: FillMethod,
+    class: usize,
+    e: &[f32],
+    with_class: bool,
+) {
+    if e.is_empty() {
+        return;
+    }
+    let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
+    let keys = [
+        Key::Marker(m, method, class),
+        Key::Group(group, method, class),
+        Key::Method(method, class),
+        Key::Class(class),
+    ];
+    for key in &keys[..if with_class { 4 } else { 3 }] {
+        let p = pools.entry(*key).or_default();
+        p.errors_mm.extend_from_slice(e);
+        p.events.insert(event);
+    }
+}
+
+fn medians_of(pools: &mut HashMap<Key, Pool>) -> HashMap<Key, (f32, bool)> {
+    pools
+        .iter_mut()
+        .filter(|(_, p)| !p.errors_mm.is_empty())
+        .map(|(k, p)| {
+            let ok = p.events.len() >= MIN_RUNS && p.errors_mm.len() >= MIN_SAMPLES;
+            (*k, (median_of(&mut p.errors_mm), ok))
+        })
+        .collect()
+}
+
+/// Whether the PCA candidate beats the stage's method `x` on marker `m`'s gaps of `class`:
+/// the paired differences of the narrowest pool with enough evidence, else of the narrowest
+/// with any.
+fn candidate_wins(
+    pairs: &HashMap<Key, (f32, bool)>,
+    model: &MarkerModel,
+    m: usize,
+    x: FillMethod,
+    class: usize,
+) -> bool {
+    let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
+    let keys = [
+        Key::Marker(m, x, class),
+        Key::Group(group, x, class),
+        Key::Method(x, class),
+    ];
+    keys.iter()
+        .find_map(|k| pairs.get(k).filter(|(_, ok)| *ok))
+        .or_else(|| keys.iter().find_map(|k| pairs.get(k)))
+        .is_some_and(|(d, _)| *d < 0.0)
 }
 
 fn lookup(
@@ -221,6 +278,8 @@ pub struct MarkerExpected {
     pub reverted: usize,
     /// Fills over `max_mm`, left missing (replacements over it are counted as reverted).
     pub over_limit: usize,
+    /// Samples filled by the PCA over all markers instead of a stage (or of nothing).
+    pub chosen_pca: usize,
 }
 
 /// A pool of trial errors, for the report: one per method and gap length class.
@@ -247,6 +306,7 @@ pub struct BlockExpected {
     pub no_estimate: usize,
     pub reverted: usize,
     pub over_limit: usize,
+    pub chosen_pca: usize,
 }
 
 /// The estimate on every block of a study, `[s][b]`.
@@ -270,11 +330,12 @@ impl ExpectedReport {
             return Vec::new();
         };
         let mut out = vec![Section::Line(format!(
-            "expected error: {} fills and replacements estimated from {} hidden or jumped samples ({} rerun{}); {} without an estimate; {} replacements reverted (moved less than {} x their expected error){}",
+            "expected error: {} fills and replacements estimated from {} hidden or jumped samples ({} rerun{}); {} of them by the PCA over all markers, which the reruns found better there; {} without an estimate; {} replacements reverted (moved less than {} x their expected error){}",
             b.estimated,
             b.trial_samples,
             self.reruns,
             if self.reruns == 1 { "" } else { "s" },
+            b.chosen_pca,
             b.no_estimate,
             b.reverted,
             self.replace_ratio,
@@ -291,6 +352,7 @@ impl ExpectedReport {
             "no estimate",
             "reverted",
             "over limit",
+            "pca over all",
         ]);
         let mm = |x: Option<f32>| x.map_or("-".into(), |v| format!("{v:.1}"));
         for m in b
@@ -307,6 +369,7 @@ impl ExpectedReport {
                     m.no_estimate.to_string(),
                     m.reverted.to_string(),
                     m.over_limit.to_string(),
+                    m.chosen_pca.to_string(),
                 ],
                 None,
             );
@@ -379,6 +442,13 @@ pub fn estimate(
         .map(|s| s.iter().map(|_| Pools::default()).collect())
         .collect();
     let mut trial_samples: Vec<Vec<usize>> = input.iter().map(|s| vec![0; s.len()]).collect();
+    let gpca = params.pca_candidate.then_some(GpcaOptions {
+        window_s: params.pca_window_s,
+        min_gap_s: CLASS_LIMITS_S[0],
+        markers: model.marker_count,
+    });
+    let candidates_of =
+        |rec: &Recording| gpca.as_ref().map_or_else(Vec::new, |o| candidates(rec, o));
     for r in 0..params.reruns {
         check(control)?;
         let mut jumped: Vec<Vec<Vec<bool>>> = Vec::new();
@@ -415,6 +485,8 @@ pub fn estimate(
         run(&mut trial, model, plan, &part)?;
         for (s, blocks) in input.iter().enumerate() {
             for (b, rec) in blocks.iter().enumerate() {
+                check(control)?;
+                let offered = candidates_of(&observed[s][b]);
                 trial_samples[s][b] += score_trial(
                     &mut pools[s][b],
                     model,
@@ -423,6 +495,7 @@ pub fn estimate(
                     &observed[s][b],
                     &trial[s][b],
                     &jumped[s][b],
+                    &offered,
                 );
             }
         }
@@ -431,7 +504,15 @@ pub fn estimate(
     for (s, subject) in input.iter().enumerate() {
         let mut out = Vec::new();
         for (b, rec) in subject.iter().enumerate() {
-            let mut be = assign(&mut pools[s][b], model, rec, &mut corrected[s][b], params);
+            let offered = candidates_of(rec);
+            let mut be = assign(
+                &mut pools[s][b],
+                model,
+                rec,
+                &mut corrected[s][b],
+                params,
+                &offered,
+            );
             be.trial_samples = trial_samples[s][b];
             out.push(be);
         }
@@ -446,8 +527,10 @@ pub fn estimate(
     })
 }
 
-/// Adds the errors of one rerun on one block to `pools`; returns how many samples it
-/// scored.
+/// Adds the errors of one rerun on one block to `pools` (the plan's fills, and the PCA
+/// candidates `offered` for the observation, frame-major, empty for none); returns how many
+/// samples it scored.
+#[allow(clippy::too_many_arguments)]
 fn score_trial(
     pools: &mut Pools,
     model: &MarkerModel,
@@ -456,6 +539,7 @@ fn score_trial(
     observed: &Recording,
     trial: &Recording,
     jumped: &[bool],
+    offered: &[[f32; 3]],
 ) -> usize {
     let markers = input.markers();
     let rerun = pools.reruns;
@@ -466,12 +550,27 @@ fn score_trial(
         for (a, len) in gaps(trial, mi) {
             let class = class_of(len, input.rate_hz());
             let mut by_method: Vec<(FillMethod, Vec<f32>)> = Vec::new();
+            let mut by_pair: Vec<(FillMethod, Vec<f32>)> = Vec::new();
             for f in a..a + len {
                 let truth_kept = input.provenance(f, mi).is_measured()
                     && corrected.provenance(f, mi).is_measured();
                 let tried = !observed.is_valid(f, mi) || jumped[f * markers + m];
                 if !(truth_kept && tried) {
                     continue;
+                }
+                let mut candidate = None;
+                if let (Some(c), Some(t)) = (offered.get(f * markers + m), input.position_mm(f, mi))
+                    && c[0].is_finite()
+                {
+                    let e = distance_mm(*c, t);
+                    candidate = Some(e);
+                    match by_method
+                        .iter_mut()
+                        .find(|(x, _)| *x == FillMethod::GlobalPca)
+                    {
+                        Some((_, v)) => v.push(e),
+                        None => by_method.push((FillMethod::GlobalPca, vec![e])),
+                    }
                 }
                 let (Some(method), Some(p), Some(t)) = (
                     method_of(trial.provenance(f, mi)),
@@ -485,9 +584,29 @@ fn score_trial(
                     Some((_, v)) => v.push(e),
                     None => by_method.push((method, vec![e])),
                 }
+                if let Some(g) = candidate {
+                    match by_pair.iter_mut().find(|(x, _)| *x == method) {
+                        Some((_, v)) => v.push(g - e),
+                        None => by_pair.push((method, vec![g - e])),
+                    }
+                }
+            }
+            for (method, d) in by_pair {
+                add_to(
+                    &mut pools.pairs.0,
+                    model,
+                    (rerun, a),
+                    m,
+                    method,
+                    class,
+                    &d,
+                    false,
+                );
             }
             for (method, e) in by_method {
-                n += e.len();
+                if method != FillMethod::GlobalPca {
+                    n += e.len();
+                }
                 pools.add_run(model, (rerun, a), m, method, class, &e);
             }
         }
@@ -503,8 +622,10 @@ fn assign(
     input: &Recording,
     corrected: &mut Recording,
     params: &ExpectedParams,
+    offered: &[[f32; 3]],
 ) -> BlockExpected {
     let medians = pools.medians();
+    let pairs = pools.pair_medians();
     let mut report = BlockExpected::default();
     let mut rows: Vec<PoolRow> = pools
         .pools
@@ -555,6 +676,44 @@ fn assign(
                 while g < a + len && corrected.provenance(g, mi) == p {
                     g += 1;
                 }
+                // The PCA candidate instead of the stage's fill (or of nothing), where the
+                // reruns say it errs less.
+                let gap_fill = matches!(p.kind(), ProvenanceKind::Filled(_))
+                    || (!p.has_value() && (f..g).all(|k| !input.provenance(k, mi).has_value()));
+                let offer_here = gap_fill
+                    && m < model.marker_count
+                    && (f..g).all(|k| {
+                        offered
+                            .get(k * markers + m)
+                            .is_some_and(|c| c[0].is_finite())
+                    });
+                // Decided on the reruns' samples both filled: the median of the candidate's
+                // error minus the stage's.
+                if offer_here
+                    && let Some((eg, lg)) = lookup(&medians, model, m, FillMethod::GlobalPca, class)
+                    && method_of(p).is_none_or(|x| candidate_wins(&pairs, model, m, x, class))
+                {
+                    let pca = Provenance::filled(FillMethod::GlobalPca);
+                    for k in f..g {
+                        corrected.set(k, mi, offered[k * markers + m], pca);
+                    }
+                    row.chosen_pca += g - f;
+                    judge(
+                        (f, g),
+                        mi,
+                        pca,
+                        Some((eg, lg)),
+                        input,
+                        corrected,
+                        params,
+                        &mut row,
+                        &mut errors,
+                        &mut levels,
+                        &mut mine,
+                    );
+                    f = g;
+                    continue;
+                }
                 let changed = (f..g).any(|k| {
                     input.provenance(k, mi) != p
                         || input.position_mm(k, mi).map(|x| x.map(f32::to_bits))
@@ -589,6 +748,7 @@ fn assign(
         report.no_estimate += row.no_estimate;
         report.reverted += row.reverted;
         report.over_limit += row.over_limit;
+        report.chosen_pca += row.chosen_pca;
         report.per_marker.push(row);
     }
     let mut by_level: Vec<(Level, usize)> = levels.into_iter().collect();

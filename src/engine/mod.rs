@@ -12,6 +12,7 @@
 
 pub mod bodies;
 pub mod expected;
+pub mod gpca;
 pub mod interp;
 pub mod learned;
 pub mod nonrigid;

@@ -303,6 +303,12 @@ pub struct ExpectedParams {
     /// Fills expected to err more than this stay missing (and replacements revert to the
     /// measurement), mm; none when absent.
     pub max_mm: Option<f64>,
+    /// Also try a PCA over all markers, local in time (after Gløersen & Federolf 2016), on
+    /// every gap of 0.1 s or more, and take it where the reruns say it errs less than the
+    /// stage's fill (or where no stage filled).
+    pub pca_candidate: bool,
+    /// Its model learns from this much before and after a gap, s.
+    pub pca_window_s: f64,
 }
 
 impl Default for ExpectedParams {
@@ -314,6 +320,8 @@ impl Default for ExpectedParams {
             seed: 1,
             replace_ratio: 1.0,
             max_mm: None,
+            pca_candidate: true,
+            pca_window_s: 60.0,
         }
     }
 }
@@ -479,6 +487,7 @@ impl Params {
         if let Some(x) = self.expected.max_mm {
             positive("expected.max_mm", x)?;
         }
+        positive("expected.pca_window_s", self.expected.pca_window_s)?;
         percentile("learned.keep_percentile", self.learned.keep_percentile)?;
         if !(1..=16).contains(&self.learned.ensemble) {
             return bad("learned.ensemble", "must be 1 to 16 networks".into());

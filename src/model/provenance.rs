@@ -49,10 +49,14 @@ pub enum FillMethod {
     /// A rigid body's pose from the rest of the person (a PCA over the body plan), then its
     /// template: long occlusions of a whole body.
     Body = 11,
+    /// A principal-component model of all the markers, local in time (after Gløersen &
+    /// Federolf 2016), chosen over a stage's fill where the expected-error reruns said it
+    /// errs less.
+    GlobalPca = 12,
 }
 
 impl FillMethod {
-    pub const ALL: [FillMethod; 11] = [
+    pub const ALL: [FillMethod; 12] = [
         FillMethod::RigidWithin,
         FillMethod::RigidBetween,
         FillMethod::RigidAcross,
@@ -64,6 +68,7 @@ impl FillMethod {
         FillMethod::Learned,
         FillMethod::Spike,
         FillMethod::Body,
+        FillMethod::GlobalPca,
     ];
 
     pub fn from_number(n: u8) -> Option<FillMethod> {
@@ -83,6 +88,7 @@ impl FillMethod {
             FillMethod::Learned => "learned",
             FillMethod::Spike => "spike",
             FillMethod::Body => "body from the others",
+            FillMethod::GlobalPca => "pca over all markers",
         }
     }
 }
@@ -241,5 +247,6 @@ mod tests {
         );
         assert_eq!(Provenance::removed(FillMethod::Spike).code(), 58);
         assert_eq!(Provenance::filled(FillMethod::Body).code(), 27);
+        assert_eq!(Provenance::filled(FillMethod::GlobalPca).code(), 28);
     }
 }

@@ -1,0 +1,84 @@
+//! The PCA over all markers (`engine::gpca`) on its own, in the LWPCA benchmark's design:
+//! 3, 6 or 9 markers of a complete recording hidden together for 370 frames, 10 trials each
+//! (markers and window from a fixed seed), mean absolute error per coordinate of the hidden
+//! samples against the recording.
+//!
+//! `cargo run --release --example gpca_lwpca -- cmu_135_02.c3d [WINDOW_S]`
+
+use anyhow::{Context, Result, bail};
+use mocapfix::engine::gpca::{GpcaOptions, candidates};
+use mocapfix::model::MarkerIndex;
+
+fn main() -> Result<()> {
+    let path = std::env::args()
+        .nth(1)
+        .context("give a complete recording, e.g. cmu_135_02.c3d")?;
+    let window_s: f64 = match std::env::args().nth(2) {
+        Some(s) => s.parse().context("WINDOW_S must be a number of seconds")?,
+        None => 60.0,
+    };
+    let truth = mocapfix::io::load(std::path::Path::new(&path), &Default::default())?;
+    let (t, m) = (truth.frames(), truth.markers());
+    if t <= 370 || m < 12 {
+        bail!("{path}: needs more than 370 frames and at least 12 markers");
+    }
+    // A fixed linear congruential sequence: the same masks on every run.
+    let mut state: u64 = 12345;
+    let mut draw = |n: usize| {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 33) as usize) % n
+    };
+    for k in [3usize, 6, 9] {
+        let mut maes = Vec::new();
+        let mut unfilled = 0;
+        for _ in 0..10 {
+            let mut obs = truth.clone();
+            let mut hidden = Vec::new();
+            while hidden.len() < k {
+                let x = draw(m);
+                if !hidden.contains(&x) {
+                    hidden.push(x);
+                }
+            }
+            let a = draw(t - 370);
+            for &h in &hidden {
+                for f in a..a + 370 {
+                    obs.set_missing(f, MarkerIndex(h));
+                }
+            }
+            let opts = GpcaOptions {
+                window_s,
+                min_gap_s: 0.1,
+                markers: m,
+            };
+            let c = candidates(&obs, &opts);
+            let (mut sum, mut n) = (0.0, 0usize);
+            for &h in &hidden {
+                for f in a..a + 370 {
+                    let (p, Some(q)) = (c[f * m + h], truth.position_mm(f, MarkerIndex(h))) else {
+                        continue;
+                    };
+                    if p[0].is_nan() {
+                        unfilled += 1;
+                        continue;
+                    }
+                    for i in 0..3 {
+                        sum += (p[i] as f64 - q[i] as f64).abs();
+                        n += 1;
+                    }
+                }
+            }
+            maes.push(sum / n.max(1) as f64);
+        }
+        let mean = maes.iter().sum::<f64>() / maes.len() as f64;
+        let (lo, hi) = maes
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(l, h), &x| (l.min(x), h.max(x)));
+        println!(
+            "{k} markers: MAE per coordinate {mean:.2} mm (trials {lo:.2} to {hi:.2}); {unfilled} hidden samples unfilled"
+        );
+    }
+    Ok(())
+}

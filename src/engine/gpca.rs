@@ -1,0 +1,380 @@
+//! A fill for any marker from all the others: a principal-component model of the whole
+//! marker set, local in time, after Gløersen & Federolf 2016 (PLoS ONE 11(3): e0152616) and
+//! the locally weighted PCA of Kieu et al. 2022 (PLoS ONE 17(8): e0272407).
+//!
+//! For a gap of marker m (frames a..b), the predictors are the markers seen throughout the
+//! gap. The model is learned from frames near the gap (within `window_s` on either side)
+//! where m and every predictor are seen: coordinates relative to the predictors' centroid
+//! (which removes walking through the room), standardised per coordinate, the predictors
+//! weighted by their distance to m (near markers say more, as in Gløersen & Federolf), then
+//! the principal components that carry 99 % of the variance. In the gap, the components'
+//! scores are fitted to the predictors alone and the model gives m. The estimator only reads
+//! what the recording has; which of it is trusted where is decided by the expected-error
+//! reruns (`engine::expected`), which run it on their own copies.
+//!
+//! Written here rather than taken from a crate: no Rust crate fills motion-capture gaps,
+//! and the linear algebra is nalgebra's.
+
+use crate::model::{MarkerIndex, Recording};
+use nalgebra::{DMatrix, DVector};
+
+/// How the estimator is set up.
+#[derive(Clone, Copy, Debug)]
+pub struct GpcaOptions {
+    /// Frames this far before and after a gap train its model, s.
+    pub window_s: f64,
+    /// Gaps shorter than this are left to the stages (a spline is as good there), s.
+    pub min_gap_s: f64,
+    /// Markers the model may use: the first `markers` of the recording (the model's).
+    pub markers: usize,
+}
+
+/// The most training frames used per gap (spread evenly over the window).
+const MAX_TRAIN: usize = 1200;
+/// The fewest training frames a model needs.
+const MIN_TRAIN: usize = 60;
+/// The fewest predictors.
+const MIN_PREDICTORS: usize = 3;
+
+/// Runs of frames where marker `m` has no value in `rec`: (first, length).
+fn missing_runs(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut start = None;
+    for f in 0..=rec.frames() {
+        let gap = f < rec.frames() && !rec.is_valid(f, m);
+        match (gap, start) {
+            (true, None) => start = Some(f),
+            (false, Some(a)) => {
+                out.push((a, f - a));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+/// Candidate values for every sample of `rec` that has none (frame-major; NaN where the
+/// estimator had nothing to offer).
+pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Vec<[f32; 3]> {
+    use rayon::prelude::*;
+    let (frames, markers) = (rec.frames(), rec.markers());
+    let n = opts.markers.min(markers);
+    let per_marker: Vec<Vec<(usize, [f32; 3])>> = (0..n)
+        .into_par_iter()
+        .map(|m| {
+            let mut out = Vec::new();
+            for (a, len) in missing_runs(rec, MarkerIndex(m)) {
+                if (len as f64) < opts.min_gap_s * rec.rate_hz() || len == frames {
+                    continue;
+                }
+                if let Some(fill) = fill_gap(rec, m, (a, a + len), opts) {
+                    out.extend(fill.into_iter().enumerate().map(|(i, p)| (a + i, p)));
+                }
+            }
+            out
+        })
+        .collect();
+    let mut all = vec![[f32::NAN; 3]; frames * markers];
+    for (m, fills) in per_marker.into_iter().enumerate() {
+        for (f, p) in fills {
+            all[f * markers + m] = p;
+        }
+    }
+    all
+}
+
+/// The model's values of marker `m` over `gap` (None where no model could be learned).
+fn fill_gap(
+    rec: &Recording,
+    m: usize,
+    gap: (usize, usize),
+    opts: &GpcaOptions,
+) -> Option<Vec<[f32; 3]>> {
+    let (a, b) = gap;
+    let n = opts.markers.min(rec.markers());
+    let seen = |f: usize, k: usize| rec.is_valid(f, MarkerIndex(k));
+    let predictors: Vec<usize> = (0..n)
+        .filter(|&k| k != m && (a..b).all(|f| seen(f, k)))
+        .collect();
+    if predictors.len() < MIN_PREDICTORS {
+        return None;
+    }
+    let w = (opts.window_s * rec.rate_hz()).round() as usize;
+    let lo = a.saturating_sub(w);
+    let hi = (b + w).min(rec.frames());
+    let usable: Vec<usize> = (lo..a)
+        .chain(b..hi)
+        .filter(|&f| seen(f, m) && predictors.iter().all(|&k| seen(f, k)))
+        .collect();
+    if usable.len() < MIN_TRAIN {
+        return None;
+    }
+    let step = usable.len().div_ceil(MAX_TRAIN);
+    let train: Vec<usize> = usable.iter().step_by(step).copied().collect();
+    let p = |f: usize, k: usize| -> [f64; 3] {
+        rec.position_mm(f, MarkerIndex(k))
+            .map_or([f64::NAN; 3], |v| [v[0] as f64, v[1] as f64, v[2] as f64])
+    };
+    let centroid = |f: usize| -> [f64; 3] {
+        let mut c = [0.0; 3];
+        for &k in &predictors {
+            let q = p(f, k);
+            for i in 0..3 {
+                c[i] += q[i];
+            }
+        }
+        c.map(|v| v / predictors.len() as f64)
+    };
+    // Columns: the predictors' coordinates, then m's, all relative to the centroid.
+    let cols = 3 * predictors.len() + 3;
+    let row = |f: usize, with_target: bool| -> Vec<f64> {
+        let c = centroid(f);
+        let mut r = Vec::with_capacity(cols);
+        for &k in predictors.iter() {
+            let q = p(f, k);
+            r.extend((0..3).map(|i| q[i] - c[i]));
+        }
+        if with_target {
+            let q = p(f, m);
+            r.extend((0..3).map(|i| q[i] - c[i]));
+        }
+        r
+    };
+    // Weights: a predictor's by its median distance to m over the training frames.
+    let dist: Vec<f64> = predictors
+        .iter()
+        .map(|&k| {
+            let mut d: Vec<f64> = train
+                .iter()
+                .map(|&f| {
+                    let (x, y) = (p(f, k), p(f, m));
+                    ((x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2) + (x[2] - y[2]).powi(2)).sqrt()
+                })
+                .collect();
+            d.sort_by(f64::total_cmp);
+            d[d.len() / 2]
+        })
+        .collect();
+    let mut sorted = dist.clone();
+    sorted.sort_by(f64::total_cmp);
+    let scale = 2.0 * sorted[sorted.len() / 2];
+    let weight: Vec<f64> = (0..cols)
+        .map(|j| match j / 3 {
+            i if i < predictors.len() => (-(dist[i] / scale).powi(2) / 2.0).exp(),
+            _ => 1.0,
+        })
+        .collect();
+    let known = 3 * predictors.len();
+    // How many components: the count that best predicts m on the training frames nearest
+    // the gap when the model learns without them (too few miss the posture, too many fit
+    // the noise: on CMU 135_02 the error ran from 20 mm at 99 % of the variance to 7 mm at
+    // 99.99 % and back to 14 mm at 99.999 %).
+    let near = {
+        let mut by_distance: Vec<usize> = (0..train.len()).collect();
+        let gap_distance = |f: usize| if f < a { a - f } else { f + 1 - b };
+        by_distance.sort_by_key(|&i| gap_distance(train[i]));
+        let nv = (train.len() / 5).clamp(MIN_TRAIN / 2, 300);
+        let mut held = vec![false; train.len()];
+        for &i in &by_distance[..nv.min(train.len())] {
+            held[i] = true;
+        }
+        held
+    };
+    let rows: Vec<Vec<f64>> = train.iter().map(|&f| row(f, true)).collect();
+    let fit_rows: Vec<&Vec<f64>> = rows
+        .iter()
+        .zip(&near)
+        .filter(|(_, h)| !**h)
+        .map(|(r, _)| r)
+        .collect();
+    let held_rows: Vec<&Vec<f64>> = rows
+        .iter()
+        .zip(&near)
+        .filter(|(_, h)| **h)
+        .map(|(r, _)| r)
+        .collect();
+    let probe = Model::fit(&fit_rows, &weight, known)?;
+    let best = probe
+        .counts()
+        .into_iter()
+        .filter_map(|n| {
+            let with = probe.with(n)?;
+            let e: f64 = held_rows
+                .iter()
+                .map(|r| {
+                    let q = with.predict(r);
+                    (0..3)
+                        .map(|i| (q[i] - r[known + i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt()
+                })
+                .sum();
+            e.is_finite().then_some((n, e))
+        })
+        .min_by(|x, y| x.1.total_cmp(&y.1))?
+        .0;
+    let all_rows: Vec<&Vec<f64>> = rows.iter().collect();
+    let model = Model::fit(&all_rows, &weight, known)?;
+    let with = model.with(best)?;
+    let mut out = Vec::with_capacity(b - a);
+    for f in a..b {
+        let q = with.predict(&row(f, false));
+        let c = centroid(f);
+        let q: [f32; 3] = std::array::from_fn(|i| (q[i] + c[i]) as f32);
+        if q.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        out.push(q);
+    }
+    Some(out)
+}
+
+/// A principal-component model of standardised, weighted rows (the predictors' `known`
+/// coordinates, then the target's three).
+struct Model {
+    mean: Vec<f64>,
+    sd: Vec<f64>,
+    weight: Vec<f64>,
+    known: usize,
+    /// Eigenvalues, largest first, and their eigenvectors as columns.
+    values: Vec<f64>,
+    vectors: DMatrix<f64>,
+}
+
+impl Model {
+    fn fit(rows: &[&Vec<f64>], weight: &[f64], known: usize) -> Option<Model> {
+        let cols = weight.len();
+        let nt = rows.len() as f64;
+        if rows.len() < MIN_TRAIN / 2 {
+            return None;
+        }
+        let mean: Vec<f64> = (0..cols)
+            .map(|j| rows.iter().map(|r| r[j]).sum::<f64>() / nt)
+            .collect();
+        let sd: Vec<f64> = (0..cols)
+            .map(|j| {
+                let v = rows.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / nt;
+                v.sqrt().max(1.0)
+            })
+            .collect();
+        let zt = DMatrix::from_fn(rows.len(), cols, |i, j| {
+            (rows[i][j] - mean[j]) / sd[j] * weight[j]
+        });
+        let eig = (zt.tr_mul(&zt) / nt).symmetric_eigen();
+        let mut order: Vec<usize> = (0..cols).collect();
+        order.sort_by(|&i, &j| eig.eigenvalues[j].total_cmp(&eig.eigenvalues[i]));
+        let values: Vec<f64> = order.iter().map(|&i| eig.eigenvalues[i].max(0.0)).collect();
+        if values.iter().sum::<f64>().partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+            return None;
+        }
+        let vectors = DMatrix::from_fn(cols, cols, |r, c| eig.eigenvectors[(r, order[c])]);
+        Some(Model {
+            mean,
+            sd,
+            weight: weight.to_vec(),
+            known,
+            values,
+            vectors,
+        })
+    }
+
+    /// The component counts worth trying: those that reach these shares of the variance.
+    fn counts(&self) -> Vec<usize> {
+        let total: f64 = self.values.iter().sum();
+        let mut out: Vec<usize> = [0.9, 0.99, 0.995, 0.999, 0.9995, 0.9999, 0.99995, 0.99999]
+            .iter()
+            .map(|&share| {
+                let mut acc = 0.0;
+                let n = self
+                    .values
+                    .iter()
+                    .position(|v| {
+                        acc += v;
+                        acc >= share * total
+                    })
+                    .map_or(self.values.len(), |i| i + 1);
+                n.min(self.known)
+            })
+            .collect();
+        out.dedup();
+        out
+    }
+
+    /// The prediction with `n` components: the least-squares scores from the predictors.
+    fn with(&self, n: usize) -> Option<Prediction<'_>> {
+        let v = self.vectors.columns(0, n);
+        let vk = v.rows(0, self.known);
+        let gram = vk.tr_mul(&vk) + DMatrix::identity(n, n) * 1e-6;
+        Some(Prediction {
+            model: self,
+            n,
+            solve: gram.cholesky()?,
+        })
+    }
+}
+
+struct Prediction<'a> {
+    model: &'a Model,
+    n: usize,
+    solve: nalgebra::Cholesky<f64, nalgebra::Dyn>,
+}
+
+impl Prediction<'_> {
+    /// The target's coordinates (relative to the centroid) from a row's predictors.
+    fn predict(&self, row: &[f64]) -> [f64; 3] {
+        let m = self.model;
+        let k = m.known;
+        let v = m.vectors.columns(0, self.n);
+        let zk = DVector::from_fn(k, |j, _| (row[j] - m.mean[j]) / m.sd[j] * m.weight[j]);
+        let scores = self.solve.solve(&v.rows(0, k).tr_mul(&zk));
+        let zm = v.rows(k, 3) * scores;
+        std::array::from_fn(|i| {
+            let j = k + i;
+            zm[i] / m.weight[j] * m.sd[j] + m.mean[j]
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate};
+
+    #[test]
+    fn a_hidden_marker_comes_back_from_the_others() {
+        let demo = generate(&DemoConfig {
+            seconds: 20.0,
+            seed: 3,
+            ..Default::default()
+        });
+        let truth = &demo.truth;
+        // Hide the right elbow (marker 13) for a second where it was seen.
+        let m = MarkerIndex(12);
+        let mut obs = truth.clone();
+        let (a, b) = (4800, 5280);
+        for f in a..b {
+            obs.set_missing(f, m);
+        }
+        let opts = GpcaOptions {
+            window_s: 10.0,
+            min_gap_s: 0.1,
+            markers: 32,
+        };
+        let c = candidates(&obs, &opts);
+        let mut e: Vec<f64> = (a..b)
+            .map(|f| {
+                let p = c[f * 32 + m.0];
+                let t = truth.position_mm(f, m).unwrap();
+                (0..3)
+                    .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect();
+        e.sort_by(f64::total_cmp);
+        assert!(e[e.len() / 2] < 20.0, "median {} mm", e[e.len() / 2]);
+        // Nothing is offered where the recording has a value.
+        assert!(c[100 * 32].iter().all(|v| v.is_nan()));
+    }
+}
