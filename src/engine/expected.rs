@@ -442,7 +442,11 @@ pub fn estimate(
         .map(|s| s.iter().map(|_| Pools::default()).collect())
         .collect();
     let mut trial_samples: Vec<Vec<usize>> = input.iter().map(|s| vec![0; s.len()]).collect();
-    let gpca = params.pca_candidate.then_some(GpcaOptions {
+    // The candidate belongs to the plan's PCA stage: `--stages within` fills nothing else.
+    let offers_pca = plan
+        .iter()
+        .any(|st| st.writes.contains(&FillMethod::GlobalPca));
+    let gpca = (params.pca_candidate && offers_pca).then_some(GpcaOptions {
         window_s: params.pca_window_s,
         min_gap_s: CLASS_LIMITS_S[0],
         markers: model.marker_count,

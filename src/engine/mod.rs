@@ -8,6 +8,8 @@
 //!   fills), [`learned`] (the network recovery of a dead marker).
 //! - [`expected`]: the expected error of every fill, from reruns of the plan on the
 //!   recording's own occlusion pattern, and the decisions it allows.
+//! - [`gpca`]: a PCA over all markers, local in time: the candidate fill the expected-error
+//!   pass weighs against the stages' fills.
 //! - [`validate`]: the knock-out harness, which scores the stages' own estimators.
 
 pub mod bodies;

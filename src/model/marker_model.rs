@@ -303,9 +303,9 @@ pub struct ExpectedParams {
     /// Fills expected to err more than this stay missing (and replacements revert to the
     /// measurement), mm; none when absent.
     pub max_mm: Option<f64>,
-    /// Also try a PCA over all markers, local in time (after Gløersen & Federolf 2016), on
-    /// every gap of 0.1 s or more, and take it where the reruns say it errs less than the
-    /// stage's fill (or where no stage filled).
+    /// When the plan has the pca stage, also try a PCA over all markers, local in time
+    /// (after Gløersen & Federolf 2016), on every gap of 0.1 s or more, and take it where the
+    /// reruns say it errs less than the stage's fill (or where no stage filled).
     pub pca_candidate: bool,
     /// Its model learns from this much before and after a gap, s.
     pub pca_window_s: f64,

@@ -243,7 +243,7 @@ mod tests {
         // Written into every corrected .set: the text users' files carry.
         assert_eq!(
             legend(),
-            "0 missing, 1 measured, 16+s filled by stage s, 32+s replaced by stage s, 48+s removed by stage s; stages: 1 rigid within block, 2 rigid between blocks, 3 rigid across subjects, 4 spline, 5 pose interpolation, 6 distance outlier, 7 same posture, 8 pca, 9 learned, 10 spike, 11 body from the others"
+            "0 missing, 1 measured, 16+s filled by stage s, 32+s replaced by stage s, 48+s removed by stage s; stages: 1 rigid within block, 2 rigid between blocks, 3 rigid across subjects, 4 spline, 5 pose interpolation, 6 distance outlier, 7 same posture, 8 pca, 9 learned, 10 spike, 11 body from the others, 12 pca over all markers"
         );
         assert_eq!(Provenance::removed(FillMethod::Spike).code(), 58);
         assert_eq!(Provenance::filled(FillMethod::Body).code(), 27);

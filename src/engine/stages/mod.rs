@@ -114,7 +114,9 @@ mod tests {
                 m.name()
             );
         }
-        let sections = ["spike", "rigid", "distance", "body", "posture", "learned"];
+        let sections = [
+            "spike", "rigid", "distance", "body", "posture", "learned", "expected",
+        ];
         for s in CATALOGUE {
             assert!(!s.help.is_empty() && !s.title.is_empty(), "{}", s.name);
             assert!(s.params.iter().all(|p| sections.contains(p)), "{}", s.name);

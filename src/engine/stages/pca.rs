@@ -15,9 +15,9 @@ use std::collections::HashMap;
 pub static STAGE: Stage = Stage {
     name: "pca",
     title: "non-rigid markers: gaps filled by a PCA of all markers",
-    help: "Every missing run of a non-rigid marker is filled by a principal-component model of all markers (those with a value in at least half the frames) in the reference body's frame, from the markers present in each frame; low-passed at posture.smooth_hz and blended onto the measured ends.",
-    writes: &[FillMethod::Pca],
-    params: &["posture"],
+    help: "Every missing run of a non-rigid marker is filled by a principal-component model of all markers (those with a value in at least half the frames) in the reference body's frame, from the markers present in each frame; low-passed at posture.smooth_hz and blended onto the measured ends. With the expected-error pass on (params.expected), every gap of 0.1 s or more of any marker is also offered a PCA over all markers, local in time, which the pass takes where its reruns say it errs less than the fill there (or where nothing filled).",
+    writes: &[FillMethod::Pca, FillMethod::GlobalPca],
+    params: &["posture", "expected"],
     report_key: "nonrigid",
     keeps_rigid: true,
     keeps_measured: true,
