@@ -145,6 +145,7 @@ impl StudyReport {
     }
 
     /// The stage timings of a run.
+    /// Each stage's wall time, then the expected-error pass's (its reruns of the plan).
     pub fn stage_times(run: &RunReport) -> Vec<StageTime> {
         run.timing
             .iter()
@@ -152,6 +153,10 @@ impl StudyReport {
                 stage: s.name.into(),
                 seconds: *t,
             })
+            .chain(run.expected.iter().map(|e| StageTime {
+                stage: "expected_error".into(),
+                seconds: e.seconds,
+            }))
             .collect()
     }
 
