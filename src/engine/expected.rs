@@ -242,20 +242,13 @@ fn method_of(p: Provenance) -> Option<FillMethod> {
 
 /// Runs of samples of marker `m` that are not measured in `rec`: (first frame, length).
 pub(crate) fn gaps(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
-    let mut out = Vec::new();
-    let mut start = None;
-    for f in 0..=rec.frames() {
-        let gap = f < rec.frames() && !rec.provenance(f, m).is_measured();
-        match (gap, start) {
-            (true, None) => start = Some(f),
-            (false, Some(a)) => {
-                out.push((a, f - a));
-                start = None;
-            }
-            _ => {}
-        }
-    }
-    out
+    let measured: Vec<Option<()>> = (0..rec.frames())
+        .map(|f| rec.provenance(f, m).is_measured().then_some(()))
+        .collect();
+    super::interp::missing_runs(&measured)
+        .into_iter()
+        .map(|(a, b)| (a, b - a))
+        .collect()
 }
 
 fn distance_mm(a: [f32; 3], b: [f32; 3]) -> f32 {

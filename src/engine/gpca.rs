@@ -15,6 +15,7 @@
 //! Written here rather than taken from a crate: no Rust crate fills motion-capture gaps,
 //! and the linear algebra is nalgebra's.
 
+use super::nonrigid::runs_of;
 use crate::model::{MarkerIndex, Recording};
 use nalgebra::{DMatrix, DVector};
 
@@ -36,24 +37,6 @@ const MIN_TRAIN: usize = 60;
 /// The fewest predictors.
 const MIN_PREDICTORS: usize = 3;
 
-/// Runs of frames where marker `m` has no value in `rec`: (first, length).
-fn missing_runs(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
-    let mut out = Vec::new();
-    let mut start = None;
-    for f in 0..=rec.frames() {
-        let gap = f < rec.frames() && !rec.is_valid(f, m);
-        match (gap, start) {
-            (true, None) => start = Some(f),
-            (false, Some(a)) => {
-                out.push((a, f - a));
-                start = None;
-            }
-            _ => {}
-        }
-    }
-    out
-}
-
 /// Candidate values for every sample of `rec` that has none (frame-major; NaN where the
 /// estimator had nothing to offer).
 pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Vec<[f32; 3]> {
@@ -64,11 +47,12 @@ pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Vec<[f32; 3]> {
         .into_par_iter()
         .map(|m| {
             let mut out = Vec::new();
-            for (a, len) in missing_runs(rec, MarkerIndex(m)) {
+            for (a, b) in runs_of(rec, MarkerIndex(m)) {
+                let len = b - a;
                 if (len as f64) < opts.min_gap_s * rec.rate_hz() || len == frames {
                     continue;
                 }
-                if let Some(fill) = fill_gap(rec, m, (a, a + len), opts) {
+                if let Some(fill) = fill_gap(rec, m, (a, b), opts) {
                     out.extend(fill.into_iter().enumerate().map(|(i, p)| (a + i, p)));
                 }
             }
