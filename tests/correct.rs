@@ -377,14 +377,16 @@ fn non_rigid_stages_fill_the_knee_and_arm_and_the_learned_stage_the_dead_knee() 
         measured_share(&out.join("d.c3d"), 27),
         measured_share(&out.join("d.c3d"), 21),
     );
-    // The right knee is learned from the right foot, wherever the foot is there: the demo
-    // hides a whole foot for seconds now and then, which the body stage leaves missing (it
-    // refuses estimates it cannot trust).
+    // The right knee is learned from the right foot, wherever the foot was there when the
+    // learned stage ran: the demo hides a whole foot for seconds now and then, which the body
+    // stage leaves missing (it refuses estimates it cannot trust). The expected-error pass
+    // fills those foot gaps afterwards (the PCA over all markers, where its reruns found it
+    // good enough), not the knee, which has no measured sample to learn it from.
     let foot = (22..26)
         .map(|m| measured_share(&out.join("d.c3d"), m))
         .fold(1.0f64, f64::min);
     assert!(
-        left > 0.95 && right > 0.8 && right >= foot - 0.02,
+        left > 0.95 && right > 0.8 && foot > 0.95,
         "left {left}, right {right}, right foot {foot}"
     );
     let learned = &r["learned"][0][0];
