@@ -26,6 +26,7 @@ use super::gpca::{GpcaOptions, candidates};
 use super::run::{RunReport, run};
 use super::stage::{BlockAt, Control, Section, Share, Stage, StageError, Table, check};
 use super::validate::pipeline::{OcclusionMask, add_jumps, hide};
+use crate::model::stats::quantile_sorted;
 use crate::model::{
     ExpectedParams, FillMethod, MarkerIndex, MarkerModel, Provenance, ProvenanceKind, Recording,
 };
@@ -629,7 +630,7 @@ fn assign(
         .iter()
         .filter_map(|(k, p)| match *k {
             Key::Method(method, class) if !p.errors_mm.is_empty() => {
-                let q = |x: f64| p.errors_mm[((p.errors_mm.len() - 1) as f64 * x).round() as usize];
+                let q = |x: f64| quantile_sorted(&p.errors_mm, x).unwrap_or(f32::NAN);
                 Some(PoolRow {
                     method,
                     class: CLASS_NAMES[class],
@@ -736,9 +737,7 @@ fn assign(
             }
         }
         mine.sort_by(f32::total_cmp);
-        let q = |x: f64| {
-            (!mine.is_empty()).then(|| mine[((mine.len() - 1) as f64 * x).round() as usize])
-        };
+        let q = |x: f64| quantile_sorted(&mine, x);
         row.median_mm = q(0.5);
         row.p90_mm = q(0.9);
         report.estimated += row.estimated;

@@ -142,6 +142,12 @@ pub fn median_frame_extent(positions: &[[f32; 3]], markers: usize) -> f64 {
     median(&mut ext).unwrap_or(f64::NAN)
 }
 
+/// The value at quantile `q` (0..1, nearest rank) of values sorted ascending; `None` when
+/// empty.
+pub fn quantile_sorted<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
+    (!sorted.is_empty()).then(|| sorted[((sorted.len() - 1) as f64 * q).round() as usize])
+}
+
 /// The median (the upper one for an even count), reordering `values`; `None` when empty.
 pub fn median(values: &mut [f64]) -> Option<f64> {
     if values.is_empty() {

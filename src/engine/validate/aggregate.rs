@@ -25,9 +25,7 @@ pub(super) fn row(
     unfilled: usize,
 ) -> Row {
     e.sort_by(|a, b| a.total_cmp(b));
-    let pick = |q: f64| -> Option<f64> {
-        (!e.is_empty()).then(|| e[((e.len() - 1) as f64 * q).round() as usize])
-    };
+    let pick = |q: f64| crate::model::stats::quantile_sorted(&e, q);
     Row {
         method,
         scenario,

@@ -99,7 +99,7 @@ pub struct ErrorSummary {
 impl ErrorSummary {
     fn of(mut e: Vec<f64>) -> ErrorSummary {
         e.sort_by(f64::total_cmp);
-        let pick = |q: f64| (!e.is_empty()).then(|| e[((e.len() - 1) as f64 * q).round() as usize]);
+        let pick = |q: f64| crate::model::stats::quantile_sorted(&e, q);
         ErrorSummary {
             n: e.len(),
             median_mm: pick(0.5),
@@ -420,10 +420,6 @@ fn calibrate(
     if corrected.expected_errors_mm().is_none() {
         return;
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
     for m in 0..truth.markers() {
         let mi = MarkerIndex(m);
         // [class] -> (gaps, expected, actual)
@@ -464,6 +460,7 @@ fn calibrate(
             if expected.is_empty() {
                 continue;
             }
+            let median = |v: &mut [f64]| crate::model::stats::median(v).unwrap_or(f64::NAN);
             let (e, a) = (median(&mut expected), median(&mut actual));
             s.calibration.push(CalibrationRow {
                 marker: mi.one_based(),
