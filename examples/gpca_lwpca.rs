@@ -4,16 +4,27 @@
 //! samples against the recording.
 //!
 //! `cargo run --release --example gpca_lwpca -- cmu_135_02.c3d [WINDOW_S]`
+//!
+//! With `--mask MASK.c3d` (the recording with some samples missing, as `benches/lwpca.py`
+//! writes them), it fills the mask's missing samples instead and prints one JSON line
+//! (`mae_per_coordinate_mm`, `filled`, `hidden`), so the estimator alone and the whole
+//! pipeline are scored on the same masks.
 
 use anyhow::{Context, Result, bail};
 use mocapfix::engine::gpca::{GpcaOptions, candidates};
 use mocapfix::model::MarkerIndex;
 
 fn main() -> Result<()> {
-    let path = std::env::args()
-        .nth(1)
+    let args: Vec<String> = std::env::args().collect();
+    let path = args
+        .get(1)
+        .cloned()
         .context("give a complete recording, e.g. cmu_135_02.c3d")?;
-    let window_s: f64 = match std::env::args().nth(2) {
+    if args.get(2).map(String::as_str) == Some("--mask") {
+        let mask = args.get(3).context("--mask needs a file")?;
+        return score_mask(&path, mask);
+    }
+    let window_s: f64 = match args.get(2) {
         Some(s) => s.parse().context("WINDOW_S must be a number of seconds")?,
         None => 60.0,
     };
@@ -80,5 +91,53 @@ fn main() -> Result<()> {
             "{k} markers: MAE per coordinate {mean:.2} mm (trials {lo:.2} to {hi:.2}); {unfilled} hidden samples unfilled"
         );
     }
+    Ok(())
+}
+
+/// Fill the samples `mask` lacks and `truth` has, print the score as one JSON line.
+fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
+    let truth = mocapfix::io::load(std::path::Path::new(truth_path), &Default::default())?;
+    let mask = mocapfix::io::load(std::path::Path::new(mask_path), &Default::default())?;
+    let (t, m) = (truth.frames(), truth.markers());
+    if mask.frames() != t || mask.markers() != m {
+        bail!(
+            "{mask_path}: {} frames x {} markers, the recording has {t} x {m}",
+            mask.frames(),
+            mask.markers()
+        );
+    }
+    let opts = GpcaOptions {
+        window_s: 60.0,
+        min_gap_s: 0.1,
+        markers: m,
+    };
+    let c = candidates(&mask, &opts);
+    let (mut sum, mut n, mut hidden, mut filled) = (0.0, 0usize, 0usize, 0usize);
+    for f in 0..t {
+        for h in 0..m {
+            let (Some(q), None) = (
+                truth.position_mm(f, MarkerIndex(h)),
+                mask.position_mm(f, MarkerIndex(h)),
+            ) else {
+                continue;
+            };
+            hidden += 1;
+            let p = c[f * m + h];
+            if p[0].is_nan() {
+                continue;
+            }
+            filled += 1;
+            for i in 0..3 {
+                sum += (p[i] as f64 - q[i] as f64).abs();
+                n += 1;
+            }
+        }
+    }
+    let mae = if n > 0 {
+        format!("{:.4}", sum / n as f64)
+    } else {
+        "null".to_string()
+    };
+    println!("{{\"mae_per_coordinate_mm\": {mae}, \"filled\": {filled}, \"hidden\": {hidden}}}");
     Ok(())
 }

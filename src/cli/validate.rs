@@ -37,6 +37,9 @@ pub struct Args {
     /// The pipeline scenario: LED jumps added (each one marker displaced 20-400 mm for 1-30 frames)
     #[arg(long, default_value_t = 100)]
     jumps: usize,
+    /// The pipeline scenario: lay the mask from this frame of it (0: the mask's frames fall on the same frames of the file; default: a start drawn from --seed)
+    #[arg(long)]
+    mask_start: Option<usize>,
     /// The pipeline scenario: the stages run, as for correct
     #[arg(long, default_value = "all")]
     stages: String,
@@ -154,6 +157,7 @@ fn pipeline(args: &Args) -> Result<()> {
     let opts = PipelineOptions {
         jumps: args.jumps,
         seed: args.seed,
+        mask_start: args.mask_start,
         ..Default::default()
     };
     let pct = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;

@@ -651,19 +651,25 @@ fn assign(
     });
     report.pools = rows;
     let (frames, markers) = (corrected.frames(), corrected.markers());
-    let mut errors: Vec<f32> = match input.expected_errors_mm() {
-        Some(e) => e.to_vec(),
-        None => vec![f32::NAN; frames * markers],
+    let mut judge = Judge {
+        input,
+        params,
+        errors_mm: match input.expected_errors_mm() {
+            Some(e) => e.to_vec(),
+            None => vec![f32::NAN; frames * markers],
+        },
+        levels: HashMap::new(),
     };
-    let mut levels: HashMap<Level, usize> = HashMap::new();
     for m in 0..markers {
         let mi = MarkerIndex(m);
-        let mut row = MarkerExpected {
-            marker: mi.one_based(),
-            label: model.label(mi),
-            ..Default::default()
+        let mut tally = Tally {
+            row: MarkerExpected {
+                marker: mi.one_based(),
+                label: model.label(mi),
+                ..Default::default()
+            },
+            kept_mm: Vec::new(),
         };
-        let mut mine = Vec::new();
         for (a, len) in gaps(corrected, mi) {
             let class = class_of(len, corrected.rate_hz());
             // Consecutive samples by one method, each estimated and judged as a whole.
@@ -695,20 +701,14 @@ fn assign(
                     for k in f..g {
                         corrected.set(k, mi, offered[k * markers + m], pca);
                     }
-                    row.chosen_pca += g - f;
-                    judge(
-                        (f, g),
-                        mi,
-                        pca,
-                        Some((eg, lg)),
-                        input,
-                        corrected,
-                        params,
-                        &mut row,
-                        &mut errors,
-                        &mut levels,
-                        &mut mine,
-                    );
+                    tally.row.chosen_pca += g - f;
+                    let stretch = Stretch {
+                        marker: mi,
+                        frames: f..g,
+                        provenance: pca,
+                        estimate: Some((eg, lg)),
+                    };
+                    judge.judge(corrected, &stretch, &mut tally);
                     f = g;
                     continue;
                 }
@@ -719,25 +719,23 @@ fn assign(
                 });
                 if let (Some(method), true, true) = (method_of(p), changed, m < model.marker_count)
                 {
-                    judge(
-                        (f, g),
-                        mi,
-                        p,
-                        lookup(&medians, model, m, method, class),
-                        input,
-                        corrected,
-                        params,
-                        &mut row,
-                        &mut errors,
-                        &mut levels,
-                        &mut mine,
-                    );
+                    let stretch = Stretch {
+                        marker: mi,
+                        frames: f..g,
+                        provenance: p,
+                        estimate: lookup(&medians, model, m, method, class),
+                    };
+                    judge.judge(corrected, &stretch, &mut tally);
                 }
                 f = g;
             }
         }
-        mine.sort_by(f32::total_cmp);
-        let q = |x: f64| quantile_sorted(&mine, x);
+        let Tally {
+            mut row,
+            mut kept_mm,
+        } = tally;
+        kept_mm.sort_by(f32::total_cmp);
+        let q = |x: f64| quantile_sorted(&kept_mm, x);
         row.median_mm = q(0.5);
         row.p90_mm = q(0.9);
         report.estimated += row.estimated;
@@ -747,86 +745,111 @@ fn assign(
         report.chosen_pca += row.chosen_pca;
         report.per_marker.push(row);
     }
+    let Judge {
+        mut errors_mm,
+        levels,
+        ..
+    } = judge;
     let mut by_level: Vec<(Level, usize)> = levels.into_iter().collect();
     by_level.sort();
     report.by_level = by_level;
     // Entries of samples that have no value any more (left missing) are dropped.
-    for (i, e) in errors.iter_mut().enumerate() {
+    for (i, e) in errors_mm.iter_mut().enumerate() {
         if !corrected.provenance_all()[i].has_value() || corrected.provenance_all()[i].is_measured()
         {
             *e = f32::NAN;
         }
     }
     // The length always matches: `errors` was made for this recording.
-    let _ = corrected.set_expected_errors_mm(Some(errors));
+    let _ = corrected.set_expected_errors_mm(Some(errors_mm));
     report
 }
 
-/// Estimates and judges one stretch `frames.0..frames.1` of marker `mi`, all with
-/// provenance `p`.
-#[allow(clippy::too_many_arguments)]
-fn judge(
-    frames: (usize, usize),
-    mi: MarkerIndex,
-    p: Provenance,
+/// One stretch of a marker's samples, all with one provenance, estimated and judged as a
+/// whole.
+struct Stretch {
+    marker: MarkerIndex,
+    frames: std::ops::Range<usize>,
+    provenance: Provenance,
+    /// The expected error and the pool it came from (None: no pool had the method).
     estimate: Option<(f32, Level)>,
-    input: &Recording,
-    corrected: &mut Recording,
-    params: &ExpectedParams,
-    row: &mut MarkerExpected,
-    errors: &mut [f32],
-    levels: &mut HashMap<Level, usize>,
-    mine: &mut Vec<f32>,
-) {
-    let markers = corrected.markers();
-    let n = frames.1 - frames.0;
-    let Some((e, level)) = estimate else {
-        row.no_estimate += n;
-        for f in frames.0..frames.1 {
-            errors[f * markers + mi.0] = f32::NAN;
-        }
-        return;
-    };
-    let replaced = matches!(p.kind(), ProvenanceKind::Replaced(_));
-    let over = params.max_mm.is_some_and(|x| e as f64 > x);
-    let revert = replaced && {
-        let mut moved: Vec<f32> = (frames.0..frames.1)
-            .filter_map(|f| {
-                Some(distance_mm(
-                    corrected.position_mm(f, mi)?,
-                    input.position_mm(f, mi)?,
-                ))
-            })
-            .collect();
-        moved.sort_by(f32::total_cmp);
-        over || moved
-            .get(moved.len() / 2)
-            .is_some_and(|&d| (d as f64) <= params.replace_ratio * e as f64)
-    };
-    if revert {
-        for f in frames.0..frames.1 {
-            if let Some(x) = input.position_mm(f, mi) {
-                corrected.set(f, mi, x, input.provenance(f, mi));
+}
+
+/// The decisions of one block: what the judged stretches did to `corrected`, the expected
+/// error of every sample (frame-major) and how many samples each pool level estimated.
+struct Judge<'a> {
+    input: &'a Recording,
+    params: &'a ExpectedParams,
+    errors_mm: Vec<f32>,
+    levels: HashMap<Level, usize>,
+}
+
+/// One marker's tally: its report row and the expected errors it kept.
+#[derive(Default)]
+struct Tally {
+    row: MarkerExpected,
+    kept_mm: Vec<f32>,
+}
+
+impl Judge<'_> {
+    /// Reverts a replacement that moved the measurement by no more than its expected error
+    /// (or one over `max_mm`), leaves a fill over `max_mm` missing, else records the expected
+    /// error of every sample.
+    fn judge(&mut self, corrected: &mut Recording, s: &Stretch, tally: &mut Tally) {
+        let (input, params) = (self.input, self.params);
+        let markers = corrected.markers();
+        let mi = s.marker;
+        let n = s.frames.len();
+        let Some((e, level)) = s.estimate else {
+            tally.row.no_estimate += n;
+            for f in s.frames.clone() {
+                self.errors_mm[f * markers + mi.0] = f32::NAN;
             }
-            errors[f * markers + mi.0] = f32::NAN;
+            return;
+        };
+        let replaced = matches!(s.provenance.kind(), ProvenanceKind::Replaced(_));
+        let over = params.max_mm.is_some_and(|x| e as f64 > x);
+        let revert = replaced && {
+            let mut moved: Vec<f32> = s
+                .frames
+                .clone()
+                .filter_map(|f| {
+                    Some(distance_mm(
+                        corrected.position_mm(f, mi)?,
+                        input.position_mm(f, mi)?,
+                    ))
+                })
+                .collect();
+            moved.sort_by(f32::total_cmp);
+            over || moved
+                .get(moved.len() / 2)
+                .is_some_and(|&d| (d as f64) <= params.replace_ratio * e as f64)
+        };
+        if revert {
+            for f in s.frames.clone() {
+                if let Some(x) = input.position_mm(f, mi) {
+                    corrected.set(f, mi, x, input.provenance(f, mi));
+                }
+                self.errors_mm[f * markers + mi.0] = f32::NAN;
+            }
+            tally.row.reverted += n;
+            return;
         }
-        row.reverted += n;
-        return;
-    }
-    if over {
-        for f in frames.0..frames.1 {
-            corrected.set_missing(f, mi);
-            errors[f * markers + mi.0] = f32::NAN;
+        if over {
+            for f in s.frames.clone() {
+                corrected.set_missing(f, mi);
+                self.errors_mm[f * markers + mi.0] = f32::NAN;
+            }
+            tally.row.over_limit += n;
+            return;
         }
-        row.over_limit += n;
-        return;
+        for f in s.frames.clone() {
+            self.errors_mm[f * markers + mi.0] = e;
+        }
+        tally.row.estimated += n;
+        tally.kept_mm.extend(std::iter::repeat_n(e, n));
+        *self.levels.entry(level).or_default() += n;
     }
-    for f in frames.0..frames.1 {
-        errors[f * markers + mi.0] = e;
-    }
-    row.estimated += n;
-    mine.extend(std::iter::repeat_n(e, n));
-    *levels.entry(level).or_default() += n;
 }
 
 #[cfg(test)]
@@ -869,31 +892,31 @@ mod tests {
             corrected.set(f, a, [f as f32, 40.0, 1000.0], spike);
         }
         let params = ExpectedParams::default();
-        let (mut row, mut levels, mut mine) = Default::default();
-        let mut errors = vec![f32::NAN; 100];
-        for (lo, hi) in [(10, 15), (50, 55)] {
-            judge(
-                (lo, hi),
-                a,
-                spike,
-                Some((2.0, Level::Marker)),
-                &input,
-                &mut corrected,
-                &params,
-                &mut row,
-                &mut errors,
-                &mut levels,
-                &mut mine,
-            );
+        let mut judge = Judge {
+            input: &input,
+            params: &params,
+            errors_mm: vec![f32::NAN; 100],
+            levels: HashMap::new(),
+        };
+        let mut tally = Tally::default();
+        for frames in [10..15, 50..55] {
+            let stretch = Stretch {
+                marker: a,
+                frames,
+                provenance: spike,
+                estimate: Some((2.0, Level::Marker)),
+            };
+            judge.judge(&mut corrected, &stretch, &mut tally);
         }
         // Moved 0.5 mm, expected to err 2 mm: the measurement comes back.
         assert!((10..15).all(|f| corrected.provenance(f, a).is_measured()));
         assert_eq!(corrected.position_mm(12, a), input.position_mm(12, a));
         // Moved 40 mm: kept, with its expected error.
         assert!((50..55).all(|f| corrected.provenance(f, a) == spike));
-        assert_eq!((row.reverted, row.estimated), (5, 5));
-        assert_eq!(errors[52], 2.0);
-        assert!(errors[12].is_nan());
+        assert_eq!((tally.row.reverted, tally.row.estimated), (5, 5));
+        assert_eq!(judge.errors_mm[52], 2.0);
+        assert!(judge.errors_mm[12].is_nan());
+        assert_eq!(judge.levels.get(&Level::Marker), Some(&5));
 
         // A fill expected to err more than max_mm stays missing.
         let mut gap = input.clone();
@@ -905,38 +928,31 @@ mod tests {
             max_mm: Some(20.0),
             ..Default::default()
         };
-        let mut row = MarkerExpected::default();
-        judge(
-            (70, 80),
-            a,
-            fill,
-            Some((30.0, Level::Group)),
-            &input,
-            &mut gap,
-            &limited,
-            &mut row,
-            &mut errors,
-            &mut levels,
-            &mut mine,
-        );
-        assert_eq!(row.over_limit, 10);
+        let mut judge = Judge {
+            params: &limited,
+            ..judge
+        };
+        let mut tally = Tally::default();
+        let stretch = Stretch {
+            marker: a,
+            frames: 70..80,
+            provenance: fill,
+            estimate: Some((30.0, Level::Group)),
+        };
+        judge.judge(&mut gap, &stretch, &mut tally);
+        assert_eq!(tally.row.over_limit, 10);
         assert!((70..80).all(|f| !gap.is_valid(f, a)));
         // Without an estimate nothing is decided.
-        let mut row = MarkerExpected::default();
+        let mut tally = Tally::default();
         let before = corrected.clone();
-        judge(
-            (50, 55),
-            a,
-            spike,
-            None,
-            &input,
-            &mut corrected,
-            &limited,
-            &mut row,
-            &mut errors,
-            &mut levels,
-            &mut mine,
-        );
+        let stretch = Stretch {
+            marker: a,
+            frames: 50..55,
+            provenance: spike,
+            estimate: None,
+        };
+        judge.judge(&mut corrected, &stretch, &mut tally);
+        let row = tally.row;
         assert_eq!(row.no_estimate, 5);
         assert_eq!(corrected.positions_mm(), before.positions_mm());
     }

@@ -6,9 +6,11 @@
 //! gap. The model is learned from frames near the gap (within `window_s` on either side)
 //! where m and every predictor are seen: coordinates relative to the predictors' centroid
 //! (which removes walking through the room), standardised per coordinate, the predictors
-//! weighted by their distance to m (near markers say more, as in Gløersen & Federolf), then
-//! the principal components that carry 99 % of the variance. In the gap, the components'
-//! scores are fitted to the predictors alone and the model gives m. The estimator only reads
+//! weighted by their distance to m (near markers say more, as in Gløersen & Federolf) and m
+//! itself weighted low, so that the components describe the predictors; as many components
+//! as best predict m on held-out training frames. In the gap, the components' scores are
+//! fitted to the predictors alone and the model gives m; the model's offset from the
+//! measurement at the gap's two ends is blended in across it. The estimator only reads
 //! what the recording has; which of it is trusted where is decided by the expected-error
 //! reruns (`engine::expected`), which run it on their own copies.
 //!
@@ -36,6 +38,19 @@ const MAX_TRAIN: usize = 1200;
 const MIN_TRAIN: usize = 60;
 /// The fewest predictors.
 const MIN_PREDICTORS: usize = 3;
+/// A predictor's weight is exp(-d^2 / 2 s^2) of its median distance d to the hidden marker,
+/// s this, mm (Gløersen & Federolf use 200 mm; on CMU 135_02's LWPCA design 400 mm erred
+/// 5.3 / 14.3 mm with 3 / 9 markers hidden, 200 mm 5.6 / 14.5, 1000 mm 6.2 / 14.4).
+const DISTANCE_SCALE_MM: f64 = 400.0;
+/// The hidden marker's own weight in the components (Gløersen & Federolf's 0.02): small, so
+/// the components describe the predictors and the marker follows them (principal component
+/// regression); at 1 it pulls the components towards itself and erred 7.9 / 20.9 mm against
+/// 5.3 / 14.3 there.
+const TARGET_WEIGHT: f64 = 0.02;
+/// The model's offset from the measurement on this many frames at each end of the gap is
+/// carried into the gap, blended linearly from one end to the other (on the same design:
+/// 5.3 / 14.3 mm without, 5.2 / 11.8 with).
+const EDGE_FRAMES: usize = 5;
 
 /// Candidate values for every sample of `rec` that has none (frame-major; NaN where the
 /// estimator had nothing to offer).
@@ -140,13 +155,10 @@ fn fill_gap(
             d[d.len() / 2]
         })
         .collect();
-    let mut sorted = dist.clone();
-    sorted.sort_by(f64::total_cmp);
-    let scale = 2.0 * sorted[sorted.len() / 2];
     let weight: Vec<f64> = (0..cols)
         .map(|j| match j / 3 {
-            i if i < predictors.len() => (-(dist[i] / scale).powi(2) / 2.0).exp(),
-            _ => 1.0,
+            i if i < predictors.len() => (-(dist[i] / DISTANCE_SCALE_MM).powi(2) / 2.0).exp(),
+            _ => TARGET_WEIGHT,
         })
         .collect();
     let known = 3 * predictors.len();
@@ -202,10 +214,44 @@ fn fill_gap(
     let model = Model::fit(&all_rows, &weight, known)?;
     let with = model.with(best)?;
     let mut out = Vec::with_capacity(b - a);
-    for f in a..b {
+    let predict_at = |f: usize| -> [f64; 3] {
         let q = with.predict(&row(f, false));
         let c = centroid(f);
-        let q: [f32; 3] = std::array::from_fn(|i| (q[i] + c[i]) as f32);
+        std::array::from_fn(|i| q[i] + c[i])
+    };
+    // The model's offset from the measurement just outside the gap: the median over up to
+    // EDGE_FRAMES frames on each side where m and every predictor are seen.
+    let offset = |frames: &mut dyn Iterator<Item = usize>| -> Option<[f64; 3]> {
+        let mut d: [Vec<f64>; 3] = Default::default();
+        for f in frames.take(EDGE_FRAMES) {
+            if !(seen(f, m) && predictors.iter().all(|&j| seen(f, j))) {
+                break;
+            }
+            let (q, t) = (predict_at(f), p(f, m));
+            for i in 0..3 {
+                d[i].push(t[i] - q[i]);
+            }
+        }
+        if d[0].is_empty() {
+            return None;
+        }
+        Some(std::array::from_fn(|i| {
+            d[i].sort_by(f64::total_cmp);
+            d[i][d[i].len() / 2]
+        }))
+    };
+    let before = offset(&mut (0..a).rev());
+    let after = offset(&mut (b..rec.frames()));
+    let (o0, o1) = match (before, after) {
+        (Some(x), Some(y)) => (x, y),
+        (Some(x), None) => (x, x),
+        (None, Some(y)) => (y, y),
+        (None, None) => ([0.0; 3], [0.0; 3]),
+    };
+    for f in a..b {
+        let q = predict_at(f);
+        let t = (f - a) as f64 / (b - a).max(1) as f64;
+        let q: [f32; 3] = std::array::from_fn(|i| (q[i] + (1.0 - t) * o0[i] + t * o1[i]) as f32);
         if q.iter().any(|v| !v.is_finite()) {
             return None;
         }

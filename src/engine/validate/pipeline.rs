@@ -74,6 +74,8 @@ pub struct PipelineOptions {
     pub moved_mm: f64,
     /// A jump sample the correction brings within this of the truth counts as repaired, mm.
     pub repaired_mm: f64,
+    /// The mask's frame laid on the recording's first frame (None: drawn from `seed`).
+    pub mask_start: Option<usize>,
 }
 
 impl Default for PipelineOptions {
@@ -84,6 +86,7 @@ impl Default for PipelineOptions {
             seed: 1,
             moved_mm: 1.0,
             repaired_mm: 10.0,
+            mask_start: None,
         }
     }
 }
@@ -199,8 +202,8 @@ pub struct CalibrationRow {
     pub ratio: f64,
 }
 
-/// The observation of a trial: `truth` hidden by `mask` (from a random start, wrapping round
-/// a shorter mask) and displaced by `opts.jumps` LED jumps. Returns it with, per sample,
+/// The observation of a trial: `truth` hidden by `mask` (from `opts.mask_start` or a random
+/// start, wrapping round a shorter mask) and displaced by `opts.jumps` LED jumps. Returns it with, per sample,
 /// whether a jump displaced it.
 pub fn observe(
     truth: &Recording,
@@ -209,11 +212,13 @@ pub fn observe(
 ) -> (Recording, Vec<bool>) {
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let mut obs = truth.clone();
-    let start = if mask.frames > 0 {
+    let drawn = if mask.frames > 0 {
         rng.random_range(0..mask.frames)
     } else {
         0
     };
+    // Drawn either way, so the jumps of a seed are the same with and without a start.
+    let start = opts.mask_start.map_or(drawn, |s| s % mask.frames.max(1));
     hide(&mut obs, mask, start);
     let jumped = add_jumps(&mut obs, opts.jumps, opts.jump_mm, &mut rng);
     (obs, jumped)
@@ -498,6 +503,40 @@ mod tests {
     use super::*;
     use crate::demo::{DemoConfig, generate};
     use crate::engine::stages;
+
+    #[test]
+    fn a_mask_laid_from_frame_zero_hides_its_own_samples() {
+        let truth = generate(&DemoConfig {
+            seconds: 4.0,
+            seed: 3,
+            ..Default::default()
+        })
+        .truth;
+        let mask_rec = generate(&DemoConfig {
+            seconds: 4.0,
+            seed: 4,
+            ..Default::default()
+        })
+        .recording;
+        let mask = OcclusionMask::of(&mask_rec, "demo seed 4");
+        let at = |start| PipelineOptions {
+            jumps: 0,
+            mask_start: Some(start),
+            ..Default::default()
+        };
+        let (obs, _) = observe(&truth, &mask, &at(0));
+        let same = |obs: &Recording| {
+            (0..obs.frames()).all(|f| {
+                (0..32).all(|m| {
+                    obs.is_valid(f, MarkerIndex(m)) == mask_rec.is_valid(f, MarkerIndex(m))
+                })
+            })
+        };
+        assert!(same(&obs));
+        // Another start lays it elsewhere.
+        let (moved, _) = observe(&truth, &mask, &at(mask.frames / 2));
+        assert!(!same(&moved));
+    }
 
     #[test]
     fn the_observation_follows_the_mask_and_the_scores_count_what_the_stages_did() {
