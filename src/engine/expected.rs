@@ -22,7 +22,7 @@
 //! the real ones: the estimate leans to the pessimistic side (docs/validation.md measures
 //! how far).
 
-use super::gpca::{GpcaOptions, candidates};
+use super::gpca::{Candidates, GpcaOptions, candidates};
 use super::run::{RunReport, run};
 use super::stage::{BlockAt, Control, Section, Share, Stage, StageError, Table, check};
 use super::validate::pipeline::{OcclusionMask, add_jumps, hide};
@@ -103,6 +103,9 @@ struct Pools {
     /// The PCA candidate's error minus the stage's, on the samples both filled, keyed by the
     /// stage's method: the paired comparison that decides between them.
     pairs: Pools2,
+    /// The PCA candidate's error over its gap's held-out error ([`Candidates::held_out_mm`]):
+    /// what scales a gap's own difficulty to its expected error.
+    ratios: Pools2,
     /// Reruns scored so far.
     reruns: usize,
 }
@@ -132,6 +135,11 @@ impl Pools {
     /// What each pool of paired differences says (median, qualifies).
     fn pair_medians(&mut self) -> HashMap<Key, (f32, bool)> {
         medians_of(&mut self.pairs.0)
+    }
+
+    /// What each pool of the candidate's error ratios says (median, qualifies).
+    fn ratio_medians(&mut self) -> HashMap<Key, (f32, bool)> {
+        medians_of(&mut self.ratios.0)
     }
 
     /// What each pool predicts (the median of its errors, as the calibration judges the
@@ -445,8 +453,11 @@ pub fn estimate(
         min_gap_s: CLASS_LIMITS_S[0],
         markers: model.marker_count,
     });
-    let candidates_of =
-        |rec: &Recording| gpca.as_ref().map_or_else(Vec::new, |o| candidates(rec, o));
+    let candidates_of = |rec: &Recording, out: &Recording| {
+        gpca.as_ref().map_or_else(Candidates::default, |o| {
+            candidates(&unmeasured_hidden(rec, out), o)
+        })
+    };
     for r in 0..params.reruns {
         check(control)?;
         let mut jumped: Vec<Vec<Vec<bool>>> = Vec::new();
@@ -484,7 +495,7 @@ pub fn estimate(
         for (s, blocks) in input.iter().enumerate() {
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
-                let offered = candidates_of(&observed[s][b]);
+                let offered = candidates_of(&observed[s][b], &trial[s][b]);
                 trial_samples[s][b] += score_trial(
                     &mut pools[s][b],
                     model,
@@ -502,7 +513,7 @@ pub fn estimate(
     for (s, subject) in input.iter().enumerate() {
         let mut out = Vec::new();
         for (b, rec) in subject.iter().enumerate() {
-            let offered = candidates_of(rec);
+            let offered = candidates_of(rec, &corrected[s][b]);
             let mut be = assign(
                 &mut pools[s][b],
                 model,
@@ -525,6 +536,22 @@ pub fn estimate(
     })
 }
 
+/// `rec` with every sample missing that the plan did not keep as measured in `out` (the
+/// samples it replaced or removed): the PCA candidate is offered for those too, and is not
+/// fitted to a measurement the plan took for an LED jump.
+fn unmeasured_hidden(rec: &Recording, out: &Recording) -> Recording {
+    let mut h = rec.clone();
+    for f in 0..rec.frames() {
+        for m in 0..rec.markers().min(out.markers()) {
+            let mi = MarkerIndex(m);
+            if rec.is_valid(f, mi) && !out.provenance(f, mi).is_measured() {
+                h.set_missing(f, mi);
+            }
+        }
+    }
+    h
+}
+
 /// Adds the errors of one rerun on one block to `pools` (the plan's fills, and the PCA
 /// candidates `offered` for the observation, frame-major, empty for none); returns how many
 /// samples it scored.
@@ -537,7 +564,7 @@ fn score_trial(
     observed: &Recording,
     trial: &Recording,
     jumped: &[bool],
-    offered: &[[f32; 3]],
+    offered: &Candidates,
 ) -> usize {
     let markers = input.markers();
     let rerun = pools.reruns;
@@ -549,6 +576,7 @@ fn score_trial(
             let class = class_of(len, input.rate_hz());
             let mut by_method: Vec<(FillMethod, Vec<f32>)> = Vec::new();
             let mut by_pair: Vec<(FillMethod, Vec<f32>)> = Vec::new();
+            let mut ratios: Vec<f32> = Vec::new();
             for f in a..a + len {
                 let truth_kept = input.provenance(f, mi).is_measured()
                     && corrected.provenance(f, mi).is_measured();
@@ -557,11 +585,14 @@ fn score_trial(
                     continue;
                 }
                 let mut candidate = None;
-                if let (Some(c), Some(t)) = (offered.get(f * markers + m), input.position_mm(f, mi))
-                    && c[0].is_finite()
+                if let (Some((c, held)), Some(t)) =
+                    (offered.at(f, m, markers), input.position_mm(f, mi))
                 {
-                    let e = distance_mm(*c, t);
+                    let e = distance_mm(c, t);
                     candidate = Some(e);
+                    if held > 0.0 {
+                        ratios.push(e / held);
+                    }
                     match by_method
                         .iter_mut()
                         .find(|(x, _)| *x == FillMethod::GlobalPca)
@@ -589,6 +620,16 @@ fn score_trial(
                     }
                 }
             }
+            add_to(
+                &mut pools.ratios.0,
+                model,
+                (rerun, a),
+                m,
+                FillMethod::GlobalPca,
+                class,
+                &ratios,
+                false,
+            );
             for (method, d) in by_pair {
                 add_to(
                     &mut pools.pairs.0,
@@ -620,10 +661,11 @@ fn assign(
     input: &Recording,
     corrected: &mut Recording,
     params: &ExpectedParams,
-    offered: &[[f32; 3]],
+    offered: &Candidates,
 ) -> BlockExpected {
     let medians = pools.medians();
     let pairs = pools.pair_medians();
+    let ratios = pools.ratio_medians();
     let mut report = BlockExpected::default();
     let mut rows: Vec<PoolRow> = pools
         .pools
@@ -682,24 +724,39 @@ fn assign(
                 }
                 // The PCA candidate instead of the stage's fill (or of nothing), where the
                 // reruns say it errs less.
-                let gap_fill = matches!(p.kind(), ProvenanceKind::Filled(_))
-                    || (!p.has_value() && (f..g).all(|k| !input.provenance(k, mi).has_value()));
+                let gap_fill = matches!(
+                    p.kind(),
+                    ProvenanceKind::Filled(_) | ProvenanceKind::Replaced(_)
+                ) || (!p.has_value()
+                    && (f..g).all(|k| !input.provenance(k, mi).has_value()));
                 let offer_here = gap_fill
                     && m < model.marker_count
-                    && (f..g).all(|k| {
-                        offered
-                            .get(k * markers + m)
-                            .is_some_and(|c| c[0].is_finite())
-                    });
+                    && (f..g).all(|k| offered.at(k, m, markers).is_some());
                 // Decided on the reruns' samples both filled: the median of the candidate's
                 // error minus the stage's.
                 if offer_here
-                    && let Some((eg, lg)) = lookup(&medians, model, m, FillMethod::GlobalPca, class)
+                    && let Some(plain) = lookup(&medians, model, m, FillMethod::GlobalPca, class)
                     && method_of(p).is_none_or(|x| candidate_wins(&pairs, model, m, x, class))
                 {
-                    let pca = Provenance::filled(FillMethod::GlobalPca);
+                    // The gap's own difficulty (its model's held-out error) times what the
+                    // reruns say the candidate errs per mm of it; else the pool's median.
+                    let held = offered.at(f, m, markers).map_or(f32::NAN, |(_, h)| h);
+                    let (eg, lg) = match lookup(&ratios, model, m, FillMethod::GlobalPca, class) {
+                        Some((r, level)) if held > 0.0 && (r * held).is_finite() => {
+                            (r * held, level)
+                        }
+                        _ => plain,
+                    };
+                    // A measurement the plan took for wrong stays a replacement.
+                    let pca = if matches!(p.kind(), ProvenanceKind::Replaced(_)) {
+                        Provenance::replaced(FillMethod::GlobalPca)
+                    } else {
+                        Provenance::filled(FillMethod::GlobalPca)
+                    };
                     for k in f..g {
-                        corrected.set(k, mi, offered[k * markers + m], pca);
+                        if let Some((v, _)) = offered.at(k, m, markers) {
+                            corrected.set(k, mi, v, pca);
+                        }
                     }
                     tally.row.chosen_pca += g - f;
                     let stretch = Stretch {

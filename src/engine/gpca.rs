@@ -52,13 +52,33 @@ const TARGET_WEIGHT: f64 = 0.02;
 /// 5.3 / 14.3 mm without, 5.2 / 11.8 with).
 const EDGE_FRAMES: usize = 5;
 
-/// Candidate values for every sample of `rec` that has none (frame-major; NaN where the
-/// estimator had nothing to offer).
-pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Vec<[f32; 3]> {
+/// The estimator's values for the samples of a recording that have none.
+#[derive(Clone, Debug, Default)]
+pub struct Candidates {
+    /// Frame-major, NaN where the estimator had nothing to offer (or the recording a value).
+    pub values: Vec<[f32; 3]>,
+    /// Per sample, how well the gap's model predicted the marker on the training frames
+    /// nearest the gap that it learned without (mean distance, mm): the gap's own measure
+    /// of difficulty, which the expected-error pass scales to an expected error. NaN where
+    /// no value is offered.
+    pub held_out_mm: Vec<f32>,
+}
+
+impl Candidates {
+    /// The value offered for marker `m` at frame `f`, if any.
+    pub fn at(&self, f: usize, m: usize, markers: usize) -> Option<([f32; 3], f32)> {
+        let i = f * markers + m;
+        let v = *self.values.get(i)?;
+        v[0].is_finite().then(|| (v, self.held_out_mm[i]))
+    }
+}
+
+/// Candidate values for every sample of `rec` that has none.
+pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Candidates {
     use rayon::prelude::*;
     let (frames, markers) = (rec.frames(), rec.markers());
     let n = opts.markers.min(markers);
-    let per_marker: Vec<Vec<(usize, [f32; 3])>> = (0..n)
+    let per_marker: Vec<Vec<(usize, [f32; 3], f32)>> = (0..n)
         .into_par_iter()
         .map(|m| {
             let mut out = Vec::new();
@@ -67,29 +87,38 @@ pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Vec<[f32; 3]> {
                 if (len as f64) < opts.min_gap_s * rec.rate_hz() || len == frames {
                     continue;
                 }
-                if let Some(fill) = fill_gap(rec, m, (a, b), opts) {
-                    out.extend(fill.into_iter().enumerate().map(|(i, p)| (a + i, p)));
+                if let Some((fill, held)) = fill_gap(rec, m, (a, b), opts) {
+                    out.extend(
+                        fill.into_iter()
+                            .enumerate()
+                            .map(|(i, p)| (a + i, p, held as f32)),
+                    );
                 }
             }
             out
         })
         .collect();
-    let mut all = vec![[f32::NAN; 3]; frames * markers];
+    let mut all = Candidates {
+        values: vec![[f32::NAN; 3]; frames * markers],
+        held_out_mm: vec![f32::NAN; frames * markers],
+    };
     for (m, fills) in per_marker.into_iter().enumerate() {
-        for (f, p) in fills {
-            all[f * markers + m] = p;
+        for (f, p, h) in fills {
+            all.values[f * markers + m] = p;
+            all.held_out_mm[f * markers + m] = h;
         }
     }
     all
 }
 
-/// The model's values of marker `m` over `gap` (None where no model could be learned).
+/// The model's values of marker `m` over `gap` and its mean error on the held-out training
+/// frames, mm (None where no model could be learned).
 fn fill_gap(
     rec: &Recording,
     m: usize,
     gap: (usize, usize),
     opts: &GpcaOptions,
-) -> Option<Vec<[f32; 3]>> {
+) -> Option<(Vec<[f32; 3]>, f64)> {
     let (a, b) = gap;
     let n = opts.markers.min(rec.markers());
     let seen = |f: usize, k: usize| rec.is_valid(f, MarkerIndex(k));
@@ -191,7 +220,7 @@ fn fill_gap(
         .map(|(r, _)| r)
         .collect();
     let probe = Model::fit(&fit_rows, &weight, known)?;
-    let best = probe
+    let (best, held_sum) = probe
         .counts()
         .into_iter()
         .filter_map(|n| {
@@ -208,8 +237,8 @@ fn fill_gap(
                 .sum();
             e.is_finite().then_some((n, e))
         })
-        .min_by(|x, y| x.1.total_cmp(&y.1))?
-        .0;
+        .min_by(|x, y| x.1.total_cmp(&y.1))?;
+    let held_out_mm = held_sum / held_rows.len().max(1) as f64;
     let all_rows: Vec<&Vec<f64>> = rows.iter().collect();
     let model = Model::fit(&all_rows, &weight, known)?;
     let with = model.with(best)?;
@@ -257,7 +286,7 @@ fn fill_gap(
         }
         out.push(q);
     }
-    Some(out)
+    Some((out, held_out_mm))
 }
 
 /// A principal-component model of standardised, weighted rows (the predictors' `known`
@@ -394,7 +423,7 @@ mod tests {
         let c = candidates(&obs, &opts);
         let mut e: Vec<f64> = (a..b)
             .map(|f| {
-                let p = c[f * 32 + m.0];
+                let p = c.values[f * 32 + m.0];
                 let t = truth.position_mm(f, m).unwrap();
                 (0..3)
                     .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
@@ -405,6 +434,9 @@ mod tests {
         e.sort_by(f64::total_cmp);
         assert!(e[e.len() / 2] < 20.0, "median {} mm", e[e.len() / 2]);
         // Nothing is offered where the recording has a value.
-        assert!(c[100 * 32].iter().all(|v| v.is_nan()));
+        assert!(c.at(100, 0, 32).is_none());
+        // Every offered value has its gap's held-out error, a few mm here.
+        let (_, held) = c.at(a, m.0, 32).unwrap();
+        assert!(held > 0.0 && held < 20.0, "held-out {held} mm");
     }
 }

@@ -247,6 +247,12 @@ pub struct SpikeParams {
     pub floor_mm: f64,
     /// Longest jump removed; a longer excursion is taken for a false step and left, s.
     pub max_jump_s: f64,
+    /// A step with no return (the marker hidden before it came back) counts only if it is
+    /// this many times the threshold: it has half the evidence of a step and its return, and
+    /// real recordings have single steps of a centimetre or two (CMU 135_02 with the
+    /// OptiTrack walk's occlusions: at 1x, 0.14 % of good samples moved; at 3x, 0.08 %, the
+    /// same jumps repaired).
+    pub unpaired_share: f64,
 }
 
 impl Default for SpikeParams {
@@ -256,6 +262,7 @@ impl Default for SpikeParams {
             k: 20.0,
             floor_mm: 5.0,
             max_jump_s: 0.5,
+            unpaired_share: 3.0,
         }
     }
 }
@@ -471,6 +478,7 @@ impl Params {
             return bad("spike.floor_mm", "must be >= 0".into());
         }
         positive("spike.max_jump_s", self.spike.max_jump_s)?;
+        positive("spike.unpaired_share", self.spike.unpaired_share)?;
         if !(1..=100).contains(&self.body.trials) {
             return bad("body.trials", "must be 1 to 100".into());
         }

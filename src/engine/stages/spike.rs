@@ -13,7 +13,8 @@
 //! them. The spikes' steps, summed twice over each cluster of step frames, give each step's
 //! change of displacement; a step and its return (opposite changes) no farther apart than
 //! `spike.max_jump_s` are a jump, as is a step without return near either end of a run of
-//! measured frames (the marker was hidden across the other end). Threshold per marker from its own data: the median plus `spike.k` (20) robust
+//! measured frames (the marker was hidden across the other end) if it is
+//! `spike.unpaired_share` times the threshold. Threshold per marker from its own data: the median plus `spike.k` (20) robust
 //! standard deviations (1.4826 x MAD) of the spike sizes, never below `spike.floor_mm` (the
 //! BeMoBIL rule for velocities, applied to relative accelerations).
 
@@ -302,8 +303,8 @@ pub fn find_jumps(
                 out.push((pi, events[j].0));
             }
         }
-        for (i, &(pi, _)) in events.iter().enumerate() {
-            if used[i] {
+        for (i, &(pi, di)) in events.iter().enumerate() {
+            if used[i] || di.norm() < p.unpaired_share * thr {
                 continue;
             }
             let (head, tail) = (pi - start, end - pi);
@@ -437,6 +438,24 @@ mod tests {
         }
         let (j, thr) = find_jumps(&rec, m, &partners(&model, m), &p);
         assert_eq!(j, vec![(3000, 3010)], "threshold {thr:?}");
+        // The same step of 1.5 x the threshold has too little evidence without its return
+        // (a real recording's single step of a centimetre), and counts with the share at 1.
+        let small = 1.5 * thr.unwrap() as f32;
+        let mut rec = truth.clone();
+        for f in 3000..3010 {
+            shift(&mut rec, f, m, [0.0, small, 0.0]);
+        }
+        for f in 3010..3110 {
+            rec.set_missing(f, m);
+        }
+        let (j, _) = find_jumps(&rec, m, &partners(&model, m), &p);
+        assert!(j.is_empty(), "{j:?}");
+        let lenient = SpikeParams {
+            unpaired_share: 1.0,
+            ..SpikeParams::default()
+        };
+        let (j, _) = find_jumps(&rec, m, &partners(&model, m), &lenient);
+        assert_eq!(j, vec![(3000, 3010)]);
         // A smooth push of the marker alone (30 mm over 40 frames and back, a skin marker
         // pushed by a sleeve) is no jump.
         let mut rec = truth.clone();

@@ -178,11 +178,12 @@ pub fn correct_body(
 ) -> BodyCorrection {
     let start = frames.start;
     let spreads = SpreadTable::new(template);
-    let fits: Vec<FrameFit> = frames
+    let mut fits: Vec<FrameFit> = frames
         .clone()
         .into_par_iter()
         .map(|f| fit_frame(&observed(rec, ms, f), template, &spreads, p))
         .collect();
+    keep_abrupt_outliers(rec, ms, template, &mut fits, start, p.outlier_residual_mm);
     let mut c = BodyCorrection::default();
     // Rigid fills and replacements.
     for (j, fit) in fits.iter().enumerate() {
@@ -272,6 +273,82 @@ pub fn correct_body(
 /// gap and at the frame after it is blended linearly across the gap. A cluster that deforms
 /// a little (skin markers) then has no step at the gap's ends, and short gaps follow the
 /// measured motion. Gaps without a fitted, measured frame on both sides keep the plain fill.
+/// A run of outlier frames must step in or out by at least this share of
+/// `rigid.outlier_residual_mm` to count as an LED jump.
+const ABRUPT_SHARE: f64 = 0.5;
+
+/// Keeps an outlier only where its marker stepped away from the fit: a run of frames in which
+/// a present marker was left out of the fit counts as a jump if its residual (measured minus
+/// fitted) changed by at least [`ABRUPT_SHARE`] x `limit_mm` between the run's first frame and
+/// the fitted frame before it, or its last frame and the one after; where neither neighbour
+/// has a residual (a gap, the range's end), it counts too. A residual that crosses the limit
+/// gradually is the cluster deforming (skin markers: CMU's back marker drifted 36 mm from its
+/// torso over 68 frames of smooth motion and was replaced), not an error: its measurements
+/// stay.
+fn keep_abrupt_outliers(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    template: &Template,
+    fits: &mut [FrameFit],
+    start: usize,
+    limit_mm: f64,
+) {
+    // Marker i's offset from where the body's other markers put it at frame j (a fit
+    // without it: a fit with it would be pulled towards it, and its residual would step when
+    // it is left out, whatever the marker did).
+    let residual = |j: usize, i: usize| -> Option<Vector3<f64>> {
+        if j >= fits.len() {
+            return None;
+        }
+        let f = start + j;
+        let obs = observed(rec, ms, f);
+        let x = obs[i]?;
+        let t = template.markers_in_body[i]?;
+        let (b, w): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..ms.len())
+            .filter(|&k| k != i)
+            .filter_map(|k| Some((template.markers_in_body[k]?, obs[k]?)))
+            .unzip();
+        if b.len() < 3 {
+            return None;
+        }
+        let fit = fit_rigid(&b, &w)?;
+        Some(x.coords - (fit.world_from_body * t).coords)
+    };
+    let is_outlier = |fit: &FrameFit, i: usize| matches!(fit, FrameFit::Fitted { outliers, .. } if outliers & (1 << i) != 0);
+    let mut drop: Vec<(usize, usize)> = Vec::new();
+    for i in 0..ms.len().min(64) {
+        let mut j = 0;
+        while j < fits.len() {
+            if !is_outlier(&fits[j], i) {
+                j += 1;
+                continue;
+            }
+            let a = j;
+            while j < fits.len() && is_outlier(&fits[j], i) {
+                j += 1;
+            }
+            let b = j;
+            let step = |inner: usize, outer: Option<usize>| -> Option<f64> {
+                let outer = outer.filter(|&o| o < fits.len() && !is_outlier(&fits[o], i))?;
+                Some((residual(inner, i)? - residual(outer, i)?).norm())
+            };
+            let steps: Vec<f64> = [step(a, a.checked_sub(1)), step(b - 1, Some(b))]
+                .into_iter()
+                .flatten()
+                .collect();
+            let abrupt = steps.is_empty() || steps.iter().any(|&d| d >= ABRUPT_SHARE * limit_mm);
+            if !abrupt {
+                drop.extend((a..b).map(|k| (k, i)));
+            }
+        }
+    }
+    for (j, i) in drop {
+        if let FrameFit::Fitted { outliers, .. } = &mut fits[j] {
+            *outliers &= !(1u64 << i);
+        }
+    }
+}
+
 /// `edits` must be sorted by frame.
 fn blend_fill_ends(
     rec: &Recording,
@@ -608,6 +685,52 @@ mod tests {
         }
         e.sort_by(|a, b| a.total_cmp(b));
         e
+    }
+
+    #[test]
+    fn a_marker_that_drifts_off_its_body_stays_and_one_that_jumps_is_replaced() {
+        let demo = generate(&DemoConfig {
+            seconds: 10.0,
+            seed: 2,
+            ..Default::default()
+        });
+        let mut rec = demo.truth.clone();
+        let (drifting, jumping) = (MarkerIndex(0), MarkerIndex(1));
+        // Head marker 1 slides 60 mm off its place over 2 s (skin, a loose headband), stays,
+        // and slides back; head marker 2 jumps 40 mm for 100 frames.
+        for f in 1000..3400 {
+            let off = match f {
+                ..1960 => (f - 1000) as f32 / 960.0 * 60.0,
+                ..2440 => 60.0,
+                _ => (3400 - f) as f32 / 960.0 * 60.0,
+            };
+            let p = rec.position_mm(f, drifting).unwrap();
+            rec.set(f, drifting, [p[0] + off, p[1], p[2]], Provenance::MEASURED);
+        }
+        for f in 3000..3100 {
+            let p = rec.position_mm(f, jumping).unwrap();
+            rec.set(f, jumping, [p[0], p[1] + 40.0, p[2]], Provenance::MEASURED);
+        }
+        let (out, _) = correct_within(&rec, &MarkerModel::audiomaze32());
+        assert!(
+            (1000..3400).all(|f| out.provenance(f, drifting).is_measured()),
+            "the drifting marker was replaced"
+        );
+        assert!(
+            (3000..3100).all(
+                |f| out.provenance(f, jumping) == Provenance::replaced(FillMethod::RigidWithin)
+            ),
+            "the jump was kept"
+        );
+        let (a, b) = (
+            out.position_mm(3050, jumping).unwrap(),
+            demo.truth.position_mm(3050, jumping).unwrap(),
+        );
+        let back = (0..3)
+            .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(back < 5.0, "the jump's replacement is {back} mm off");
     }
 
     #[test]
