@@ -699,10 +699,12 @@ mod tests {
         // Head marker 1 slides 60 mm off its place over 2 s (skin, a loose headband), stays,
         // and slides back; head marker 2 jumps 40 mm for 100 frames.
         for f in 1000..3400 {
-            let off = match f {
-                ..1960 => (f - 1000) as f32 / 960.0 * 60.0,
-                ..2440 => 60.0,
-                _ => (3400 - f) as f32 / 960.0 * 60.0,
+            let off = if f < 1960 {
+                (f - 1000) as f32 / 960.0 * 60.0
+            } else if f < 2440 {
+                60.0
+            } else {
+                (3400 - f) as f32 / 960.0 * 60.0
             };
             let p = rec.position_mm(f, drifting).unwrap();
             rec.set(f, drifting, [p[0] + off, p[1], p[2]], Provenance::MEASURED);
