@@ -433,6 +433,20 @@ mod tests {
             .collect();
         e.sort_by(f64::total_cmp);
         assert!(e[e.len() / 2] < 20.0, "median {} mm", e[e.len() / 2]);
+        // The model's offset at the gap's ends is blended in: the fill meets the measurement
+        // there (0.1 mm here; the model alone is 2.0-2.6 mm off at these frames).
+        for f in [a, b - 1] {
+            let p = c.values[f * 32 + m.0];
+            let t = truth.position_mm(f, m).unwrap();
+            let d = (0..3)
+                .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(
+                d < 0.5,
+                "frame {f}: {d:.2} mm from the truth at the gap's end"
+            );
+        }
         // Nothing is offered where the recording has a value.
         assert!(c.at(100, 0, 32).is_none());
         // Every offered value has its gap's held-out error, a few mm here.
