@@ -18,6 +18,7 @@
 //! and the linear algebra is nalgebra's.
 
 use super::nonrigid::runs_of;
+use crate::model::stats::median;
 use crate::model::{MarkerIndex, Recording};
 use nalgebra::{DMatrix, DVector};
 
@@ -261,13 +262,8 @@ fn fill_gap(
                 d[i].push(t[i] - q[i]);
             }
         }
-        if d[0].is_empty() {
-            return None;
-        }
-        Some(std::array::from_fn(|i| {
-            d[i].sort_by(f64::total_cmp);
-            d[i][d[i].len() / 2]
-        }))
+        let [x, y, z] = d.each_mut().map(|v| median(v));
+        Some([x?, y?, z?])
     };
     let before = offset(&mut (0..a).rev());
     let after = offset(&mut (b..rec.frames()));

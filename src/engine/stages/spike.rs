@@ -14,9 +14,10 @@
 //! change of displacement; a step and its return (opposite changes) no farther apart than
 //! `spike.max_jump_s` are a jump, as is a step without return near either end of a run of
 //! measured frames (the marker was hidden across the other end) if it is
-//! `spike.unpaired_share` times the threshold. Threshold per marker from its own data: the median plus `spike.k` (20) robust
-//! standard deviations (1.4826 x MAD) of the spike sizes, never below `spike.floor_mm` (the
-//! BeMoBIL rule for velocities, applied to relative accelerations).
+//! `spike.unpaired_share` times the threshold. Threshold per marker from its own data: the
+//! median plus `spike.k` (20) robust standard deviations (1.4826 x MAD) of the spike sizes,
+//! never below `spike.floor_mm` (the BeMoBIL rule for velocities, applied to relative
+//! accelerations).
 
 use crate::engine::position;
 use crate::engine::stage::{

@@ -268,11 +268,6 @@ pub fn correct_body(
     c
 }
 
-/// Makes the fills of each gap (rigid, and bridged over time) meet the measured samples on
-/// either side: the offset between measurement and fitted template at the frame before the
-/// gap and at the frame after it is blended linearly across the gap. A cluster that deforms
-/// a little (skin markers) then has no step at the gap's ends, and short gaps follow the
-/// measured motion. Gaps without a fitted, measured frame on both sides keep the plain fill.
 /// A run of outlier frames must step in or out by at least this share of
 /// `rigid.outlier_residual_mm` to count as an LED jump.
 const ABRUPT_SHARE: f64 = 0.5;
@@ -314,8 +309,11 @@ fn keep_abrupt_outliers(
         let fit = fit_rigid(&b, &w)?;
         Some(x.coords - (fit.world_from_body * t).coords)
     };
-    let is_outlier = |fit: &FrameFit, i: usize| matches!(fit, FrameFit::Fitted { outliers, .. } if outliers & (1 << i) != 0);
-    let mut drop: Vec<(usize, usize)> = Vec::new();
+    let is_outlier = |fit: &FrameFit, i: usize| match fit {
+        FrameFit::Fitted { outliers, .. } => outliers & (1 << i) != 0,
+        _ => false,
+    };
+    let mut deforming: Vec<(usize, usize)> = Vec::new();
     for i in 0..ms.len().min(64) {
         let mut j = 0;
         while j < fits.len() {
@@ -338,17 +336,22 @@ fn keep_abrupt_outliers(
                 .collect();
             let abrupt = steps.is_empty() || steps.iter().any(|&d| d >= ABRUPT_SHARE * limit_mm);
             if !abrupt {
-                drop.extend((a..b).map(|k| (k, i)));
+                deforming.extend((a..b).map(|k| (k, i)));
             }
         }
     }
-    for (j, i) in drop {
+    for (j, i) in deforming {
         if let FrameFit::Fitted { outliers, .. } = &mut fits[j] {
             *outliers &= !(1u64 << i);
         }
     }
 }
 
+/// Makes the fills of each gap (rigid, and bridged over time) meet the measured samples on
+/// either side: the offset between measurement and fitted template at the frame before the
+/// gap and at the frame after it is blended linearly across the gap. A cluster that deforms
+/// a little (skin markers) then has no step at the gap's ends, and short gaps follow the
+/// measured motion. Gaps without a fitted, measured frame on both sides keep the plain fill.
 /// `edits` must be sorted by frame.
 fn blend_fill_ends(
     rec: &Recording,

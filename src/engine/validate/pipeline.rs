@@ -203,8 +203,8 @@ pub struct CalibrationRow {
 }
 
 /// The observation of a trial: `truth` hidden by `mask` (from `opts.mask_start` or a random
-/// start, wrapping round a shorter mask) and displaced by `opts.jumps` LED jumps. Returns it with, per sample,
-/// whether a jump displaced it.
+/// start, wrapping round a shorter mask) and displaced by `opts.jumps` LED jumps. Returns it
+/// with, per sample, whether a jump displaced it.
 pub fn observe(
     truth: &Recording,
     mask: &OcclusionMask,
