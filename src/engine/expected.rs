@@ -103,8 +103,10 @@ struct Pools {
     /// The PCA candidate's error minus the stage's, on the samples both filled, keyed by the
     /// stage's method: the paired comparison that decides between them.
     pairs: Pools2,
-    /// The PCA candidate's error over its gap's held-out error ([`Candidates::held_out_mm`]):
-    /// what scales a gap's own difficulty to its expected error.
+    /// Error over a measure of the gap's own difficulty, what scales it to an expected
+    /// error: for the PCA candidate its gap's held-out error ([`Candidates::held_out_mm`]),
+    /// for a spline how far a spline misses the marker's partners there
+    /// ([`spline_proxy_mm`]).
     ratios: Pools2,
     /// Reruns scored so far.
     reruns: usize,
@@ -247,6 +249,71 @@ fn method_of(p: Provenance) -> Option<FillMethod> {
         ProvenanceKind::Filled(m) | ProvenanceKind::Replaced(m) => Some(m),
         _ => None,
     }
+}
+
+/// Below this a gap's spline difficulty counts as this, mm: partners that stand still say
+/// little about a marker's own sub-millimetre motion.
+const SPLINE_PROXY_FLOOR_MM: f32 = 0.5;
+
+/// How hard a spline finds `frames` of marker `m`: the mean distance by which a spline
+/// across the same frames misses the markers it moves with (`spike::partners`: its rigid
+/// body's others, a non-rigid marker's neighbours and bodies), where `rec` kept them
+/// measured throughout, mm (at least [`SPLINE_PROXY_FLOOR_MM`]; None with no such partner).
+/// A spline's error is the motion it cannot see, and the partners' motion over the gap is
+/// seen: an elbow hidden for a quarter of a second in a punch errs 150 mm by spline, and its
+/// wrist, bridged the same way, tells so, where the pool of the marker's spline fills of that
+/// gap length (mostly slow ones) says 3 mm.
+fn spline_proxy_mm(
+    rec: &Recording,
+    model: &MarkerModel,
+    m: MarkerIndex,
+    frames: std::ops::Range<usize>,
+) -> Option<f32> {
+    use super::interp::{TemporalOptions, bridge_gap};
+    let opts = TemporalOptions::default();
+    let gap = frames.len();
+    let rate = rec.rate_hz();
+    let ctx = ((opts.context_s * rate).ceil() as usize)
+        .max(gap.min(rate as usize))
+        .max(2);
+    let lo = frames.start.checked_sub(ctx)?;
+    let hi = (frames.end + ctx).min(rec.frames());
+    if frames.end >= hi {
+        return None;
+    }
+    let mut misses = Vec::new();
+    for j in super::stages::spike::partners(model, m) {
+        let at = |f: usize| {
+            rec.provenance(f, j)
+                .is_measured()
+                .then(|| rec.position_mm(f, j))
+                .flatten()
+                .map(|p| [p[0] as f64, p[1] as f64, p[2] as f64])
+        };
+        let truth: Option<Vec<[f64; 3]>> = frames.clone().map(at).collect();
+        let Some(truth) = truth else {
+            continue;
+        };
+        let series: Vec<Option<[f64; 3]>> = (lo..hi)
+            .map(|f| if frames.contains(&f) { None } else { at(f) })
+            .collect();
+        let (a, b) = (frames.start - lo, frames.end - lo);
+        let Some(bridged) = bridge_gap(&series, a, b, rate, &opts) else {
+            continue;
+        };
+        let miss: f64 = bridged
+            .iter()
+            .zip(&truth)
+            .map(|(p, t)| {
+                ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2)).sqrt()
+            })
+            .sum::<f64>()
+            / gap.max(1) as f64;
+        misses.push(miss);
+    }
+    (!misses.is_empty()).then(|| {
+        ((misses.iter().sum::<f64>() / misses.len() as f64) as f32).max(SPLINE_PROXY_FLOOR_MM)
+    })
 }
 
 /// Runs of samples of marker `m` that are not measured in `rec`: (first frame, length).
@@ -577,6 +644,24 @@ fn score_trial(
             let mut by_method: Vec<(FillMethod, Vec<f32>)> = Vec::new();
             let mut by_pair: Vec<(FillMethod, Vec<f32>)> = Vec::new();
             let mut ratios: Vec<f32> = Vec::new();
+            let mut spline_ratios: Vec<f32> = Vec::new();
+            // The gap's stretches filled by spline and how hard a spline finds each.
+            let mut spline_proxy: Vec<Option<f32>> = vec![None; len];
+            let mut f = a;
+            while f < a + len {
+                let mut g = f + 1;
+                let spline = method_of(trial.provenance(f, mi)) == Some(FillMethod::Spline);
+                while g < a + len
+                    && (method_of(trial.provenance(g, mi)) == Some(FillMethod::Spline)) == spline
+                {
+                    g += 1;
+                }
+                if spline {
+                    let x = spline_proxy_mm(trial, model, mi, f..g);
+                    spline_proxy[f - a..g - a].fill(x);
+                }
+                f = g;
+            }
             for f in a..a + len {
                 let truth_kept = input.provenance(f, mi).is_measured()
                     && corrected.provenance(f, mi).is_measured();
@@ -609,6 +694,9 @@ fn score_trial(
                     continue;
                 };
                 let e = distance_mm(p, t);
+                if let Some(x) = spline_proxy[f - a] {
+                    spline_ratios.push(e / x);
+                }
                 match by_method.iter_mut().find(|(x, _)| *x == method) {
                     Some((_, v)) => v.push(e),
                     None => by_method.push((method, vec![e])),
@@ -628,6 +716,16 @@ fn score_trial(
                 FillMethod::GlobalPca,
                 class,
                 &ratios,
+                false,
+            );
+            add_to(
+                &mut pools.ratios.0,
+                model,
+                (rerun, a),
+                m,
+                FillMethod::Spline,
+                class,
+                &spline_ratios,
                 false,
             );
             for (method, d) in by_pair {
@@ -732,21 +830,41 @@ fn assign(
                 let offer_here = gap_fill
                     && m < model.marker_count
                     && (f..g).all(|k| offered.at(k, m, markers).is_some());
-                // Decided on the reruns' samples both filled: the median of the candidate's
-                // error minus the stage's.
-                if offer_here
-                    && let Some(plain) = lookup(&medians, model, m, FillMethod::GlobalPca, class)
-                    && method_of(p).is_none_or(|x| candidate_wins(&pairs, model, m, x, class))
-                {
-                    // The gap's own difficulty (its model's held-out error) times what the
-                    // reruns say the candidate errs per mm of it; else the pool's median.
-                    let held = offered.at(f, m, markers).map_or(f32::NAN, |(_, h)| h);
-                    let (eg, lg) = match lookup(&ratios, model, m, FillMethod::GlobalPca, class) {
-                        Some((r, level)) if held > 0.0 && (r * held).is_finite() => {
-                            (r * held, level)
-                        }
-                        _ => plain,
-                    };
+                // A spline's expected error: how hard a spline finds the stretch (its
+                // partners bridged the same way) times what the reruns say a spline errs
+                // per mm of that.
+                let spline = (method_of(p) == Some(FillMethod::Spline) && m < model.marker_count)
+                    .then(|| {
+                        let x = spline_proxy_mm(corrected, model, mi, f..g)?;
+                        let (r, level) = lookup(&ratios, model, m, FillMethod::Spline, class)?;
+                        (r * x).is_finite().then_some((r * x, level))
+                    })
+                    .flatten();
+                // The candidate's: the gap's own difficulty (its model's held-out error)
+                // times what the reruns say the candidate errs per mm of it; else the pool's
+                // median.
+                let candidate = offer_here
+                    .then(|| {
+                        let plain = lookup(&medians, model, m, FillMethod::GlobalPca, class)?;
+                        let held = offered.at(f, m, markers).map_or(f32::NAN, |(_, h)| h);
+                        Some(
+                            match lookup(&ratios, model, m, FillMethod::GlobalPca, class) {
+                                Some((r, level)) if held > 0.0 && (r * held).is_finite() => {
+                                    ((r * held, level), true)
+                                }
+                                _ => (plain, false),
+                            },
+                        )
+                    })
+                    .flatten();
+                // Against a spline with both estimates per gap, the smaller wins; else it
+                // is decided on the reruns' samples both filled: the median of the
+                // candidate's error minus the stage's.
+                let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (spline, per_gap) {
+                    (Some((es, _)), true) => eg < es,
+                    _ => method_of(p).is_none_or(|x| candidate_wins(&pairs, model, m, x, class)),
+                };
+                if let Some(((eg, lg), _)) = candidate.filter(|&c| wins(c)) {
                     // A measurement the plan took for wrong stays a replacement.
                     let pca = if matches!(p.kind(), ProvenanceKind::Replaced(_)) {
                         Provenance::replaced(FillMethod::GlobalPca)
@@ -780,7 +898,7 @@ fn assign(
                         marker: mi,
                         frames: f..g,
                         provenance: p,
-                        estimate: lookup(&medians, model, m, method, class),
+                        estimate: spline.or_else(|| lookup(&medians, model, m, method, class)),
                     };
                     judge.judge(corrected, &stretch, &mut tally);
                 }
@@ -864,7 +982,12 @@ impl Judge<'_> {
             }
             return;
         };
-        let replaced = matches!(s.provenance.kind(), ProvenanceKind::Replaced(_));
+        // A fill of samples the input had measured (a stage removed them, another filled
+        // them) is a replacement too.
+        let replaced = matches!(s.provenance.kind(), ProvenanceKind::Replaced(_))
+            || s.frames
+                .clone()
+                .all(|f| input.provenance(f, mi).is_measured() && input.is_valid(f, mi));
         let over = params.max_mm.is_some_and(|x| e as f64 > x);
         let revert = replaced && {
             let mut moved: Vec<f32> = s
@@ -929,6 +1052,55 @@ mod tests {
     }
 
     #[test]
+    fn a_spline_is_expected_to_err_where_the_markers_it_moves_with_move_unseen() {
+        let model = MarkerModel::audiomaze32();
+        // 32 markers gliding in a straight line at 120 Hz; the head's (markers 1-7) bob
+        // 80 mm up and down over frames 115..145.
+        let frames = 300;
+        let mut pos = Vec::new();
+        for f in 0..frames {
+            for k in 0..32 {
+                let bob = if k < 7 && (115..145).contains(&f) {
+                    80.0 * (std::f32::consts::PI * (f - 115) as f32 / 30.0).sin()
+                } else {
+                    0.0
+                };
+                pos.push([f as f32 * 2.0 + 30.0 * k as f32, 0.0, 1000.0 + bob]);
+            }
+        }
+        let rec = Recording::from_positions_mm(
+            120.0,
+            (0..32).map(|k| format!("m{k}")).collect(),
+            pos,
+            SourceInfo::new("t", crate::model::LengthUnit::Millimetres),
+        )
+        .unwrap();
+        let head = MarkerIndex(0);
+        // Where the head glides, a spline misses nothing: the floor.
+        assert_eq!(
+            spline_proxy_mm(&rec, &model, head, 200..240),
+            Some(SPLINE_PROXY_FLOOR_MM)
+        );
+        // Across the bob a spline through its ends misses the other head markers by tens of
+        // millimetres, and so the hidden one too.
+        let x = spline_proxy_mm(&rec, &model, head, 110..150).unwrap();
+        assert!(x > 20.0, "{x}");
+        // A hand marker (16) moves with the hand's markers, which glide: the floor.
+        assert_eq!(
+            spline_proxy_mm(&rec, &model, MarkerIndex(15), 110..150),
+            Some(SPLINE_PROXY_FLOOR_MM)
+        );
+        // With no partner measured throughout there is nothing to go by.
+        let mut holed = rec.clone();
+        for k in 1..7 {
+            holed.set_missing(130, MarkerIndex(k));
+        }
+        assert_eq!(spline_proxy_mm(&holed, &model, head, 110..150), None);
+        // Nor at the recording's start, where a spline has no side to start from.
+        assert_eq!(spline_proxy_mm(&rec, &model, head, 0..20), None);
+    }
+
+    #[test]
     fn classes_split_at_their_limits() {
         assert_eq!(class_of(9, 100.0), 0);
         assert_eq!(class_of(10, 100.0), 1);
@@ -975,8 +1147,14 @@ mod tests {
         assert!(judge.errors_mm[12].is_nan());
         assert_eq!(judge.levels.get(&Level::Marker), Some(&5));
 
-        // A fill expected to err more than max_mm stays missing.
-        let mut gap = input.clone();
+        // A fill of a real gap expected to err more than max_mm stays missing; a fill of
+        // measured samples a stage removed (a replacement in all but name) goes back to the
+        // measurement instead, so that no measured sample ends missing.
+        let mut holed = input.clone();
+        for f in 70..80 {
+            holed.set_missing(f, a);
+        }
+        let mut gap = holed.clone();
         let fill = Provenance::filled(FillMethod::Pca);
         for f in 70..80 {
             gap.set(f, a, [f as f32, 0.0, 1000.0], fill);
@@ -986,6 +1164,7 @@ mod tests {
             ..Default::default()
         };
         let mut judge = Judge {
+            input: &holed,
             params: &limited,
             ..judge
         };
@@ -999,6 +1178,19 @@ mod tests {
         judge.judge(&mut gap, &stretch, &mut tally);
         assert_eq!(tally.row.over_limit, 10);
         assert!((70..80).all(|f| !gap.is_valid(f, a)));
+        let mut refilled = input.clone();
+        for f in 70..80 {
+            refilled.set(f, a, [f as f32, 30.0, 1000.0], fill);
+        }
+        let mut judge = Judge {
+            input: &input,
+            ..judge
+        };
+        let mut tally = Tally::default();
+        judge.judge(&mut refilled, &stretch, &mut tally);
+        assert_eq!((tally.row.over_limit, tally.row.reverted), (0, 10));
+        assert!((70..80).all(|f| refilled.provenance(f, a).is_measured()));
+        assert_eq!(refilled.position_mm(75, a), input.position_mm(75, a));
         // Without an estimate nothing is decided.
         let mut tally = Tally::default();
         let before = corrected.clone();

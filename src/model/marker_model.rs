@@ -243,7 +243,11 @@ pub struct SpikeParams {
     /// A step counts beyond the median plus this many robust standard deviations (1.4826 x
     /// MAD) of the marker's relative second differences.
     pub k: f64,
-    /// ... and never below this, mm.
+    /// ... and never below this, mm. 15: every jump of 20 mm or more still counts, and the
+    /// 10-15 mm step pairs a real recording has where no LED jumped (CMU 135_02's pelvis
+    /// markers, a skin cluster) do not: at 5 mm they were removed and filled, moving 1.2 % of
+    /// one marker's good samples by more than a millimetre (0.0 % at 15, with 1.7 points fewer
+    /// of the added jumps repaired).
     pub floor_mm: f64,
     /// Longest jump removed; a longer excursion is taken for a false step and left, s.
     pub max_jump_s: f64,
@@ -260,7 +264,7 @@ impl Default for SpikeParams {
         SpikeParams {
             enabled: true,
             k: 20.0,
-            floor_mm: 5.0,
+            floor_mm: 15.0,
             max_jump_s: 0.5,
             unpaired_share: 3.0,
         }

@@ -137,11 +137,13 @@ const STEP_VELOCITY_SHARE: f64 = 0.5;
 /// too few measured frames with partners).
 pub type Jumps = (Vec<(usize, usize)>, Option<f64>);
 
-/// The jumps of marker `m` against `partners`.
+/// The jumps of marker `m` against `partners` (`rigid`: they are its rigid body's others,
+/// whose distances to it are constant).
 pub fn find_jumps(
     rec: &Recording,
     m: MarkerIndex,
     partners: &[MarkerIndex],
+    rigid: bool,
     p: &SpikeParams,
 ) -> Jumps {
     let n = rec.frames();
@@ -219,6 +221,39 @@ pub fn find_jumps(
         })
         .collect();
     let max_len = ((p.max_jump_s * rec.rate_hz()).ceil() as usize).max(1);
+    // For the unpaired steps of a rigid marker: its median distance to each partner (over
+    // at most about 2000 frames spread over the recording), and how far a stretch's
+    // distances are from them (the median over its frames of the mean over partners seen).
+    let typical: std::cell::OnceCell<Vec<Option<f64>>> = std::cell::OnceCell::new();
+    let distance_offset = |a: usize, b: usize| -> Option<f64> {
+        let typical = typical.get_or_init(|| {
+            let step = n.div_ceil(2000).max(1);
+            partners
+                .iter()
+                .map(|&j| {
+                    let mut d: Vec<f64> = (0..n)
+                        .step_by(step)
+                        .filter_map(|f| Some((measured(rec, f, m)? - measured(rec, f, j)?).norm()))
+                        .collect();
+                    median(&mut d)
+                })
+                .collect()
+        });
+        let mut per_frame: Vec<f64> = (a..b)
+            .filter_map(|f| {
+                let here = measured(rec, f, m)?;
+                let offs: Vec<f64> = partners
+                    .iter()
+                    .zip(typical)
+                    .filter_map(|(&j, t)| {
+                        Some(((here - measured(rec, f, j)?).norm() - (*t)?).abs())
+                    })
+                    .collect();
+                (!offs.is_empty()).then(|| offs.iter().sum::<f64>() / offs.len() as f64)
+            })
+            .collect();
+        median(&mut per_frame)
+    };
     let mut out = Vec::new();
     // Each run of measured frames: the displacement rebuilt from the steps.
     let mut f = 0;
@@ -265,7 +300,17 @@ pub fn find_jumps(
             if h1 < h0 || h1 + 1 >= end {
                 continue;
             }
-            let d = at(h1 + 1) - at(h0);
+            // The change of displacement across the cluster, with the relative velocity
+            // taken as the mean of the velocities before and after it: the second
+            // differences weighted (h1 - g) - (h1 - h0) / 2, which for a step (+J, -J) is
+            // (J + J) / 2. Summing the velocity from before the cluster instead (weights
+            // h1 + 1 - g: 2J - J) carries the natural relative acceleration of the two
+            // frames in three times over: on a foot at heel strike, 10-14 mm of a 39 mm
+            // step, enough that a step and its return no longer matched.
+            let half = (h1 - h0) as f64 / 2.0;
+            let d: Vector3<f64> = (h0..=h1)
+                .filter_map(|g| Some(step[g]? * ((h1 - g) as f64 - half)))
+                .sum();
             // A step leaves the velocity as it found it (+J then -J); an acceleration the
             // partners do not share (a skin marker on a fast limb) does not.
             let dv: Vector3<f64> = (h0..=h1).filter_map(|g| step[g]).sum();
@@ -316,6 +361,24 @@ pub fn find_jumps(
                 (false, true) => Some((pi, end)),
                 (false, false) => None,
             };
+            // On a rigid body the displaced side is the one whose distances to the body's
+            // other markers are off: the short side is removed only if they are more off
+            // there than on as many frames across the step (CMU 135_02's truth has a pelvis
+            // marker stepping 100 mm 41 frames after an occlusion and back later; the short
+            // side was the good one).
+            let side = side.filter(|&(a, b)| {
+                !rigid || {
+                    let other = if a == start {
+                        (pi, (pi + (b - a)).min(end))
+                    } else {
+                        (pi.saturating_sub(b - a).max(start), pi)
+                    };
+                    match (distance_offset(a, b), distance_offset(other.0, other.1)) {
+                        (Some(x), Some(y)) => x > y,
+                        _ => true,
+                    }
+                }
+            });
             out.extend(side);
         }
     }
@@ -337,7 +400,7 @@ impl BlockStage for Spike {
         // Found on the recording as it came in, every marker against the same partners.
         let found: Vec<Jumps> = ms
             .iter()
-            .map(|&m| find_jumps(rec, m, &partners(model, m), p))
+            .map(|&m| find_jumps(rec, m, &partners(model, m), model.body_of(m).is_some(), p))
             .collect();
         for (&m, (segments, thr)) in ms.iter().zip(found) {
             let mut r = SpikeMarkerReport {
@@ -393,7 +456,13 @@ mod tests {
         // Nothing on the truth: no false jump anywhere.
         for m in 0..32 {
             let m = MarkerIndex(m);
-            let (j, _) = find_jumps(&truth, m, &partners(&model, m), &p);
+            let (j, _) = find_jumps(
+                &truth,
+                m,
+                &partners(&model, m),
+                model.body_of(m).is_some(),
+                &p,
+            );
             assert!(j.is_empty(), "marker {}: {j:?}", m.one_based());
         }
         // A 25 mm jump of hand marker 16 (Hand has five markers) for 12 frames, and of the
@@ -407,7 +476,13 @@ mod tests {
             for f in 2000..2000 + len {
                 shift(&mut rec, f, mi, dir.map(|d| 25.0 * d));
             }
-            let (j, thr) = find_jumps(&rec, mi, &partners(&model, mi), &p);
+            let (j, thr) = find_jumps(
+                &rec,
+                mi,
+                &partners(&model, mi),
+                model.body_of(mi).is_some(),
+                &p,
+            );
             assert_eq!(
                 j,
                 vec![(2000, 2000 + len)],
@@ -416,7 +491,13 @@ mod tests {
             );
             // Its partners are not blamed.
             for q in partners(&model, mi) {
-                let (jq, _) = find_jumps(&rec, q, &partners(&model, q), &p);
+                let (jq, _) = find_jumps(
+                    &rec,
+                    q,
+                    &partners(&model, q),
+                    model.body_of(q).is_some(),
+                    &p,
+                );
                 assert!(jq.is_empty(), "partner {} blamed: {jq:?}", q.one_based());
             }
         }
@@ -437,7 +518,13 @@ mod tests {
         for f in 3010..3110 {
             rec.set_missing(f, m);
         }
-        let (j, thr) = find_jumps(&rec, m, &partners(&model, m), &p);
+        let (j, thr) = find_jumps(
+            &rec,
+            m,
+            &partners(&model, m),
+            model.body_of(m).is_some(),
+            &p,
+        );
         assert_eq!(j, vec![(3000, 3010)], "threshold {thr:?}");
         // The same step of 1.5 x the threshold has too little evidence without its return
         // (a real recording's single step of a centimetre), and counts with the share at 1.
@@ -449,13 +536,25 @@ mod tests {
         for f in 3010..3110 {
             rec.set_missing(f, m);
         }
-        let (j, _) = find_jumps(&rec, m, &partners(&model, m), &p);
+        let (j, _) = find_jumps(
+            &rec,
+            m,
+            &partners(&model, m),
+            model.body_of(m).is_some(),
+            &p,
+        );
         assert!(j.is_empty(), "{j:?}");
         let lenient = SpikeParams {
             unpaired_share: 1.0,
             ..SpikeParams::default()
         };
-        let (j, _) = find_jumps(&rec, m, &partners(&model, m), &lenient);
+        let (j, _) = find_jumps(
+            &rec,
+            m,
+            &partners(&model, m),
+            model.body_of(m).is_some(),
+            &lenient,
+        );
         assert_eq!(j, vec![(3000, 3010)]);
         // A smooth push of the marker alone (30 mm over 40 frames and back, a skin marker
         // pushed by a sleeve) is no jump.
@@ -465,7 +564,106 @@ mod tests {
             let bump = 30.0 * (std::f32::consts::PI * x).sin().powi(2);
             shift(&mut rec, f, m, [bump, 0.0, 0.0]);
         }
-        let (j, thr) = find_jumps(&rec, m, &partners(&model, m), &p);
+        let (j, thr) = find_jumps(
+            &rec,
+            m,
+            &partners(&model, m),
+            model.body_of(m).is_some(),
+            &p,
+        );
         assert!(j.is_empty(), "{j:?}, threshold {thr:?}");
+    }
+
+    /// Three markers 150 mm from a centre, turning about it by `rad_per_frame` at 120 Hz
+    /// (their relative positions accelerate by about 7 mm per frame squared at 0.163).
+    fn turning(frames: usize, rad_per_frame: f64) -> Recording {
+        let mut pos = Vec::new();
+        for f in 0..frames {
+            for k in 0..3 {
+                let a = f as f64 * rad_per_frame + k as f64 * std::f64::consts::TAU / 3.0;
+                pos.push([
+                    (150.0 * a.cos() + 0.5 * f as f64) as f32,
+                    (150.0 * a.sin()) as f32,
+                    1000.0,
+                ]);
+            }
+        }
+        Recording::from_positions_mm(
+            120.0,
+            vec!["a".into(), "b".into(), "c".into()],
+            pos,
+            crate::model::SourceInfo::new("t", crate::model::LengthUnit::Millimetres),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_jump_on_a_fast_turning_body_pairs_with_its_return() {
+        // The relative positions accelerate by about 7 mm per frame squared: summing the
+        // step's velocity from before it (weights 2, 1) put 20 mm of that into a 39 mm
+        // step, and its return no longer matched it; the symmetric estimate does.
+        let p = SpikeParams::default();
+        let (a, others) = (MarkerIndex(0), [MarkerIndex(1), MarkerIndex(2)]);
+        let clean = turning(600, 0.163);
+        let (j, _) = find_jumps(&clean, a, &others, true, &p);
+        assert!(j.is_empty(), "{j:?}");
+        let mut rec = clean.clone();
+        for f in 200..221 {
+            shift(&mut rec, f, a, [6.0, 35.0, -17.0]);
+        }
+        let (j, thr) = find_jumps(&rec, a, &others, true, &p);
+        assert_eq!(j, vec![(200, 221)], "threshold {thr:?}");
+    }
+
+    #[test]
+    fn a_step_after_an_occlusion_removes_the_side_whose_body_distances_are_off() {
+        let p = SpikeParams::default();
+        let ms: Vec<MarkerIndex> = (0..4).map(MarkerIndex).collect();
+        let still = |frames: usize| {
+            let mut pos = Vec::new();
+            for f in 0..frames {
+                for k in 0..4 {
+                    let x = f as f32 * 0.3;
+                    pos.push([
+                        x + [0.0, 120.0, 0.0, 80.0][k],
+                        [0.0, 0.0, 140.0, 60.0][k],
+                        1000.0,
+                    ]);
+                }
+            }
+            Recording::from_positions_mm(
+                120.0,
+                (0..4).map(|k| format!("m{k}")).collect(),
+                pos,
+                crate::model::SourceInfo::new("t", crate::model::LengthUnit::Millimetres),
+            )
+            .unwrap()
+        };
+        let hidden = |rec: &mut Recording| {
+            for f in 100..150 {
+                rec.set_missing(f, ms[0]);
+            }
+        };
+        // The marker comes back in place and steps 100 mm off 40 frames later for longer
+        // than a jump lasts (a glitch of the recording, not a jump of the short side):
+        // nothing is removed.
+        let mut rec = still(400);
+        hidden(&mut rec);
+        for f in 190..270 {
+            shift(&mut rec, f, ms[0], [0.0, 100.0, 0.0]);
+        }
+        let (j, _) = find_jumps(&rec, ms[0], &ms[1..], true, &p);
+        assert!(j.is_empty(), "{j:?}");
+        // Without the body's distances (a non-rigid marker) the short side is taken.
+        let (j, _) = find_jumps(&rec, ms[0], &ms[1..], false, &p);
+        assert_eq!(j, vec![(150, 190)]);
+        // It comes back 100 mm off and steps into place 40 frames later: that side goes.
+        let mut rec = still(400);
+        hidden(&mut rec);
+        for f in 150..190 {
+            shift(&mut rec, f, ms[0], [0.0, 100.0, 0.0]);
+        }
+        let (j, _) = find_jumps(&rec, ms[0], &ms[1..], true, &p);
+        assert_eq!(j, vec![(150, 190)]);
     }
 }

@@ -167,6 +167,8 @@ pub struct PipelineScore {
     /// Samples seen (good or jumped) that are missing after the correction.
     pub measured_ended_missing: usize,
     pub per_marker: Vec<MarkerScore>,
+    /// Every added jump as the scorer sees it (a run of jumped samples of one marker).
+    pub jumps: Vec<JumpScore>,
     /// Filled hidden samples that carry an expected error.
     pub filled_with_expected: usize,
     /// Expected against actual error, per marker and gap length class.
@@ -176,6 +178,26 @@ pub struct PipelineScore {
     pub calibrated_share: Option<f64>,
     /// How many rows that share is of.
     pub calibration_rows_judged: usize,
+}
+
+/// One added LED jump (a run of consecutive jump samples of one marker, overlapping jumps
+/// merged) and what the correction made of it.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct JumpScore {
+    /// 1-based.
+    pub marker: usize,
+    pub label: String,
+    pub rigid: bool,
+    pub start_s: f64,
+    pub frames: usize,
+    /// The median displacement from the truth as observed, mm.
+    pub size_mm: f64,
+    /// Samples the correction changed (by more than `moved_mm`) and brought within
+    /// `repaired_mm` of the truth.
+    pub changed: usize,
+    pub repaired: usize,
+    /// The median distance from the truth after the correction, mm (None: all removed).
+    pub after_mm: Option<f64>,
 }
 
 /// A calibration row counts with fills from this many gaps.
@@ -408,8 +430,72 @@ pub fn score(
     s.fill_rigid = ErrorSummary::of(fill_rigid);
     s.fill_nonrigid = ErrorSummary::of(fill_nonrigid);
     s.fill_mae_per_coordinate_mm = (abs_n > 0).then(|| abs_sum / abs_n as f64);
+    s.jumps = jump_scores(truth, obs, corrected, jumped, model, opts);
     calibrate(&mut s, truth, obs, corrected, model);
     s
+}
+
+/// The added jumps, one per run of jump samples (displaced by at least the smallest jump).
+fn jump_scores(
+    truth: &Recording,
+    obs: &Recording,
+    corrected: &Recording,
+    jumped: &[bool],
+    model: &MarkerModel,
+    opts: &PipelineOptions,
+) -> Vec<JumpScore> {
+    let (frames, markers) = (truth.frames(), truth.markers());
+    let as64 = |p: [f32; 3]| [p[0] as f64, p[1] as f64, p[2] as f64];
+    let mut out = Vec::new();
+    for m in 0..markers {
+        let mi = MarkerIndex(m);
+        // The sample's displacement as observed and after the correction, if it is a jump.
+        let sample = |f: usize| -> Option<(f64, Option<f64>, bool)> {
+            if !jumped[f * markers + m] {
+                return None;
+            }
+            let t = as64(truth.position_mm(f, mi)?);
+            let o = obs.position_mm(f, mi)?;
+            let seen = distance_mm(o, t);
+            if seen < opts.jump_mm.0 {
+                return None;
+            }
+            let p = corrected.position_mm(f, mi);
+            let changed = p.is_none_or(|p| distance_mm(p, as64(o)) > opts.moved_mm);
+            Some((seen, p.map(|p| distance_mm(p, t)), changed))
+        };
+        let mut f = 0;
+        while f < frames {
+            let Some(first) = sample(f) else {
+                f += 1;
+                continue;
+            };
+            let start = f;
+            let mut run = vec![first];
+            f += 1;
+            while let Some(x) = (f < frames).then(|| sample(f)).flatten() {
+                run.push(x);
+                f += 1;
+            }
+            let mut sizes: Vec<f64> = run.iter().map(|x| x.0).collect();
+            let mut after: Vec<f64> = run.iter().filter_map(|x| x.1).collect();
+            out.push(JumpScore {
+                marker: mi.one_based(),
+                label: model.label(mi),
+                rigid: model.body_of(mi).is_some(),
+                start_s: start as f64 / truth.rate_hz(),
+                frames: run.len(),
+                size_mm: crate::model::stats::median(&mut sizes).unwrap_or(f64::NAN),
+                changed: run.iter().filter(|x| x.2).count(),
+                repaired: run
+                    .iter()
+                    .filter(|x| x.1.is_some_and(|e| e < opts.repaired_mm))
+                    .count(),
+                after_mm: crate::model::stats::median(&mut after),
+            });
+        }
+    }
+    out
 }
 
 /// Compares the expected errors the correction gave its fills of hidden samples with their
@@ -584,6 +670,17 @@ mod tests {
         assert_eq!(none.hidden, hidden);
         assert!(none.jump_samples > 0);
         assert_eq!(none.fill_mae_per_coordinate_mm, None);
+        // Every jump sample belongs to one listed jump; none was changed or repaired, and
+        // each is still as far off as it was seen.
+        let listed: usize = none.jumps.iter().map(|j| j.frames).sum();
+        assert_eq!(listed, none.jump_samples);
+        assert!(none.jumps.len() <= opts.jumps && !none.jumps.is_empty());
+        assert!(none.jumps.iter().all(|j| j.changed == 0 && j.repaired == 0));
+        assert!(
+            none.jumps
+                .iter()
+                .all(|j| j.size_mm >= opts.jump_mm.0 && j.after_mm == Some(j.size_mm))
+        );
         // The within stage fills most of the rigid markers' gaps (and none of the non-rigid
         // ones) and repairs jumps on them.
         let model = MarkerModel::audiomaze32();
@@ -606,6 +703,8 @@ mod tests {
         let mae = s.fill_mae_per_coordinate_mm.unwrap();
         assert!(mae > 0.0 && mae < s.fill_rigid.p90_mm.unwrap(), "{mae}");
         assert!(s.jumps_repaired > 0);
+        let listed: usize = s.jumps.iter().map(|j| j.repaired).sum();
+        assert_eq!(listed, s.jumps_repaired);
         assert_eq!(s.stages, ["within"]);
     }
 }
