@@ -184,16 +184,38 @@ pub fn find_jumps(
     // when most partners show it and the marker's own world second difference is more than
     // `OWN_ACCELERATION_RATIO` times its partners' median (with one partner seen, that
     // decides which of the two jumped).
+    // Where no partner is seen, the marker's own world second difference against its own
+    // robust statistics (a 320 mm return of a wrist marker while the hand's other markers
+    // were hidden showed nowhere else, and its step out stayed unpaired).
+    let world = |f: usize| -> Option<Vector3<f64>> {
+        if f == 0 || f + 1 >= n {
+            return None;
+        }
+        Some(measured(rec, f + 1, m)? - 2.0 * measured(rec, f, m)? + measured(rec, f - 1, m)?)
+    };
+    let world_thr = {
+        let sizes: Vec<f64> = (1..n.saturating_sub(1))
+            .filter_map(|f| Some(world(f)?.norm()))
+            .collect();
+        (sizes.len() >= 50)
+            .then(|| robust_spread(&sizes))
+            .flatten()
+            .map(|(med, spread)| (med + p.k * spread).max(p.floor_mm))
+    };
     let step: Vec<Option<Vector3<f64>>> = d2
         .iter()
         .enumerate()
         .map(|(f, ds)| {
+            if ds.is_empty() {
+                let v = world(f)?;
+                return (v.norm() > world_thr?).then_some(v);
+            }
             let flagged: Vec<&Vector3<f64>> = ds
                 .iter()
                 .map(|(_, v)| v)
                 .filter(|v| v.norm() > thr)
                 .collect();
-            if ds.is_empty() || flagged.is_empty() {
+            if flagged.is_empty() {
                 return None;
             }
             // The marker that jumped accelerates far more than the markers it moves with (a
@@ -613,6 +635,25 @@ mod tests {
         }
         let (j, thr) = find_jumps(&rec, a, &others, true, &p);
         assert_eq!(j, vec![(200, 221)], "threshold {thr:?}");
+    }
+
+    #[test]
+    fn a_jump_whose_return_comes_while_the_body_is_hidden_is_found_by_the_marker_alone() {
+        // A wrist marker jumps 320 mm off and back; the hand's other markers are hidden
+        // when it comes back. Its own world second difference shows the return.
+        let p = SpikeParams::default();
+        let (a, others) = (MarkerIndex(0), [MarkerIndex(1), MarkerIndex(2)]);
+        let mut rec = turning(600, 0.02);
+        for f in 200..227 {
+            shift(&mut rec, f, a, [-230.0, 220.0, -30.0]);
+        }
+        for f in 215..240 {
+            for &o in &others {
+                rec.set_missing(f, o);
+            }
+        }
+        let (j, thr) = find_jumps(&rec, a, &others, true, &p);
+        assert_eq!(j, vec![(200, 227)], "threshold {thr:?}");
     }
 
     #[test]
