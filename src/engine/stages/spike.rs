@@ -10,13 +10,16 @@
 //! changes, and unlike the fit residual, which a body of three markers cannot attribute. A
 //! spike counts for the marker only when it shows against most of its partners (a partner's
 //! own jump shows against that partner alone) and the marker itself accelerates far more than
-//! them. The spikes' steps, summed twice over each cluster of step frames, give each step's
-//! change of displacement; a step and its return (opposite changes) no farther apart than
+//! them; where no partner is seen, the marker's own world second difference against its own
+//! statistics. Each cluster of step frames gives its step's change of displacement (the
+//! change across the cluster, the relative velocity taken as the mean of those before and
+//! after it); a step and its return (opposite changes) no farther apart than
 //! `spike.max_jump_s` are a jump, as is a step without return near either end of a run of
 //! measured frames (the marker was hidden across the other end) if it is
-//! `spike.unpaired_share` times the threshold. Threshold per marker from its own data: the
-//! median plus `spike.k` (20) robust standard deviations (1.4826 x MAD) of the spike sizes,
-//! never below `spike.floor_mm` (the BeMoBIL rule for velocities, applied to relative
+//! `spike.unpaired_share` times the threshold (on a rigid body, only if the short side's
+//! distances to the body's other markers are the ones off). Threshold per marker from its own
+//! data: the median plus `spike.k` (20) robust standard deviations (1.4826 x MAD) of the spike
+//! sizes, never below `spike.floor_mm` (the BeMoBIL rule for velocities, applied to relative
 //! accelerations).
 
 use crate::engine::position;
