@@ -340,12 +340,13 @@ fn real_eeglab_files_keep_every_field() {
 fn octave_loads_what_mocapfix_stores() {
     let dir = tempfile::tempdir().unwrap();
     let script_dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/oracle");
-    let check = |orig: &Path, out: &Path, t: usize| {
+    let check = |orig: &Path, out: &Path, t: usize, expected: bool| {
         let cmd = format!(
-            "addpath('{}'); octave_check_set('{}', '{}', {t}, 32)",
+            "addpath('{}'); octave_check_set('{}', '{}', {t}, 32, {})",
             script_dir.display(),
             orig.display(),
-            out.display()
+            out.display(),
+            expected as u8
         );
         let o = Command::new("octave-cli")
             .args(["--no-gui", "--quiet", "--eval", &cmd])
@@ -373,18 +374,31 @@ fn octave_loads_what_mocapfix_stores() {
         std::fs::copy(&path, &pristine).unwrap();
         let mut set = SetFile::read(&path).unwrap();
         let mocap = set.mocap(&opts()).unwrap();
-        let (c, _) = corrected(&d, &mocap.recording);
+        let (mut c, _) = corrected(&d, &mocap.recording);
+        // Every fill expected to err 2.5 mm, as the expected-error pass would store it.
+        let errors: Vec<f32> = c
+            .provenance_all()
+            .iter()
+            .map(|p| {
+                if p.has_value() && !p.is_measured() {
+                    2.5
+                } else {
+                    f32::NAN
+                }
+            })
+            .collect();
+        c.set_expected_errors_mm(Some(errors)).unwrap();
         set.store_corrected(&mocap, &c, &info()).unwrap();
         let out = dir.path().join(format!("out_{name}"));
         set.write(&out, true).unwrap();
-        check(&pristine, &out, c.frames());
+        check(&pristine, &out, c.frames(), true);
         set.write(&path, true).unwrap();
-        check(&pristine, &path, c.frames());
+        check(&pristine, &path, c.frames(), true);
     }
     // Real EEGLAB files with motion capture added.
     for rel in REAL_SETS {
         let (orig, out, t) = real_file_round(rel, dir.path());
-        check(&orig, &out, t);
+        check(&orig, &out, t, false);
     }
 }
 

@@ -1,8 +1,14 @@
 % Oracle: checks with GNU Octave that a .set written by mocapfix keeps every original field
 % isequal (NaN-aware) to the original file's, and that phaseSpaceCorrected and
 % phaseSpaceCorrectionInfo were added with the right class and size.
-% Usage: octave-cli --eval "octave_check_set('orig.set', 'new.set', T, M)"
-function octave_check_set(orig_file, new_file, T, M)
+% With want_expected, phaseSpaceCorrectionInfo.expectedErrorMm must be there too: single
+% T x M, NaN wherever the provenance says measured (code 1) or missing (0), finite and
+% positive somewhere.
+% Usage: octave-cli --eval "octave_check_set('orig.set', 'new.set', T, M[, want_expected])"
+function octave_check_set(orig_file, new_file, T, M, want_expected)
+  if nargin < 5
+    want_expected = false;
+  end
   a = load(orig_file, '-mat');
   b = load(new_file, '-mat');
   if isfield(a, 'EEG')
@@ -41,6 +47,23 @@ function octave_check_set(orig_file, new_file, T, M)
   end
   if ~ischar(info.mocapfixVersion) || ~ischar(info.model) || ~isstruct(info.counts)
     error('mocapfix:info', 'the info struct is incomplete');
+  end
+  if want_expected
+    if ~isfield(info, 'expectedErrorMm')
+      error('mocapfix:expected', 'phaseSpaceCorrectionInfo has no expectedErrorMm');
+    end
+    e = info.expectedErrorMm;
+    if ~isa(e, 'single') || ~isequal(size(e), [T M])
+      error('mocapfix:expected', 'expectedErrorMm is %s %s', class(e), mat2str(size(e)));
+    end
+    kept = info.provenance <= 1;
+    if any(~isnan(e(kept)))
+      error('mocapfix:expected', 'expectedErrorMm has values where samples are measured or missing');
+    end
+    if ~any(isfinite(e(:)) & e(:) > 0)
+      error('mocapfix:expected', 'expectedErrorMm has no expected error');
+    end
+    printf('expectedErrorMm %d values\n', sum(isfinite(e(:))));
   end
   printf('OK %d fields\n', numel(fa));
 end
