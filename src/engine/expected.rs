@@ -70,9 +70,11 @@ pub enum Level {
     /// Every fill of that gap length class.
     Class,
     /// No pool had enough evidence: the narrowest with any fill by the method, else the
-    /// method's fills of the longest shorter class (which may underestimate). A method
-    /// never seen in the reruns (the learned fill of a marker dead all along) gets none.
+    /// method's fills of the longest shorter class (which may underestimate).
     Weak,
+    /// No rerun had the method (the learned fill of a marker dead all along): the stage's own
+    /// estimate (the network's error on its validation blocks).
+    Stage,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -413,6 +415,17 @@ impl ExpectedReport {
                 None => String::new(),
             }
         ))];
+        let from_stage: usize = b
+            .by_level
+            .iter()
+            .filter(|(l, _)| *l == Level::Stage)
+            .map(|(_, n)| n)
+            .sum();
+        if from_stage > 0 {
+            out.push(Section::Line(format!(
+                "{from_stage} learned fills take the learned stage's own estimate (its network's median error on held-out frames of the side it learned from; a mirrored fill errs more, 1.1-3x on the real files in docs/validation.md)"
+            )));
+        }
         let mut t = Table::new(&[
             "marker",
             "estimated",
@@ -791,6 +804,16 @@ fn assign(
     });
     report.pools = rows;
     let (frames, markers) = (corrected.frames(), corrected.markers());
+    // The stage's own estimates (the learned stage's), where a stage gave any.
+    let stage_given: Option<Vec<f32>> = corrected.expected_errors_mm().map(<[f32]>::to_vec);
+    let stage_estimate = |m: MarkerIndex, frames: std::ops::Range<usize>| -> Option<(f32, Level)> {
+        let given = stage_given.as_ref()?;
+        let mut e: Vec<f32> = frames
+            .map(|f| given[f * markers + m.0])
+            .filter(|e| e.is_finite())
+            .collect();
+        (!e.is_empty()).then(|| (median_of(&mut e), Level::Stage))
+    };
     let mut judge = Judge {
         input,
         params,
@@ -898,7 +921,15 @@ fn assign(
                         marker: mi,
                         frames: f..g,
                         provenance: p,
-                        estimate: spline.or_else(|| lookup(&medians, model, m, method, class)),
+                        // The reruns' pools of the method itself first, then the stage's
+                        // own estimate, then pools of other methods or thin evidence.
+                        estimate: spline.or_else(|| {
+                            let pooled = lookup(&medians, model, m, method, class);
+                            match pooled {
+                                Some((_, Level::Marker | Level::Group | Level::Method)) => pooled,
+                                _ => stage_estimate(mi, f..g).or(pooled),
+                            }
+                        }),
                     };
                     judge.judge(corrected, &stretch, &mut tally);
                 }

@@ -98,6 +98,7 @@ mod tests {
                 y_mean: vec![0.0; 3],
                 y_std: vec![1.0; 3],
                 validation_loss: 0.25,
+                validation_median_mm: Some(3.5),
                 epochs: 7,
                 samples: 100,
             },

@@ -26,6 +26,10 @@ pub struct Normalisation {
     pub y_mean: Vec<f32>,
     pub y_std: Vec<f32>,
     pub validation_loss: f32,
+    /// The ensemble's median error on the validation blocks, mm (in its own frame's axes; a
+    /// network saved before it was recorded has none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation_median_mm: Option<f32>,
     pub epochs: usize,
     pub samples: usize,
 }

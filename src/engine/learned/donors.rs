@@ -177,6 +177,7 @@ pub fn recover_parts_from_donors(
             training_samples: net.samples,
             epochs: net.epochs,
             validation_loss: net.validation_loss as f64,
+            validation_median_mm: net.validation_median_mm.map(f64::from),
             training_s,
             offset_mm: None,
             offset_frames: 0,

@@ -43,6 +43,9 @@ pub struct LearnedReport {
     pub training_samples: usize,
     pub epochs: usize,
     pub validation_loss: f64,
+    /// The network's median error on its validation blocks, mm: the expected error of its
+    /// fills (`engine::expected` takes it, no rerun can hide a dead marker).
+    pub validation_median_mm: Option<f64>,
     pub training_s: f64,
     /// The systematic offset found on frames where the target was visible (mm, frame body
     /// axes), and on how many frames; None when it was never visible.

@@ -57,6 +57,10 @@ pub struct LearnedModel {
     /// Mean squared error on the validation blocks (normalised units) at the best epoch,
     /// averaged over the members.
     pub validation_loss: f32,
+    /// The ensemble's median distance from the target on the validation blocks, mm: what a
+    /// fill by it is expected to err where it was trained (a mirrored fill adds the body's
+    /// asymmetry).
+    pub validation_median_mm: Option<f32>,
     /// Epochs trained, summed over the members.
     pub epochs: usize,
     pub samples: usize,
@@ -188,9 +192,10 @@ pub(super) fn train(
         loss_sum += best;
         epochs += n;
     }
-    Ok(LearnedModel {
+    let mut model = LearnedModel {
         varmap,
         validation_loss: loss_sum / nets.len() as f32,
+        validation_median_mm: None,
         nets,
         n_in,
         x_mean,
@@ -199,7 +204,21 @@ pub(super) fn train(
         y_std,
         epochs,
         samples: tr.len(),
-    })
+    };
+    let rows: Vec<Vec<f32>> = val.iter().map(|s| s.1.clone()).collect();
+    let mut e: Vec<f64> = model
+        .predict(&rows)?
+        .iter()
+        .zip(&val)
+        .map(|(p, s)| {
+            (0..3)
+                .map(|k| (p[k] - s.2[k] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect();
+    model.validation_median_mm = crate::model::stats::median(&mut e).map(|x| x as f32);
+    Ok(model)
 }
 
 /// Named weight tensors of one network.
@@ -337,6 +356,7 @@ impl LearnedModel {
                 y_mean: self.y_mean.clone(),
                 y_std: self.y_std.clone(),
                 validation_loss: self.validation_loss,
+                validation_median_mm: self.validation_median_mm,
                 epochs: self.epochs,
                 samples: self.samples,
             },
@@ -397,6 +417,7 @@ impl LearnedModel {
             y_mean: n.y_mean.clone(),
             y_std: n.y_std.clone(),
             validation_loss: n.validation_loss,
+            validation_median_mm: n.validation_median_mm,
             epochs: n.epochs,
             samples: n.samples,
         })

@@ -188,6 +188,7 @@ pub fn recover_parts(
         training_samples: net.samples,
         epochs: net.epochs,
         validation_loss: net.validation_loss as f64,
+        validation_median_mm: net.validation_median_mm.map(f64::from),
         training_s,
         offset_mm: offset.map(|o| [o.x, o.y, o.z]),
         offset_frames: cal_frames,

@@ -164,6 +164,7 @@ pub fn correct_learned(
                     report.filled += 1;
                 }
             }
+            give_expected_error(&mut out[i], map.target.1, report.validation_median_mm);
         }
         report.network = Some(std::sync::Arc::new(net.to_data(model)?));
         reports.push(report);
@@ -253,6 +254,7 @@ pub fn correct_learned_study(
                         None => rec.set_missing(f, target),
                     }
                 }
+                give_expected_error(rec, target, report.validation_median_mm);
             }
             rs.push(report);
         }
@@ -260,6 +262,27 @@ pub fn correct_learned_study(
         reports.push(rs);
     }
     Ok((out, reports))
+}
+
+/// Gives marker `m`'s learned fills in `rec` their expected error: the network's median
+/// error on its validation blocks (no rerun can hide a marker that is dead throughout, so the
+/// expected-error pass takes the stage's own estimate for them). A lower bound for a
+/// mirrored fill, which adds the body's asymmetry; docs/validation.md measures how far.
+fn give_expected_error(rec: &mut Recording, m: MarkerIndex, error_mm: Option<f64>) {
+    let Some(e) = error_mm else {
+        return;
+    };
+    let (frames, markers) = (rec.frames(), rec.markers());
+    let mut errors = rec
+        .expected_errors_mm()
+        .map_or_else(|| vec![f32::NAN; frames * markers], <[f32]>::to_vec);
+    for f in 0..frames {
+        if rec.provenance(f, m) == Provenance::filled(FillMethod::Learned) {
+            errors[f * markers + m.0] = e as f32;
+        }
+    }
+    // The length matches: made for this recording.
+    let _ = rec.set_expected_errors_mm(Some(errors));
 }
 
 #[cfg(test)]
@@ -309,6 +332,24 @@ mod tests {
             r.training_s
         );
         assert!(med < 40.0, "median {med:.1} mm");
+        // Every learned fill carries the network's error on its validation blocks as its
+        // expected error (no other sample gets one from this stage), and on the demo, whose
+        // legs are alike, that is close to the actual error.
+        let expected = r.validation_median_mm.expect("a validation error") as f32;
+        for f in 0..out.frames() {
+            let learned = out.provenance(f, knee) == Provenance::filled(FillMethod::Learned);
+            assert_eq!(
+                out.expected_error_mm(f, knee),
+                learned.then_some(expected),
+                "frame {f}"
+            );
+        }
+        assert!((0..out.frames()).all(|f| out.expected_error_mm(f, MarkerIndex(0)).is_none()));
+        let ratio = expected as f64 / med;
+        assert!(
+            ratio > 0.5 && ratio < 2.0,
+            "expected {expected} vs actual {med}"
+        );
     }
 
     /// A network trained on the left leg of a 30 s demo's truth (`demo_seed`), from `seed`.

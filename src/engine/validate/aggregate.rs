@@ -39,6 +39,7 @@ pub(super) fn row(
         p90_mm: pick(0.9),
         rmse_mm: (!e.is_empty())
             .then(|| (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt()),
+        expected_mm: None,
     }
 }
 

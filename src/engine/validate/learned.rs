@@ -53,6 +53,7 @@ pub(super) fn validate_learned(
                 Recovery::Mirrored
             };
             let (mut e, mut unfilled) = (Vec::new(), 0);
+            let mut expected = Vec::new();
             for (train, calibrate, scored) in folds {
                 let mut masked = rec.clone();
                 for &f in &scored {
@@ -62,7 +63,8 @@ pub(super) fn validate_learned(
                 match recover(
                     &masked, &poses, map, model, recovery, &train, &calibrate, &scored, seed,
                 ) {
-                    Ok((est, _, _)) => {
+                    Ok((est, report, _)) => {
+                        expected.extend(report.validation_median_mm);
                         for (&f, p) in scored.iter().zip(est) {
                             match (p, rec.position_mm(f, target)) {
                                 (Some(p), Some(t)) if rec.provenance(f, target).is_measured() => {
@@ -76,7 +78,7 @@ pub(super) fn validate_learned(
                     Err(_) => unfilled += scored.len(),
                 }
             }
-            rows.push(row(
+            let mut r = row(
                 method,
                 Scenario::Learned,
                 model.label(target),
@@ -85,7 +87,10 @@ pub(super) fn validate_learned(
                 1,
                 e,
                 unfilled,
-            ));
+            );
+            r.expected_mm = (!expected.is_empty())
+                .then(|| expected.iter().sum::<f64>() / expected.len() as f64);
+            rows.push(r);
         }
     }
     rows

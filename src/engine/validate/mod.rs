@@ -220,6 +220,10 @@ pub struct Row {
     pub median_mm: Option<f64>,
     pub p90_mm: Option<f64>,
     pub rmse_mm: Option<f64>,
+    /// For the learned methods, the expected error the learned stage gives such fills (the
+    /// network's median error on its validation blocks; mean over folds), mm.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub expected_mm: Option<f64>,
 }
 
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
