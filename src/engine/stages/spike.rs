@@ -183,10 +183,6 @@ pub fn find_jumps(
     }
     let (med, spread) = robust_spread(&sizes).unwrap_or((0.0, 0.0));
     let thr = (med + p.k * spread).max(p.floor_mm);
-    // The marker's own step at f: the median of its flagged partners' second differences,
-    // when most partners show it and the marker's own world second difference is more than
-    // `OWN_ACCELERATION_RATIO` times its partners' median (with one partner seen, that
-    // decides which of the two jumped).
     // Where no partner is seen, the marker's own world second difference against its own
     // robust statistics (a 320 mm return of a wrist marker while the hand's other markers
     // were hidden showed nowhere else, and its step out stayed unpaired).
@@ -205,6 +201,10 @@ pub fn find_jumps(
             .flatten()
             .map(|(med, spread)| (med + p.k * spread).max(p.floor_mm))
     };
+    // The marker's own step at f: the median of its flagged partners' second differences,
+    // when most partners show it and the marker's own world second difference is more than
+    // `OWN_ACCELERATION_RATIO` times its partners' median (with one partner seen, that
+    // decides which of the two jumped).
     let step: Vec<Option<Vector3<f64>>> = d2
         .iter()
         .enumerate()
