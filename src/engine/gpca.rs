@@ -196,14 +196,27 @@ fn fill_gap(
     // the gap when the model learns without them (too few miss the posture, too many fit
     // the noise: on CMU 135_02 the error ran from 20 mm at 99 % of the variance to 7 mm at
     // 99.99 % and back to 14 mm at 99.999 %).
+    let mut by_distance: Vec<usize> = (0..train.len()).collect();
+    let gap_distance = |f: usize| if f < a { a - f } else { f + 1 - b };
+    by_distance.sort_by_key(|&i| gap_distance(train[i]));
     let near = {
-        let mut by_distance: Vec<usize> = (0..train.len()).collect();
-        let gap_distance = |f: usize| if f < a { a - f } else { f + 1 - b };
-        by_distance.sort_by_key(|&i| gap_distance(train[i]));
         let nv = (train.len() / 5).clamp(MIN_TRAIN / 2, 300);
         let mut held = vec![false; train.len()];
         for &i in &by_distance[..nv.min(train.len())] {
             held[i] = true;
+        }
+        held
+    };
+    // The gap's difficulty is measured on the nearest of them: how the model does on the
+    // poses right beside the gap, not over the whole held-out stretch (CMU 135_02 / HDM05 bd
+    // / mm in the pipeline scenario: expected within 1.5x of actual in 61 / 79 / 68 % of the
+    // marker x length classes, 59 / 77 / 66 before; choosing the component count on this
+    // smaller set too made the fills worse: CMU's rigid median 4.07 -> 4.52 mm).
+    let nearest: Vec<bool> = {
+        let nl = (train.len() / 10).clamp(MIN_TRAIN / 2, 120);
+        let mut held = vec![false; train.len()];
+        for &i in &by_distance[..nl.min(train.len())] {
+            held[i] = near[i];
         }
         held
     };
@@ -220,26 +233,34 @@ fn fill_gap(
         .filter(|(_, h)| **h)
         .map(|(r, _)| r)
         .collect();
+    let nearest_rows: Vec<&Vec<f64>> = rows
+        .iter()
+        .zip(&nearest)
+        .filter(|(_, h)| **h)
+        .map(|(r, _)| r)
+        .collect();
     let probe = Model::fit(&fit_rows, &weight, known)?;
-    let (best, held_sum) = probe
+    let error_sum = |with: &Prediction, rows: &[&Vec<f64>]| -> f64 {
+        rows.iter()
+            .map(|r| {
+                let q = with.predict(r);
+                (0..3)
+                    .map(|i| (q[i] - r[known + i]).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .sum()
+    };
+    let (best, _) = probe
         .counts()
         .into_iter()
         .filter_map(|n| {
-            let with = probe.with(n)?;
-            let e: f64 = held_rows
-                .iter()
-                .map(|r| {
-                    let q = with.predict(r);
-                    (0..3)
-                        .map(|i| (q[i] - r[known + i]).powi(2))
-                        .sum::<f64>()
-                        .sqrt()
-                })
-                .sum();
+            let e = error_sum(&probe.with(n)?, &held_rows);
             e.is_finite().then_some((n, e))
         })
         .min_by(|x, y| x.1.total_cmp(&y.1))?;
-    let held_out_mm = held_sum / held_rows.len().max(1) as f64;
+    let held_out_mm =
+        error_sum(&probe.with(best)?, &nearest_rows) / nearest_rows.len().max(1) as f64;
     let all_rows: Vec<&Vec<f64>> = rows.iter().collect();
     let model = Model::fit(&all_rows, &weight, known)?;
     let with = model.with(best)?;
