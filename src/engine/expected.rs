@@ -271,13 +271,11 @@ fn spline_proxy_mm(
     m: MarkerIndex,
     frames: std::ops::Range<usize>,
 ) -> Option<f32> {
-    use super::interp::{TemporalOptions, bridge_gap};
+    use super::interp::{TemporalOptions, bridge_gap, context_frames};
     let opts = TemporalOptions::default();
     let gap = frames.len();
     let rate = rec.rate_hz();
-    let ctx = ((opts.context_s * rate).ceil() as usize)
-        .max(gap.min(rate as usize))
-        .max(2);
+    let ctx = context_frames(gap, rate, &opts);
     let lo = frames.start.checked_sub(ctx)?;
     let hi = (frames.end + ctx).min(rec.frames());
     if frames.end >= hi {

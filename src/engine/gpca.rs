@@ -199,46 +199,33 @@ fn fill_gap(
     let mut by_distance: Vec<usize> = (0..train.len()).collect();
     let gap_distance = |f: usize| if f < a { a - f } else { f + 1 - b };
     by_distance.sort_by_key(|&i| gap_distance(train[i]));
-    let near = {
-        let nv = (train.len() / 5).clamp(MIN_TRAIN / 2, 300);
+    // The `n` training frames nearest the gap, as a mask over `train`.
+    let nearest_n = |n: usize| {
         let mut held = vec![false; train.len()];
-        for &i in &by_distance[..nv.min(train.len())] {
+        for &i in &by_distance[..n.min(train.len())] {
             held[i] = true;
         }
         held
     };
+    let near = nearest_n((train.len() / 5).clamp(MIN_TRAIN / 2, 300));
     // The gap's difficulty is measured on the nearest of them: how the model does on the
     // poses right beside the gap, not over the whole held-out stretch (CMU 135_02 / HDM05 bd
     // / mm in the pipeline scenario: expected within 1.5x of actual in 61 / 79 / 68 % of the
     // marker x length classes, 59 / 77 / 66 before; choosing the component count on this
     // smaller set too made the fills worse: CMU's rigid median 4.07 -> 4.52 mm).
-    let nearest: Vec<bool> = {
-        let nl = (train.len() / 10).clamp(MIN_TRAIN / 2, 120);
-        let mut held = vec![false; train.len()];
-        for &i in &by_distance[..nl.min(train.len())] {
-            held[i] = near[i];
-        }
-        held
-    };
+    // (A tenth clamped to 30..120 is never more than the fifth clamped to 30..300 above.)
+    let nearest = nearest_n((train.len() / 10).clamp(MIN_TRAIN / 2, 120));
     let rows: Vec<Vec<f64>> = train.iter().map(|&f| row(f, true)).collect();
-    let fit_rows: Vec<&Vec<f64>> = rows
-        .iter()
-        .zip(&near)
-        .filter(|(_, h)| !**h)
-        .map(|(r, _)| r)
-        .collect();
-    let held_rows: Vec<&Vec<f64>> = rows
-        .iter()
-        .zip(&near)
-        .filter(|(_, h)| **h)
-        .map(|(r, _)| r)
-        .collect();
-    let nearest_rows: Vec<&Vec<f64>> = rows
-        .iter()
-        .zip(&nearest)
-        .filter(|(_, h)| **h)
-        .map(|(r, _)| r)
-        .collect();
+    // The rows whose frames `mask` marks (`keep`) or does not.
+    let pick = |mask: &[bool], keep: bool| -> Vec<&Vec<f64>> {
+        rows.iter()
+            .zip(mask)
+            .filter(|(_, h)| **h == keep)
+            .map(|(r, _)| r)
+            .collect()
+    };
+    let (fit_rows, held_rows) = (pick(&near, false), pick(&near, true));
+    let nearest_rows = pick(&nearest, true);
     let probe = Model::fit(&fit_rows, &weight, known)?;
     let error_sum = |with: &Prediction, rows: &[&Vec<f64>]| -> f64 {
         rows.iter()

@@ -253,6 +253,13 @@ pub fn missing_runs<T>(series: &[Option<T>]) -> Vec<(usize, usize)> {
     runs
 }
 
+/// Context frames [`bridge_gap`] reads on either side of a gap of `gap` frames.
+pub fn context_frames(gap: usize, rate_hz: f64, opts: &TemporalOptions) -> usize {
+    ((opts.context_s * rate_hz).ceil() as usize)
+        .max(gap.min(rate_hz as usize))
+        .max(2)
+}
+
 /// Interpolates `series[a..b]` (all missing) from the present samples on either side.
 /// Returns None when one side has no sample.
 pub fn bridge_gap<const D: usize>(
@@ -266,9 +273,7 @@ pub fn bridge_gap<const D: usize>(
         return None;
     }
     let gap = b - a;
-    let ctx = ((opts.context_s * rate_hz).ceil() as usize)
-        .max(gap.min(rate_hz as usize))
-        .max(2);
+    let ctx = context_frames(gap, rate_hz, opts);
     let left: Vec<usize> = (a.saturating_sub(ctx)..a)
         .rev()
         .take_while(|&i| series[i].is_some())

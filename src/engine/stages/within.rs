@@ -6,7 +6,9 @@
 //! counted.
 
 use crate::engine::bodies::{FrameFit, SpreadTable, body_template, fit_frame, observed};
-use crate::engine::interp::{Interpolant, TemporalOptions, bridge_gap, missing_runs};
+use crate::engine::interp::{
+    Interpolant, TemporalOptions, bridge_gap, context_frames, missing_runs,
+};
 use crate::engine::position;
 use crate::engine::rigid::{Template, fit_rigid};
 use crate::engine::stage::{
@@ -409,13 +411,6 @@ fn blend_fill_ends(
             }
         }
     }
-}
-
-/// Context frames on either side of a gap of `gap` frames (as `interp::bridge_gap` takes).
-fn context_frames(gap: usize, rate_hz: f64, opts: &TemporalOptions) -> usize {
-    ((opts.context_s * rate_hz).ceil() as usize)
-        .max(gap.min(rate_hz as usize))
-        .max(2)
 }
 
 /// Bridges frames `a..b` (indices into `fitted`, which starts at frame `start`) by
