@@ -257,6 +257,9 @@ fn method_of(p: Provenance) -> Option<FillMethod> {
 /// little about a marker's own sub-millimetre motion.
 const SPLINE_PROXY_FLOOR_MM: f32 = 0.5;
 
+/// Below this a local fit's test error counts as this, mm (measurement noise).
+const LOCAL_TEST_FLOOR_MM: f32 = 0.2;
+
 /// How hard a spline finds `frames` of marker `m`: the mean distance by which a spline
 /// across the same frames misses the markers it moves with (`spike::partners`: its rigid
 /// body's others, a non-rigid marker's neighbours and bodies), where `rec` kept them
@@ -656,6 +659,7 @@ fn score_trial(
             let mut by_pair: Vec<(FillMethod, Vec<f32>)> = Vec::new();
             let mut ratios: Vec<f32> = Vec::new();
             let mut spline_ratios: Vec<f32> = Vec::new();
+            let mut local_ratios: Vec<f32> = Vec::new();
             // The gap's stretches filled by spline and how hard a spline finds each.
             let mut spline_proxy: Vec<Option<f32>> = vec![None; len];
             let mut f = a;
@@ -708,6 +712,13 @@ fn score_trial(
                 if let Some(x) = spline_proxy[f - a] {
                     spline_ratios.push(e / x);
                 }
+                // The local stage's own measure of the gap (its fit's error on measured
+                // stretches beside it).
+                if method == FillMethod::LocalFit
+                    && let Some(x) = trial.expected_error_mm(f, mi).filter(|x| *x > 0.0)
+                {
+                    local_ratios.push(e / x.max(LOCAL_TEST_FLOOR_MM));
+                }
                 match by_method.iter_mut().find(|(x, _)| *x == method) {
                     Some((_, v)) => v.push(e),
                     None => by_method.push((method, vec![e])),
@@ -737,6 +748,16 @@ fn score_trial(
                 FillMethod::Spline,
                 class,
                 &spline_ratios,
+                false,
+            );
+            add_to(
+                &mut pools.ratios.0,
+                model,
+                (rerun, a),
+                m,
+                FillMethod::LocalFit,
+                class,
+                &local_ratios,
                 false,
             );
             for (method, d) in by_pair {
@@ -854,13 +875,22 @@ fn assign(
                 // A spline's expected error: how hard a spline finds the stretch (its
                 // partners bridged the same way) times what the reruns say a spline errs
                 // per mm of that.
-                let spline = (method_of(p) == Some(FillMethod::Spline) && m < model.marker_count)
-                    .then(|| {
-                        let x = spline_proxy_mm(corrected, model, mi, f..g)?;
-                        let (r, level) = lookup(&ratios, model, m, FillMethod::Spline, class)?;
-                        (r * x).is_finite().then_some((r * x, level))
-                    })
-                    .flatten();
+                // A local fit's likewise: its test error on the measured stretches beside the
+                // gap times the reruns' ratio.
+                let spline = match method_of(p) {
+                    Some(FillMethod::Spline) if m < model.marker_count => {
+                        spline_proxy_mm(corrected, model, mi, f..g)
+                    }
+                    Some(FillMethod::LocalFit) if m < model.marker_count => {
+                        stage_estimate(mi, f..g).map(|(x, _)| x.max(LOCAL_TEST_FLOOR_MM))
+                    }
+                    _ => None,
+                }
+                .and_then(|x| {
+                    let method = method_of(p)?;
+                    let (r, level) = lookup(&ratios, model, m, method, class)?;
+                    (r * x).is_finite().then_some((r * x, level))
+                });
                 // The candidate's: the gap's own difficulty (its model's held-out error)
                 // times what the reruns say the candidate errs per mm of it; else the pool's
                 // median.

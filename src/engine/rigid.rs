@@ -52,19 +52,36 @@ struct Alignment {
 }
 
 fn align(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<Alignment> {
+    align_weighted(body, world, &vec![1.0; body.len()])
+}
+
+/// [`align`] with a weight per pair (the weighted centroids and cross-covariance).
+fn align_weighted(
+    body: &[Point3<f64>],
+    world: &[Point3<f64>],
+    weights: &[f64],
+) -> Option<Alignment> {
     let n = body.len();
-    if n < 3 || world.len() != n {
+    if n < 3 || world.len() != n || weights.len() != n {
         return None;
     }
-    let centroid =
-        |p: &[Point3<f64>]| p.iter().fold(Vector3::zeros(), |a, q| a + q.coords) / n as f64;
+    let total: f64 = weights.iter().sum();
+    if !(total.is_finite() && total > 0.0) || weights.iter().any(|&w| w < 0.0) {
+        return None;
+    }
+    let centroid = |p: &[Point3<f64>]| {
+        p.iter()
+            .zip(weights)
+            .fold(Vector3::zeros(), |a, (q, &w)| a + q.coords * w)
+            / total
+    };
     let (cb, cw) = (centroid(body), centroid(world));
     let mut h = Matrix3::zeros();
     let mut body_variance = 0.0;
-    for (b, w) in body.iter().zip(world) {
+    for ((b, w), &k) in body.iter().zip(world).zip(weights) {
         let (db, dw) = (b.coords - cb, w.coords - cw);
-        h += db * dw.transpose();
-        body_variance += db.norm_squared();
+        h += k * db * dw.transpose();
+        body_variance += k * db.norm_squared();
     }
     let svd = h.svd(true, true);
     let (u, v_t) = (svd.u?, svd.v_t?);
@@ -101,6 +118,22 @@ fn rms_mm(
 /// fewer than 3 pairs or mismatched lengths. The rotation is proper (no reflection).
 pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit> {
     let a = align(body, world)?;
+    let translation = a.world_centroid - a.rotation * a.body_centroid;
+    let world_from_body = Isometry3::from_parts(Translation3::from(translation), a.rotation);
+    Some(RigidFit {
+        world_from_body,
+        rms_mm: rms_mm(body, world, |b| world_from_body * b),
+    })
+}
+
+/// [`fit_rigid`] with a weight per pair: pairs that are known to hold better (a neighbour
+/// whose distance to the fitted marker hardly varies) count more. `rms_mm` is unweighted.
+pub fn fit_rigid_weighted(
+    body: &[Point3<f64>],
+    world: &[Point3<f64>],
+    weights: &[f64],
+) -> Option<RigidFit> {
+    let a = align_weighted(body, world, weights)?;
     let translation = a.world_centroid - a.rotation * a.body_centroid;
     let world_from_body = Isometry3::from_parts(Translation3::from(translation), a.rotation);
     Some(RigidFit {

@@ -271,6 +271,39 @@ impl Default for SpikeParams {
     }
 }
 
+/// The local stage: gaps filled from the markers whose distance to the marker is stable.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LocalParams {
+    pub enabled: bool,
+    /// The most neighbours fitted per gap (the most stable ones measured throughout it).
+    pub neighbours: usize,
+    /// A neighbour's distance to the marker may vary by at most this robust spread (1.4826 x
+    /// MAD over the block), mm.
+    pub max_spread_mm: f64,
+    /// The neighbours' shape must be at least this thick across its second principal axis
+    /// (near-collinear neighbours cannot say how the marker turns about their line), mm.
+    pub min_thickness_mm: f64,
+    /// Longest gap filled, s.
+    pub max_gap_s: f64,
+    /// A gap is filled only if the same fit reproduces the marker within this mean distance
+    /// on the measured stretches of the gap's length nearest it, mm.
+    pub max_test_error_mm: f64,
+}
+
+impl Default for LocalParams {
+    fn default() -> Self {
+        LocalParams {
+            enabled: true,
+            neighbours: 6,
+            max_spread_mm: 15.0,
+            min_thickness_mm: 10.0,
+            max_gap_s: 2.0,
+            max_test_error_mm: 10.0,
+        }
+    }
+}
+
 /// The body stage: rigid bodies still missing, from the rest of the person.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -389,6 +422,7 @@ impl ParamOverrides {
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
     pub spike: SpikeParams,
+    pub local: LocalParams,
     pub rigid: RigidParams,
     pub distance: DistanceParams,
     pub body: BodyParams,
@@ -482,6 +516,18 @@ impl Params {
             return bad("spike.floor_mm", "must be >= 0".into());
         }
         positive("spike.max_jump_s", self.spike.max_jump_s)?;
+        if self.local.neighbours < 3 {
+            return bad(
+                "local.neighbours",
+                format!("a rigid fit needs >= 3, got {}", self.local.neighbours),
+            );
+        }
+        positive("local.max_spread_mm", self.local.max_spread_mm)?;
+        positive("local.max_gap_s", self.local.max_gap_s)?;
+        positive("local.max_test_error_mm", self.local.max_test_error_mm)?;
+        if !(self.local.min_thickness_mm.is_finite() && self.local.min_thickness_mm >= 0.0) {
+            return bad("local.min_thickness_mm", "must be >= 0".into());
+        }
         positive("spike.unpaired_share", self.spike.unpaired_share)?;
         if !(1..=100).contains(&self.body.trials) {
             return bad("body.trials", "must be 1 to 100".into());
@@ -1147,7 +1193,11 @@ mod tests {
             (mir.target.0.one_based(), mir.target.1.one_based()),
             (28, 22)
         );
-        assert_eq!(m.params, Params::default());
+        // The suit's preset differs from the defaults in one entry: the local stage is off
+        // (it measured worse on the demo subject, docs/validation.md).
+        let mut expected = Params::default();
+        expected.local.enabled = false;
+        assert_eq!(m.params, expected);
 
         let c = MarkerModel::preset("cmu41").unwrap();
         assert_eq!(c.marker_count, 41);

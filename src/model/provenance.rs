@@ -53,10 +53,13 @@ pub enum FillMethod {
     /// Federolf 2016), chosen over a stage's fill where the expected-error reruns said it
     /// errs less.
     GlobalPca = 12,
+    /// A rigid fit of the markers whose distance to the marker stays constant, from both ends
+    /// of the gap.
+    LocalFit = 13,
 }
 
 impl FillMethod {
-    pub const ALL: [FillMethod; 12] = [
+    pub const ALL: [FillMethod; 13] = [
         FillMethod::RigidWithin,
         FillMethod::RigidBetween,
         FillMethod::RigidAcross,
@@ -69,6 +72,7 @@ impl FillMethod {
         FillMethod::Spike,
         FillMethod::Body,
         FillMethod::GlobalPca,
+        FillMethod::LocalFit,
     ];
 
     pub fn from_number(n: u8) -> Option<FillMethod> {
@@ -89,6 +93,7 @@ impl FillMethod {
             FillMethod::Spike => "spike",
             FillMethod::Body => "body from the others",
             FillMethod::GlobalPca => "pca over all markers",
+            FillMethod::LocalFit => "local fit of stable neighbours",
         }
     }
 }
@@ -243,10 +248,11 @@ mod tests {
         // Written into every corrected .set: the text users' files carry.
         assert_eq!(
             legend(),
-            "0 missing, 1 measured, 16+s filled by stage s, 32+s replaced by stage s, 48+s removed by stage s; stages: 1 rigid within block, 2 rigid between blocks, 3 rigid across subjects, 4 spline, 5 pose interpolation, 6 distance outlier, 7 same posture, 8 pca, 9 learned, 10 spike, 11 body from the others, 12 pca over all markers"
+            "0 missing, 1 measured, 16+s filled by stage s, 32+s replaced by stage s, 48+s removed by stage s; stages: 1 rigid within block, 2 rigid between blocks, 3 rigid across subjects, 4 spline, 5 pose interpolation, 6 distance outlier, 7 same posture, 8 pca, 9 learned, 10 spike, 11 body from the others, 12 pca over all markers, 13 local fit of stable neighbours"
         );
         assert_eq!(Provenance::removed(FillMethod::Spike).code(), 58);
         assert_eq!(Provenance::filled(FillMethod::Body).code(), 27);
         assert_eq!(Provenance::filled(FillMethod::GlobalPca).code(), 28);
+        assert_eq!(Provenance::filled(FillMethod::LocalFit).code(), 29);
     }
 }

@@ -743,11 +743,11 @@ mod tests {
 
     #[test]
     fn the_phases_split_at_grouped_stages_and_refuse_what_they_cannot_do() {
-        let plan: Vec<&'static Stage> = CATALOGUE[..7].to_vec();
+        let plan: Vec<&'static Stage> = CATALOGUE[..8].to_vec();
         let (first, grouped) = phase_plan(&plan).unwrap();
         assert_eq!(
-            first, 2,
-            "spike and within run before the first grouped stage"
+            first, 3,
+            "spike, local and within run before the first grouped stage"
         );
         let names: Vec<&str> = grouped.iter().map(|s| s.name).collect();
         assert_eq!(names, ["between", "across"]);

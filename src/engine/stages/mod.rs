@@ -10,6 +10,7 @@
 pub mod between;
 pub mod body;
 pub mod learned;
+pub mod local;
 pub mod outlier;
 pub mod pca;
 pub mod posture;
@@ -21,6 +22,7 @@ use super::stage::Stage;
 /// Every stage, in run order.
 pub static CATALOGUE: &[&Stage] = &[
     &spike::STAGE,
+    &local::STAGE,
     &within::STAGE,
     &between::BETWEEN,
     &between::ACROSS,
@@ -96,7 +98,7 @@ mod tests {
         assert_eq!(
             upto,
             [
-                "spike", "within", "between", "across", "body", "outlier", "posture"
+                "spike", "local", "within", "between", "across", "body", "outlier", "posture"
             ]
         );
     }
@@ -115,7 +117,7 @@ mod tests {
             );
         }
         let sections = [
-            "spike", "rigid", "distance", "body", "posture", "learned", "expected",
+            "spike", "local", "rigid", "distance", "body", "posture", "learned", "expected",
         ];
         for s in CATALOGUE {
             assert!(!s.help.is_empty() && !s.title.is_empty(), "{}", s.name);
