@@ -257,8 +257,14 @@ fn method_of(p: Provenance) -> Option<FillMethod> {
 /// little about a marker's own sub-millimetre motion.
 const SPLINE_PROXY_FLOOR_MM: f32 = 0.5;
 
-/// Below this a local fit's test error counts as this, mm (measurement noise).
+/// Below this a stage's own test error counts as this, mm (measurement noise).
 const LOCAL_TEST_FLOOR_MM: f32 = 0.2;
+
+/// Stages that test their method on the recording itself and give each fill that test's
+/// error (the local stage on the measured stretches beside a gap, the body stage on
+/// stretches where the body was seen): a measure of the gap's difficulty, scaled by the
+/// reruns' ratio of actual to tested error like the spline's proxy.
+const SELF_TESTED: [FillMethod; 2] = [FillMethod::LocalFit, FillMethod::Body];
 
 /// How hard a spline finds `frames` of marker `m`: the mean distance by which a spline
 /// across the same frames misses the markers it moves with (`spike::partners`: its rigid
@@ -659,7 +665,7 @@ fn score_trial(
             let mut by_pair: Vec<(FillMethod, Vec<f32>)> = Vec::new();
             let mut ratios: Vec<f32> = Vec::new();
             let mut spline_ratios: Vec<f32> = Vec::new();
-            let mut local_ratios: Vec<f32> = Vec::new();
+            let mut self_ratios: Vec<(FillMethod, Vec<f32>)> = Vec::new();
             // The gap's stretches filled by spline and how hard a spline finds each.
             let mut spline_proxy: Vec<Option<f32>> = vec![None; len];
             let mut f = a;
@@ -714,10 +720,13 @@ fn score_trial(
                 }
                 // The local stage's own measure of the gap (its fit's error on measured
                 // stretches beside it).
-                if method == FillMethod::LocalFit
+                if SELF_TESTED.contains(&method)
                     && let Some(x) = trial.expected_error_mm(f, mi).filter(|x| *x > 0.0)
                 {
-                    local_ratios.push(e / x.max(LOCAL_TEST_FLOOR_MM));
+                    match self_ratios.iter_mut().find(|(x, _)| *x == method) {
+                        Some((_, v)) => v.push(e / x.max(LOCAL_TEST_FLOOR_MM)),
+                        None => self_ratios.push((method, vec![e / x.max(LOCAL_TEST_FLOOR_MM)])),
+                    }
                 }
                 match by_method.iter_mut().find(|(x, _)| *x == method) {
                     Some((_, v)) => v.push(e),
@@ -750,16 +759,18 @@ fn score_trial(
                 &spline_ratios,
                 false,
             );
-            add_to(
-                &mut pools.ratios.0,
-                model,
-                (rerun, a),
-                m,
-                FillMethod::LocalFit,
-                class,
-                &local_ratios,
-                false,
-            );
+            for (method, r) in self_ratios {
+                add_to(
+                    &mut pools.ratios.0,
+                    model,
+                    (rerun, a),
+                    m,
+                    method,
+                    class,
+                    &r,
+                    false,
+                );
+            }
             for (method, d) in by_pair {
                 add_to(
                     &mut pools.pairs.0,
@@ -881,7 +892,7 @@ fn assign(
                     Some(FillMethod::Spline) if m < model.marker_count => {
                         spline_proxy_mm(corrected, model, mi, f..g)
                     }
-                    Some(FillMethod::LocalFit) if m < model.marker_count => {
+                    Some(x) if SELF_TESTED.contains(&x) && m < model.marker_count => {
                         stage_estimate(mi, f..g).map(|(x, _)| x.max(LOCAL_TEST_FLOOR_MM))
                     }
                     _ => None,

@@ -297,6 +297,35 @@ mod tests {
     }
 
     #[test]
+    fn weights_favour_the_pairs_that_hold() {
+        // Four points moved rigidly, one of them then displaced 30 mm: unweighted, the fit
+        // spreads the error over all; with that point's weight near zero, the others fit
+        // exactly. Equal weights are the plain fit.
+        let b = vec![
+            Point3::new(0.0, 0.0, 0.0),
+            Point3::new(100.0, 0.0, 0.0),
+            Point3::new(0.0, 80.0, 0.0),
+            Point3::new(30.0, 40.0, 60.0),
+        ];
+        let t = Isometry3::new(Vector3::new(10.0, -20.0, 5.0), Vector3::new(0.2, -0.4, 0.9));
+        let mut w: Vec<Point3<f64>> = b.iter().map(|p| t * p).collect();
+        w[3].x += 30.0;
+        let plain = fit_rigid(&b, &w).unwrap();
+        let same = fit_rigid_weighted(&b, &w, &[2.0; 4]).unwrap();
+        assert!(
+            (plain.world_from_body.to_homogeneous() - same.world_from_body.to_homogeneous()).norm()
+                < 1e-9
+        );
+        let weighted = fit_rigid_weighted(&b, &w, &[1.0, 1.0, 1.0, 1e-9]).unwrap();
+        for k in 0..3 {
+            assert!((weighted.world_from_body * b[k] - w[k]).norm() < 1e-4);
+            assert!((plain.world_from_body * b[k] - w[k]).norm() > 1.0);
+        }
+        assert!(fit_rigid_weighted(&b, &w, &[1.0, 1.0, -1.0, 1.0]).is_none());
+        assert!(fit_rigid_weighted(&b, &w, &[1.0; 3]).is_none());
+    }
+
+    #[test]
     fn kabsch_recovers_the_pose_exactly() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..100 {

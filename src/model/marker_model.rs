@@ -1193,11 +1193,7 @@ mod tests {
             (mir.target.0.one_based(), mir.target.1.one_based()),
             (28, 22)
         );
-        // The suit's preset differs from the defaults in one entry: the local stage is off
-        // (it measured worse on the demo subject, docs/validation.md).
-        let mut expected = Params::default();
-        expected.local.enabled = false;
-        assert_eq!(m.params, expected);
+        assert_eq!(m.params, Params::default());
 
         let c = MarkerModel::preset("cmu41").unwrap();
         assert_eq!(c.marker_count, 41);

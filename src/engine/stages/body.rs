@@ -571,6 +571,38 @@ impl BlockStage for BodyStage {
             }
             reports[b] = Some(r);
         }
+        // Each body's trial error, the stage's own measure of how hard its gaps are, which
+        // the expected-error pass scales to an expected error.
+        let tried: Vec<(usize, f64)> = reports
+            .iter()
+            .enumerate()
+            .filter_map(|(b, r)| {
+                let r = r.as_ref()?;
+                let t = r.trial.as_ref()?;
+                let mm = match r.estimator? {
+                    BodyEstimator::Pca => t.pca_mm,
+                    BodyEstimator::RelativePose => t.relative_pose_mm,
+                }?;
+                (r.filled > 0).then_some((b, mm))
+            })
+            .collect();
+        if !tried.is_empty() {
+            let markers = rec.markers();
+            let mut errors = rec
+                .expected_errors_mm()
+                .map_or_else(|| vec![f32::NAN; rec.frames() * markers], <[f32]>::to_vec);
+            for (b, mm) in tried {
+                for &m in &model.rigid_bodies[b].markers {
+                    for f in 0..rec.frames() {
+                        if rec.provenance(f, m) == Provenance::filled(FillMethod::Body) {
+                            errors[f * markers + m.0] = mm as f32;
+                        }
+                    }
+                }
+            }
+            // The length matches: made for this recording.
+            let _ = rec.set_expected_errors_mm(Some(errors));
+        }
         report.bodies = reports.into_iter().flatten().collect();
         Ok(Box::new(report))
     }
@@ -651,6 +683,19 @@ mod tests {
             "{head:?}"
         );
         assert!(!head.refused);
+        // Every fill carries the chosen estimator's trial error, the stage's own measure of
+        // its gaps' difficulty, for the expected-error pass to scale; measured samples none.
+        let tried = head
+            .trial
+            .as_ref()
+            .and_then(|t| t.relative_pose_mm)
+            .unwrap() as f32;
+        for f in hidden.0..hidden.1 {
+            for &m in &model.rigid_bodies[foot].markers {
+                assert_eq!(out.expected_error_mm(f, m), Some(tried));
+            }
+        }
+        assert_eq!(out.expected_error_mm(hidden.0 - 1, MarkerIndex(0)), None);
 
         // The right foot hidden for 4 s: refused at the default limit, filled without one.
         let feet = model

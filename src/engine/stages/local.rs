@@ -16,10 +16,18 @@
 //! end. A gap at the start or end of the block has one end. Gaps longer than
 //! `local.max_gap_s`, or without such neighbours, are left to the stages after.
 //!
-//! Measured on the pipeline scenario (CMU 135_02, HDM05 bd / mm with the OptiTrack walk's
-//! occlusions and LED jumps): of the jumped samples, those within 10 mm of the truth after
-//! the plan without this stage 71 / 90 / 89 %, with it 90 / 96 / 98 %; rigid-body markers'
-//! hidden samples median 6.0 -> 3.5 mm on CMU (docs/validation.md has the current rows).
+//! Only where the same fit reproduces the marker within `local.max_test_error_mm` on measured
+//! stretches of the gap's length beside it (that test error is also each fill's measure of
+//! difficulty for the expected-error pass), and on a rigid body only in frames where the body
+//! cannot be fitted (its template from the whole block is the better shape there).
+//!
+//! Measured on the pipeline scenario (docs/validation.md, "The local stage"): jumps repaired
+//! on HDM05 bd / mm 89.4 / 88.7 -> 91.2 / 91.4 %, rigid-body markers' median fill error on CMU
+//! 135_02 / bd / mm 4.07 / 0.12 / 0.81 -> 3.84 / 0.10 / 0.76 mm, the demo's error per
+//! coordinate 3.19 -> 3.15 mm.
+//!
+//! Written here rather than taken from a crate: it is a few lines over the crate's own Kabsch
+//! (`engine::rigid`) and robust statistics (`model::stats`).
 
 use crate::engine::position;
 use crate::engine::rigid::{fit_rigid_weighted, spread_mm};
@@ -474,6 +482,51 @@ mod tests {
         let (fills, report) = local_fills(&rec, &model(), &LocalParams::default());
         assert!(fills.is_empty());
         assert!(report.markers[4].neighbours.is_empty());
+    }
+
+    #[test]
+    fn the_stage_fills_with_its_provenance_and_gives_each_fill_its_test_error() {
+        let truth = plate(600);
+        let mut rec = truth.clone();
+        for f in 300..340 {
+            rec.set_missing(f, MarkerIndex(2));
+        }
+        let mut study = vec![vec![rec]];
+        let model = model();
+        crate::engine::run::run(
+            &mut study,
+            &model,
+            &[&STAGE],
+            &crate::engine::stage::Unattended,
+        )
+        .expect("the stage runs");
+        let out = &study[0][0];
+        for f in 300..340 {
+            assert_eq!(
+                out.provenance(f, MarkerIndex(2)),
+                Provenance::filled(FillMethod::LocalFit)
+            );
+            // A rigid plate: the fit reproduces the marker beside the gap to float precision.
+            let e = out
+                .expected_error_mm(f, MarkerIndex(2))
+                .expect("a test error");
+            assert!((0.0..0.01).contains(&e), "{e}");
+        }
+        assert_eq!(out.expected_error_mm(299, MarkerIndex(2)), None);
+        assert_eq!(out.provenance(299, MarkerIndex(2)), Provenance::MEASURED);
+        // Off: nothing filled.
+        let mut off = model.clone();
+        off.params.local.enabled = false;
+        let mut study = vec![vec![truth.clone()]];
+        study[0][0].set_missing(310, MarkerIndex(2));
+        crate::engine::run::run(
+            &mut study,
+            &off,
+            &[&STAGE],
+            &crate::engine::stage::Unattended,
+        )
+        .expect("the stage runs");
+        assert!(!study[0][0].is_valid(310, MarkerIndex(2)));
     }
 
     #[test]
