@@ -3,7 +3,7 @@
 //! the locally weighted PCA of Kieu et al. 2022 (PLoS ONE 17(8): e0272407).
 //!
 //! For a gap of marker m (frames a..b), the predictors are the markers seen throughout the
-//! gap. The model is learned from frames near the gap (within `window_s` on either side)
+//! gap (where fewer than three are, each frame has its own: see `fill_gap`). The model is learned from frames near the gap (within `window_s` on either side)
 //! where m and every predictor are seen: coordinates relative to the predictors' centroid
 //! (which removes walking through the room), standardised per coordinate, the predictors
 //! weighted by their distance to m (near markers say more, as in Gløersen & Federolf) and m
@@ -17,10 +17,10 @@
 //! Written here rather than taken from a crate: no Rust crate fills motion-capture gaps,
 //! and the linear algebra is nalgebra's.
 
-use super::nonrigid::runs_of;
+use super::nonrigid::{fill_run, runs_of};
 use crate::model::stats::median;
 use crate::model::{MarkerIndex, Recording};
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Point3};
 
 /// How the estimator is set up.
 #[derive(Clone, Copy, Debug)]
@@ -114,6 +114,14 @@ pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Candidates {
 
 /// The model's values of marker `m` over `gap` and its mean error on the held-out training
 /// frames, mm (None where no model could be learned).
+///
+/// The predictors are the markers seen throughout the gap. Where fewer than
+/// [`MIN_PREDICTORS`] are (a long gap in a crowded occlusion pattern: CMU 135_02's forearm,
+/// hidden 8.4 s under the OptiTrack walk's occlusions, had two), each frame is predicted from
+/// the markers of [`PARTIAL_SHARE`] of the gap's frames that are seen in it, by a model learned
+/// for that set; the per-frame estimates are then low-passed at [`PARTIAL_SMOOTH_HZ`] (a set
+/// that changes changes the model) and blended onto the measured ends, as the non-rigid
+/// stages blend theirs.
 fn fill_gap(
     rec: &Recording,
     m: usize,
@@ -126,171 +134,295 @@ fn fill_gap(
     let predictors: Vec<usize> = (0..n)
         .filter(|&k| k != m && (a..b).all(|f| seen(f, k)))
         .collect();
-    if predictors.len() < MIN_PREDICTORS {
-        return None;
+    if predictors.len() >= MIN_PREDICTORS {
+        let learned = Learned::new(rec, m, gap, &predictors, opts)?;
+        return learned.fill(rec, m, gap);
     }
-    let w = (opts.window_s * rec.rate_hz()).round() as usize;
-    let lo = a.saturating_sub(w);
-    let hi = (b + w).min(rec.frames());
-    let usable: Vec<usize> = (lo..a)
-        .chain(b..hi)
-        .filter(|&f| seen(f, m) && predictors.iter().all(|&k| seen(f, k)))
-        .collect();
-    if usable.len() < MIN_TRAIN {
-        return None;
-    }
-    let step = usable.len().div_ceil(MAX_TRAIN);
-    let train: Vec<usize> = usable.iter().step_by(step).copied().collect();
-    let p = |f: usize, k: usize| -> [f64; 3] {
-        rec.position_mm(f, MarkerIndex(k))
-            .map_or([f64::NAN; 3], |v| [v[0] as f64, v[1] as f64, v[2] as f64])
-    };
-    let centroid = |f: usize| -> [f64; 3] {
-        let mut c = [0.0; 3];
-        for &k in &predictors {
-            let q = p(f, k);
-            for i in 0..3 {
-                c[i] += q[i];
-            }
-        }
-        c.map(|v| v / predictors.len() as f64)
-    };
-    // Columns: the predictors' coordinates, then m's, all relative to the centroid.
-    let cols = 3 * predictors.len() + 3;
-    let row = |f: usize, with_target: bool| -> Vec<f64> {
-        let c = centroid(f);
-        let mut r = Vec::with_capacity(cols);
-        for &k in predictors.iter() {
-            let q = p(f, k);
-            r.extend((0..3).map(|i| q[i] - c[i]));
-        }
-        if with_target {
-            let q = p(f, m);
-            r.extend((0..3).map(|i| q[i] - c[i]));
-        }
-        r
-    };
-    // Weights: a predictor's by its median distance to m over the training frames.
-    let dist: Vec<f64> = predictors
-        .iter()
-        .map(|&k| {
-            let mut d: Vec<f64> = train
-                .iter()
-                .map(|&f| {
-                    let (x, y) = (p(f, k), p(f, m));
-                    ((x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2) + (x[2] - y[2]).powi(2)).sqrt()
-                })
-                .collect();
-            d.sort_by(f64::total_cmp);
-            d[d.len() / 2]
+    // Markers seen in most of the gap, and per frame those of them seen there.
+    let often: Vec<usize> = (0..n)
+        .filter(|&k| {
+            k != m
+                && (a..b).filter(|&f| seen(f, k)).count() as f64 >= PARTIAL_SHARE * (b - a) as f64
         })
         .collect();
-    let weight: Vec<f64> = (0..cols)
-        .map(|j| match j / 3 {
-            i if i < predictors.len() => (-(dist[i] / DISTANCE_SCALE_MM).powi(2) / 2.0).exp(),
-            _ => TARGET_WEIGHT,
-        })
-        .collect();
-    let known = 3 * predictors.len();
-    // How many components: the count that best predicts m on the training frames nearest
-    // the gap when the model learns without them (too few miss the posture, too many fit
-    // the noise: on CMU 135_02 the error ran from 20 mm at 99 % of the variance to 7 mm at
-    // 99.99 % and back to 14 mm at 99.999 %).
-    let mut by_distance: Vec<usize> = (0..train.len()).collect();
-    let gap_distance = |f: usize| if f < a { a - f } else { f + 1 - b };
-    by_distance.sort_by_key(|&i| gap_distance(train[i]));
-    // The `n` training frames nearest the gap, as a mask over `train`.
-    let nearest_n = |n: usize| {
-        let mut held = vec![false; train.len()];
-        for &i in &by_distance[..n.min(train.len())] {
-            held[i] = true;
-        }
-        held
-    };
-    let near = nearest_n((train.len() / 5).clamp(MIN_TRAIN / 2, 300));
-    // The gap's difficulty is measured on the nearest of them: how the model does on the
-    // poses right beside the gap, not over the whole held-out stretch (CMU 135_02 / HDM05 bd
-    // / mm in the pipeline scenario: expected within 1.5x of actual in 61 / 79 / 68 % of the
-    // marker x length classes, 59 / 77 / 66 before; choosing the component count on this
-    // smaller set too made the fills worse: CMU's rigid median 4.07 -> 4.52 mm).
-    // (A tenth clamped to 30..120 is never more than the fifth clamped to 30..300 above.)
-    let nearest = nearest_n((train.len() / 10).clamp(MIN_TRAIN / 2, 120));
-    let rows: Vec<Vec<f64>> = train.iter().map(|&f| row(f, true)).collect();
-    // The rows whose frames `mask` marks (`keep`) or does not.
-    let pick = |mask: &[bool], keep: bool| -> Vec<&Vec<f64>> {
-        rows.iter()
-            .zip(mask)
-            .filter(|(_, h)| **h == keep)
-            .map(|(r, _)| r)
-            .collect()
-    };
-    let (fit_rows, held_rows) = (pick(&near, false), pick(&near, true));
-    let nearest_rows = pick(&nearest, true);
-    let probe = Model::fit(&fit_rows, &weight, known)?;
-    let error_sum = |with: &Prediction, rows: &[&Vec<f64>]| -> f64 {
-        rows.iter()
-            .map(|r| {
-                let q = with.predict(r);
-                (0..3)
-                    .map(|i| (q[i] - r[known + i]).powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-            })
-            .sum()
-    };
-    let (best, _) = probe
-        .counts()
+    let set_at =
+        |f: usize| -> Vec<usize> { often.iter().copied().filter(|&k| seen(f, k)).collect() };
+    let mut models: std::collections::HashMap<Vec<usize>, Option<Learned>> =
+        std::collections::HashMap::new();
+    let frames: Vec<usize> = a
+        .checked_sub(1)
         .into_iter()
-        .filter_map(|n| {
-            let e = error_sum(&probe.with(n)?, &held_rows);
-            e.is_finite().then_some((n, e))
-        })
-        .min_by(|x, y| x.1.total_cmp(&y.1))?;
-    let held_out_mm =
-        error_sum(&probe.with(best)?, &nearest_rows) / nearest_rows.len().max(1) as f64;
-    let all_rows: Vec<&Vec<f64>> = rows.iter().collect();
-    let model = Model::fit(&all_rows, &weight, known)?;
-    let with = model.with(best)?;
-    let mut out = Vec::with_capacity(b - a);
-    let predict_at = |f: usize| -> [f64; 3] {
-        let q = with.predict(&row(f, false));
-        let c = centroid(f);
-        std::array::from_fn(|i| q[i] + c[i])
-    };
-    // The model's offset from the measurement just outside the gap: the median over up to
-    // EDGE_FRAMES frames on each side where m and every predictor are seen.
-    let offset = |frames: &mut dyn Iterator<Item = usize>| -> Option<[f64; 3]> {
-        let mut d: [Vec<f64>; 3] = Default::default();
-        for f in frames.take(EDGE_FRAMES) {
-            if !(seen(f, m) && predictors.iter().all(|&j| seen(f, j))) {
-                break;
+        .chain(a..b)
+        .chain((b < rec.frames()).then_some(b))
+        .collect();
+    let mut uses: Vec<(usize, Vec<usize>)> = Vec::with_capacity(frames.len());
+    for &f in &frames {
+        let set = set_at(f);
+        let inside = (a..b).contains(&f);
+        if set.len() < MIN_PREDICTORS {
+            if inside {
+                return None;
             }
-            let (q, t) = (predict_at(f), p(f, m));
-            for i in 0..3 {
-                d[i].push(t[i] - q[i]);
-            }
+            continue;
         }
-        let [x, y, z] = d.each_mut().map(|v| median(v));
-        Some([x?, y?, z?])
-    };
-    let before = offset(&mut (0..a).rev());
-    let after = offset(&mut (b..rec.frames()));
-    let (o0, o1) = match (before, after) {
-        (Some(x), Some(y)) => (x, y),
-        (Some(x), None) => (x, x),
-        (None, Some(y)) => (y, y),
-        (None, None) => ([0.0; 3], [0.0; 3]),
-    };
-    for f in a..b {
-        let q = predict_at(f);
-        let t = (f - a) as f64 / (b - a).max(1) as f64;
-        let q: [f32; 3] = std::array::from_fn(|i| (q[i] + (1.0 - t) * o0[i] + t * o1[i]) as f32);
-        if q.iter().any(|v| !v.is_finite()) {
+        if !models.contains_key(&set) {
+            let learned = Learned::new(rec, m, gap, &set, opts);
+            models.insert(set.clone(), learned);
+        }
+        if inside && models.get(&set).is_none_or(Option::is_none) {
             return None;
         }
-        out.push(q);
+        uses.push((f, set));
     }
-    Some((out, held_out_mm))
+    let estimates: std::collections::HashMap<usize, Point3<f64>> = uses
+        .iter()
+        .filter_map(|(f, set)| {
+            let q = models.get(set)?.as_ref()?.predict_at(rec, *f);
+            Some((*f, Point3::new(q[0], q[1], q[2])))
+        })
+        .collect();
+    let estimate = |f: usize| estimates.get(&f).copied();
+    let fill = fill_run(rec, MarkerIndex(m), gap, &estimate, PARTIAL_SMOOTH_HZ);
+    let out: Option<Vec<[f32; 3]>> = fill
+        .into_iter()
+        .map(|p| {
+            let p = p?;
+            let q = [p.x as f32, p.y as f32, p.z as f32];
+            q.iter().all(|v| v.is_finite()).then_some(q)
+        })
+        .collect();
+    // The gap's difficulty: its models' held-out errors, weighted by the frames each predicts.
+    let held = uses
+        .iter()
+        .filter(|(f, _)| (a..b).contains(f))
+        .filter_map(|(_, set)| Some(models.get(set)?.as_ref()?.held_out_mm))
+        .sum::<f64>()
+        / (b - a) as f64;
+    Some((out?, held))
+}
+
+/// A gap's predictors may be the markers seen in at least this share of its frames (each
+/// frame then uses those of them it has).
+const PARTIAL_SHARE: f64 = 0.5;
+/// Per-frame estimates from changing predictor sets are low-passed at this, Hz (the non-rigid
+/// stages' default).
+const PARTIAL_SMOOTH_HZ: f64 = 10.0;
+
+/// A gap's model for one set of predictors: how to build its rows and what it predicts.
+struct Learned {
+    predictors: Vec<usize>,
+    model: Model,
+    with: Prediction,
+    held_out_mm: f64,
+}
+
+impl Learned {
+    /// Learns the model of marker `m` from `predictors` on the frames near `gap` where all of
+    /// them and m are seen (None: too few such frames, or no model).
+    fn new(
+        rec: &Recording,
+        m: usize,
+        gap: (usize, usize),
+        predictors: &[usize],
+        opts: &GpcaOptions,
+    ) -> Option<Learned> {
+        let (a, b) = gap;
+        let seen = |f: usize, k: usize| rec.is_valid(f, MarkerIndex(k));
+        let w = (opts.window_s * rec.rate_hz()).round() as usize;
+        let lo = a.saturating_sub(w);
+        let hi = (b + w).min(rec.frames());
+        let usable: Vec<usize> = (lo..a)
+            .chain(b..hi)
+            .filter(|&f| seen(f, m) && predictors.iter().all(|&k| seen(f, k)))
+            .collect();
+        if usable.len() < MIN_TRAIN {
+            return None;
+        }
+        let step = usable.len().div_ceil(MAX_TRAIN);
+        let train: Vec<usize> = usable.iter().step_by(step).copied().collect();
+        let p = |f: usize, k: usize| position_of(rec, f, k);
+        let row = |f: usize| row_of(rec, predictors, m, f, true);
+        let cols = 3 * predictors.len() + 3;
+        // Weights: a predictor's by its median distance to m over the training frames.
+        let dist: Vec<f64> = predictors
+            .iter()
+            .map(|&k| {
+                let mut d: Vec<f64> = train
+                    .iter()
+                    .map(|&f| {
+                        let (x, y) = (p(f, k), p(f, m));
+                        ((x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2) + (x[2] - y[2]).powi(2))
+                            .sqrt()
+                    })
+                    .collect();
+                d.sort_by(f64::total_cmp);
+                d[d.len() / 2]
+            })
+            .collect();
+        let weight: Vec<f64> = (0..cols)
+            .map(|j| match j / 3 {
+                i if i < predictors.len() => (-(dist[i] / DISTANCE_SCALE_MM).powi(2) / 2.0).exp(),
+                _ => TARGET_WEIGHT,
+            })
+            .collect();
+        let known = 3 * predictors.len();
+        // How many components: the count that best predicts m on the training frames nearest
+        // the gap when the model learns without them (too few miss the posture, too many fit
+        // the noise: on CMU 135_02 the error ran from 20 mm at 99 % of the variance to 7 mm at
+        // 99.99 % and back to 14 mm at 99.999 %).
+        let mut by_distance: Vec<usize> = (0..train.len()).collect();
+        let gap_distance = |f: usize| if f < a { a - f } else { f + 1 - b };
+        by_distance.sort_by_key(|&i| gap_distance(train[i]));
+        // The `n` training frames nearest the gap, as a mask over `train`.
+        let nearest_n = |n: usize| {
+            let mut held = vec![false; train.len()];
+            for &i in &by_distance[..n.min(train.len())] {
+                held[i] = true;
+            }
+            held
+        };
+        let near = nearest_n((train.len() / 5).clamp(MIN_TRAIN / 2, 300));
+        // The gap's difficulty is measured on the nearest of them: how the model does on the
+        // poses right beside the gap, not over the whole held-out stretch (CMU 135_02 / HDM05 bd
+        // / mm in the pipeline scenario: expected within 1.5x of actual in 61 / 79 / 68 % of the
+        // marker x length classes, 59 / 77 / 66 before; choosing the component count on this
+        // smaller set too made the fills worse: CMU's rigid median 4.07 -> 4.52 mm).
+        // (A tenth clamped to 30..120 is never more than the fifth clamped to 30..300 above.)
+        let nearest = nearest_n((train.len() / 10).clamp(MIN_TRAIN / 2, 120));
+        let rows: Vec<Vec<f64>> = train.iter().map(|&f| row(f)).collect();
+        // The rows whose frames `mask` marks (`keep`) or does not.
+        let pick = |mask: &[bool], keep: bool| -> Vec<&Vec<f64>> {
+            rows.iter()
+                .zip(mask)
+                .filter(|(_, h)| **h == keep)
+                .map(|(r, _)| r)
+                .collect()
+        };
+        let (fit_rows, held_rows) = (pick(&near, false), pick(&near, true));
+        let nearest_rows = pick(&nearest, true);
+        let probe = Model::fit(&fit_rows, &weight, known)?;
+        let error_sum = |with: &Prediction, rows: &[&Vec<f64>]| -> f64 {
+            rows.iter()
+                .map(|r| {
+                    let q = with.predict(&probe, r);
+                    (0..3)
+                        .map(|i| (q[i] - r[known + i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt()
+                })
+                .sum()
+        };
+        let (best, _) = probe
+            .counts()
+            .into_iter()
+            .filter_map(|n| {
+                let e = error_sum(&probe.with(n)?, &held_rows);
+                e.is_finite().then_some((n, e))
+            })
+            .min_by(|x, y| x.1.total_cmp(&y.1))?;
+        let held_out_mm =
+            error_sum(&probe.with(best)?, &nearest_rows) / nearest_rows.len().max(1) as f64;
+        let all_rows: Vec<&Vec<f64>> = rows.iter().collect();
+        let model = Model::fit(&all_rows, &weight, known)?;
+        let with = model.with(best)?;
+        Some(Learned {
+            predictors: predictors.to_vec(),
+            model,
+            with,
+            held_out_mm,
+        })
+    }
+
+    /// The model's m at frame `f` (every predictor seen there).
+    fn predict_at(&self, rec: &Recording, f: usize) -> [f64; 3] {
+        let q = self
+            .with
+            .predict(&self.model, &row_of(rec, &self.predictors, 0, f, false));
+        let c = centroid_of(rec, &self.predictors, f);
+        std::array::from_fn(|i| q[i] + c[i])
+    }
+
+    /// The fill of `gap` (every predictor seen throughout it), with the model's offset from
+    /// the measurement just outside it blended in across it.
+    fn fill(&self, rec: &Recording, m: usize, gap: (usize, usize)) -> Option<(Vec<[f32; 3]>, f64)> {
+        let (a, b) = gap;
+        let seen = |f: usize, k: usize| rec.is_valid(f, MarkerIndex(k));
+        let mut out = Vec::with_capacity(b - a);
+        // The model's offset from the measurement just outside the gap: the median over up to
+        // EDGE_FRAMES frames on each side where m and every predictor are seen.
+        let offset = |frames: &mut dyn Iterator<Item = usize>| -> Option<[f64; 3]> {
+            let mut d: [Vec<f64>; 3] = Default::default();
+            for f in frames.take(EDGE_FRAMES) {
+                if !(seen(f, m) && self.predictors.iter().all(|&j| seen(f, j))) {
+                    break;
+                }
+                let (q, t) = (self.predict_at(rec, f), position_of(rec, f, m));
+                for i in 0..3 {
+                    d[i].push(t[i] - q[i]);
+                }
+            }
+            let [x, y, z] = d.each_mut().map(|v| median(v));
+            Some([x?, y?, z?])
+        };
+        let before = offset(&mut (0..a).rev());
+        let after = offset(&mut (b..rec.frames()));
+        let (o0, o1) = match (before, after) {
+            (Some(x), Some(y)) => (x, y),
+            (Some(x), None) => (x, x),
+            (None, Some(y)) => (y, y),
+            (None, None) => ([0.0; 3], [0.0; 3]),
+        };
+        for f in a..b {
+            let q = self.predict_at(rec, f);
+            let t = (f - a) as f64 / (b - a).max(1) as f64;
+            let q: [f32; 3] =
+                std::array::from_fn(|i| (q[i] + (1.0 - t) * o0[i] + t * o1[i]) as f32);
+            if q.iter().any(|v| !v.is_finite()) {
+                return None;
+            }
+            out.push(q);
+        }
+        Some((out, self.held_out_mm))
+    }
+}
+
+fn position_of(rec: &Recording, f: usize, k: usize) -> [f64; 3] {
+    rec.position_mm(f, MarkerIndex(k))
+        .map_or([f64::NAN; 3], |v| [v[0] as f64, v[1] as f64, v[2] as f64])
+}
+
+/// The predictors' centroid at frame `f`.
+fn centroid_of(rec: &Recording, predictors: &[usize], f: usize) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    for &k in predictors {
+        let q = position_of(rec, f, k);
+        for i in 0..3 {
+            c[i] += q[i];
+        }
+    }
+    c.map(|v| v / predictors.len() as f64)
+}
+
+/// A model row at frame `f`: the predictors' coordinates, then (with the target) m's, all
+/// relative to the predictors' centroid.
+fn row_of(
+    rec: &Recording,
+    predictors: &[usize],
+    m: usize,
+    f: usize,
+    with_target: bool,
+) -> Vec<f64> {
+    let c = centroid_of(rec, predictors, f);
+    let mut r = Vec::with_capacity(3 * predictors.len() + 3);
+    for &k in predictors {
+        let q = position_of(rec, f, k);
+        r.extend((0..3).map(|i| q[i] - c[i]));
+    }
+    if with_target {
+        let q = position_of(rec, f, m);
+        r.extend((0..3).map(|i| q[i] - c[i]));
+    }
+    r
 }
 
 /// A principal-component model of standardised, weighted rows (the predictors' `known`
@@ -365,28 +497,25 @@ impl Model {
     }
 
     /// The prediction with `n` components: the least-squares scores from the predictors.
-    fn with(&self, n: usize) -> Option<Prediction<'_>> {
+    fn with(&self, n: usize) -> Option<Prediction> {
         let v = self.vectors.columns(0, n);
         let vk = v.rows(0, self.known);
         let gram = vk.tr_mul(&vk) + DMatrix::identity(n, n) * 1e-6;
         Some(Prediction {
-            model: self,
             n,
             solve: gram.cholesky()?,
         })
     }
 }
 
-struct Prediction<'a> {
-    model: &'a Model,
+struct Prediction {
     n: usize,
     solve: nalgebra::Cholesky<f64, nalgebra::Dyn>,
 }
 
-impl Prediction<'_> {
+impl Prediction {
     /// The target's coordinates (relative to the centroid) from a row's predictors.
-    fn predict(&self, row: &[f64]) -> [f64; 3] {
-        let m = self.model;
+    fn predict(&self, m: &Model, row: &[f64]) -> [f64; 3] {
         let k = m.known;
         let v = m.vectors.columns(0, self.n);
         let zk = DVector::from_fn(k, |j, _| (row[j] - m.mean[j]) / m.sd[j] * m.weight[j]);
@@ -403,6 +532,62 @@ impl Prediction<'_> {
 mod tests {
     use super::*;
     use crate::demo::{DemoConfig, generate};
+
+    #[test]
+    fn a_long_gap_with_no_marker_seen_throughout_is_filled_frame_by_frame() {
+        let demo = generate(&DemoConfig {
+            seconds: 20.0,
+            seed: 3,
+            ..Default::default()
+        });
+        let truth = &demo.truth;
+        // The right elbow hidden for 2 s while every other marker flickers: each is hidden
+        // for 0.1 s in every 0.8 s, staggered, so no marker is seen throughout the gap but
+        // every frame has most of them.
+        let m = MarkerIndex(12);
+        let mut obs = truth.clone();
+        let (a, b) = (4800, 5760);
+        for f in a..b {
+            obs.set_missing(f, m);
+            for k in (0..32).filter(|&k| k != m.0) {
+                if (f + 37 * k) % 384 < 48 {
+                    obs.set_missing(f, MarkerIndex(k));
+                }
+            }
+        }
+        assert!((0..32).all(|k| k == m.0 || (a..b).any(|f| !obs.is_valid(f, MarkerIndex(k)))));
+        let opts = GpcaOptions {
+            window_s: 10.0,
+            min_gap_s: 0.1,
+            markers: 32,
+        };
+        let c = candidates(&obs, &opts);
+        let mut e: Vec<f64> = (a..b)
+            .map(|f| {
+                let (p, _) = c.at(f, m.0, 32).expect("a value in every frame of the gap");
+                let t = truth.position_mm(f, m).unwrap();
+                (0..3)
+                    .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect();
+        e.sort_by(f64::total_cmp);
+        // (5.2 mm median, 8.5 mm p90 here.)
+        assert!(e[e.len() / 2] < 10.0, "median {} mm", e[e.len() / 2]);
+        // Blended onto the measurement at the gap's ends.
+        let p = c.at(a, m.0, 32).unwrap().0;
+        let t = truth.position_mm(a - 1, m).unwrap();
+        let d = (0..3).map(|i| (p[i] - t[i]).powi(2)).sum::<f32>().sqrt();
+        assert!(d < 15.0, "{d} mm from the last measurement");
+        // With fewer than three markers in a frame, nothing is offered for the gap.
+        let mut bare = obs.clone();
+        for k in (0..32).filter(|&k| k != m.0) {
+            bare.set_missing(5000, MarkerIndex(k));
+        }
+        let c = candidates(&bare, &opts);
+        assert!(c.at(a, m.0, 32).is_none());
+    }
 
     #[test]
     fn a_hidden_marker_comes_back_from_the_others() {
