@@ -116,8 +116,9 @@ pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Candidates {
 /// frames, mm (None where no model could be learned).
 ///
 /// The predictors are the markers seen throughout the gap. Where fewer than
-/// [`MIN_PREDICTORS`] are (a long gap in a crowded occlusion pattern: CMU 135_02's forearm,
-/// hidden 8.4 s under the OptiTrack walk's occlusions, had two), each frame is predicted from
+/// [`FULL_SHARE`] of the others (or than [`MIN_PREDICTORS`]) are (a long gap in a crowded
+/// occlusion pattern: CMU 135_02's forearm, hidden 8.4 s under the OptiTrack walk's
+/// occlusions, had two), each frame is predicted from
 /// the markers of [`PARTIAL_SHARE`] of the gap's frames that are seen in it, by a model learned
 /// for that set; the per-frame estimates are then low-passed at [`PARTIAL_SMOOTH_HZ`] (a set
 /// that changes changes the model) and blended onto the measured ends, as the non-rigid
@@ -134,7 +135,9 @@ fn fill_gap(
     let predictors: Vec<usize> = (0..n)
         .filter(|&k| k != m && (a..b).all(|f| seen(f, k)))
         .collect();
-    if predictors.len() >= MIN_PREDICTORS {
+    if predictors.len() >= MIN_PREDICTORS
+        && predictors.len() as f64 >= FULL_SHARE * n.saturating_sub(1) as f64
+    {
         let learned = Learned::new(rec, m, gap, &predictors, opts)?;
         return learned.fill(rec, m, gap);
     }
@@ -201,6 +204,13 @@ fn fill_gap(
     Some((out?, held))
 }
 
+/// A gap is predicted from the markers seen throughout it if they are at least this share of
+/// the others; else frame by frame (pipeline scenario, CMU 135_02 / HDM05 bd / mm / demo,
+/// mean absolute error per coordinate: frame by frame only below three markers 7.34 / 1.84 /
+/// 3.96 / 3.15 mm, below ten 7.07 / 1.63 / 2.99 / 2.67, below twenty 7.08 / 1.63 / 2.75 / 2.60,
+/// always 7.11 / 1.61 / 2.67 / 2.64 with the demo's rigid median 1.30 -> 1.50 mm; a few
+/// predictors far from the marker say less than many that each frame has).
+const FULL_SHARE: f64 = 0.5;
 /// A gap's predictors may be the markers seen in at least this share of its frames (each
 /// frame then uses those of them it has).
 const PARTIAL_SHARE: f64 = 0.5;
