@@ -3,7 +3,7 @@
 //! and the app's fitter for the axes triads. Shared by the stages, validation and the app.
 
 use super::rigid::{RigidFit, Template, build_template, fit_rigid, spread_mm};
-use super::{position, positions};
+use super::{measured_position, positions};
 use crate::model::marker_model::RigidParams;
 use crate::model::{MarkerIndex, MarkerModel, Recording};
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -17,9 +17,7 @@ const TEMPLATE_ITERATIONS: usize = 3;
 
 /// The measured samples of a body's markers in frame `f` (filled or missing ones: None).
 pub fn observed(rec: &Recording, ms: &[MarkerIndex], f: usize) -> Vec<Option<Point3<f64>>> {
-    ms.iter()
-        .map(|&m| position(rec, f, m).filter(|_| rec.provenance(f, m).is_measured()))
-        .collect()
+    ms.iter().map(|&m| measured_position(rec, f, m)).collect()
 }
 
 /// A body's template from the recording's measured samples, leaving out the frames for which

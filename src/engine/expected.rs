@@ -245,6 +245,14 @@ fn lookup(
         })
 }
 
+/// Adds `x` to the values kept for `method`.
+fn push_keyed(by: &mut Vec<(FillMethod, Vec<f32>)>, method: FillMethod, x: f32) {
+    match by.iter_mut().find(|(k, _)| *k == method) {
+        Some((_, v)) => v.push(x),
+        None => by.push((method, vec![x])),
+    }
+}
+
 /// The method a sample's value came from, if a stage filled or replaced it.
 fn method_of(p: Provenance) -> Option<FillMethod> {
     match p.kind() {
@@ -258,7 +266,7 @@ fn method_of(p: Provenance) -> Option<FillMethod> {
 const SPLINE_PROXY_FLOOR_MM: f32 = 0.5;
 
 /// Below this a stage's own test error counts as this, mm (measurement noise).
-const LOCAL_TEST_FLOOR_MM: f32 = 0.2;
+const SELF_TEST_FLOOR_MM: f32 = 0.2;
 
 /// Stages that test their method on the recording itself and give each fill that test's
 /// error (the local stage on the measured stretches beside a gap, the body stage on
@@ -699,13 +707,7 @@ fn score_trial(
                     if held > 0.0 {
                         ratios.push(e / held);
                     }
-                    match by_method
-                        .iter_mut()
-                        .find(|(x, _)| *x == FillMethod::GlobalPca)
-                    {
-                        Some((_, v)) => v.push(e),
-                        None => by_method.push((FillMethod::GlobalPca, vec![e])),
-                    }
+                    push_keyed(&mut by_method, FillMethod::GlobalPca, e);
                 }
                 let (Some(method), Some(p), Some(t)) = (
                     method_of(trial.provenance(f, mi)),
@@ -718,25 +720,16 @@ fn score_trial(
                 if let Some(x) = spline_proxy[f - a] {
                     spline_ratios.push(e / x);
                 }
-                // The local stage's own measure of the gap (its fit's error on measured
-                // stretches beside it).
+                // A self-tested stage's own measure of the gap (the local fit's error on
+                // measured stretches beside it, the body estimator's trial error).
                 if SELF_TESTED.contains(&method)
                     && let Some(x) = trial.expected_error_mm(f, mi).filter(|x| *x > 0.0)
                 {
-                    match self_ratios.iter_mut().find(|(x, _)| *x == method) {
-                        Some((_, v)) => v.push(e / x.max(LOCAL_TEST_FLOOR_MM)),
-                        None => self_ratios.push((method, vec![e / x.max(LOCAL_TEST_FLOOR_MM)])),
-                    }
+                    push_keyed(&mut self_ratios, method, e / x.max(SELF_TEST_FLOOR_MM));
                 }
-                match by_method.iter_mut().find(|(x, _)| *x == method) {
-                    Some((_, v)) => v.push(e),
-                    None => by_method.push((method, vec![e])),
-                }
+                push_keyed(&mut by_method, method, e);
                 if let Some(g) = candidate {
-                    match by_pair.iter_mut().find(|(x, _)| *x == method) {
-                        Some((_, v)) => v.push(g - e),
-                        None => by_pair.push((method, vec![g - e])),
-                    }
+                    push_keyed(&mut by_pair, method, g - e);
                 }
             }
             add_to(
@@ -886,14 +879,14 @@ fn assign(
                 // A spline's expected error: how hard a spline finds the stretch (its
                 // partners bridged the same way) times what the reruns say a spline errs
                 // per mm of that.
-                // A local fit's likewise: its test error on the measured stretches beside the
-                // gap times the reruns' ratio.
-                let spline = match method_of(p) {
+                // A self-tested stage's likewise: its own test error for the gap times the
+                // reruns' ratio.
+                let own_gap = match method_of(p) {
                     Some(FillMethod::Spline) if m < model.marker_count => {
                         spline_proxy_mm(corrected, model, mi, f..g)
                     }
                     Some(x) if SELF_TESTED.contains(&x) && m < model.marker_count => {
-                        stage_estimate(mi, f..g).map(|(x, _)| x.max(LOCAL_TEST_FLOOR_MM))
+                        stage_estimate(mi, f..g).map(|(x, _)| x.max(SELF_TEST_FLOOR_MM))
                     }
                     _ => None,
                 }
@@ -919,10 +912,11 @@ fn assign(
                         )
                     })
                     .flatten();
-                // Against a spline with both estimates per gap, the smaller wins; else it
+                // Against a stage fill with both estimates per gap (a spline, a self-tested
+                // stage), the smaller wins; else it
                 // is decided on the reruns' samples both filled: the median of the
                 // candidate's error minus the stage's.
-                let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (spline, per_gap) {
+                let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (own_gap, per_gap) {
                     (Some((es, _)), true) => eg < es,
                     _ => method_of(p).is_none_or(|x| candidate_wins(&pairs, model, m, x, class)),
                 };
@@ -962,7 +956,7 @@ fn assign(
                         provenance: p,
                         // The reruns' pools of the method itself first, then the stage's
                         // own estimate, then pools of other methods or thin evidence.
-                        estimate: spline.or_else(|| {
+                        estimate: own_gap.or_else(|| {
                             let pooled = lookup(&medians, model, m, method, class);
                             match pooled {
                                 Some((_, Level::Marker | Level::Group | Level::Method)) => pooled,

@@ -158,32 +158,34 @@ fn fill_gap(
         .chain(a..b)
         .chain((b < rec.frames()).then_some(b))
         .collect();
-    let mut uses: Vec<(usize, Vec<usize>)> = Vec::with_capacity(frames.len());
+    // Per frame, the model of its set (learned once per set): the estimate, and for the
+    // frames inside the gap its held-out error, the gap's difficulty (their mean).
+    let mut estimates: std::collections::HashMap<usize, Point3<f64>> =
+        std::collections::HashMap::new();
+    let mut held_sum = 0.0;
     for &f in &frames {
         let set = set_at(f);
         let inside = (a..b).contains(&f);
-        if set.len() < MIN_PREDICTORS {
-            if inside {
-                return None;
+        let learned = if set.len() < MIN_PREDICTORS {
+            None
+        } else {
+            models
+                .entry(set)
+                .or_insert_with_key(|set| Learned::new(rec, m, gap, set, opts))
+                .as_ref()
+        };
+        match learned {
+            Some(l) => {
+                let q = l.predict_at(rec, f);
+                estimates.insert(f, Point3::new(q[0], q[1], q[2]));
+                if inside {
+                    held_sum += l.held_out_mm;
+                }
             }
-            continue;
+            None if inside => return None,
+            None => {}
         }
-        if !models.contains_key(&set) {
-            let learned = Learned::new(rec, m, gap, &set, opts);
-            models.insert(set.clone(), learned);
-        }
-        if inside && models.get(&set).is_none_or(Option::is_none) {
-            return None;
-        }
-        uses.push((f, set));
     }
-    let estimates: std::collections::HashMap<usize, Point3<f64>> = uses
-        .iter()
-        .filter_map(|(f, set)| {
-            let q = models.get(set)?.as_ref()?.predict_at(rec, *f);
-            Some((*f, Point3::new(q[0], q[1], q[2])))
-        })
-        .collect();
     let estimate = |f: usize| estimates.get(&f).copied();
     let fill = fill_run(rec, MarkerIndex(m), gap, &estimate, PARTIAL_SMOOTH_HZ);
     let out: Option<Vec<[f32; 3]>> = fill
@@ -194,14 +196,7 @@ fn fill_gap(
             q.iter().all(|v| v.is_finite()).then_some(q)
         })
         .collect();
-    // The gap's difficulty: its models' held-out errors, weighted by the frames each predicts.
-    let held = uses
-        .iter()
-        .filter(|(f, _)| (a..b).contains(f))
-        .filter_map(|(_, set)| Some(models.get(set)?.as_ref()?.held_out_mm))
-        .sum::<f64>()
-        / (b - a) as f64;
-    Some((out?, held))
+    Some((out?, held_sum / (b - a) as f64))
 }
 
 /// A gap is predicted from the markers seen throughout it if they are at least this share of
@@ -543,14 +538,41 @@ mod tests {
     use super::*;
     use crate::demo::{DemoConfig, generate};
 
-    #[test]
-    fn a_long_gap_with_no_marker_seen_throughout_is_filled_frame_by_frame() {
-        let demo = generate(&DemoConfig {
+    /// The 20 s demo's ground truth (seed 3).
+    fn demo20() -> Recording {
+        generate(&DemoConfig {
             seconds: 20.0,
             seed: 3,
             ..Default::default()
-        });
-        let truth = &demo.truth;
+        })
+        .truth
+    }
+
+    /// The distances of the candidate's values of `m` over `frames` from the truth, sorted
+    /// (every frame must have one).
+    fn sorted_errors_mm(
+        c: &Candidates,
+        truth: &Recording,
+        m: MarkerIndex,
+        frames: std::ops::Range<usize>,
+    ) -> Vec<f64> {
+        let mut e: Vec<f64> = frames
+            .map(|f| {
+                let (p, _) = c.at(f, m.0, 32).expect("a value in every frame of the gap");
+                let t = truth.position_mm(f, m).unwrap();
+                (0..3)
+                    .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect();
+        e.sort_by(f64::total_cmp);
+        e
+    }
+
+    #[test]
+    fn a_long_gap_with_no_marker_seen_throughout_is_filled_frame_by_frame() {
+        let truth = &demo20();
         // The right elbow hidden for 2 s while every other marker flickers: each is hidden
         // for 0.1 s in every 0.8 s, staggered, so no marker is seen throughout the gap but
         // every frame has most of them.
@@ -572,17 +594,7 @@ mod tests {
             markers: 32,
         };
         let c = candidates(&obs, &opts);
-        let mut e: Vec<f64> = (a..b)
-            .map(|f| {
-                let (p, _) = c.at(f, m.0, 32).expect("a value in every frame of the gap");
-                let t = truth.position_mm(f, m).unwrap();
-                (0..3)
-                    .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-            })
-            .collect();
-        e.sort_by(f64::total_cmp);
+        let e = sorted_errors_mm(&c, truth, m, a..b);
         // (5.2 mm median, 8.5 mm p90 here.)
         assert!(e[e.len() / 2] < 10.0, "median {} mm", e[e.len() / 2]);
         // Blended onto the measurement at the gap's ends.
@@ -601,12 +613,7 @@ mod tests {
 
     #[test]
     fn a_hidden_marker_comes_back_from_the_others() {
-        let demo = generate(&DemoConfig {
-            seconds: 20.0,
-            seed: 3,
-            ..Default::default()
-        });
-        let truth = &demo.truth;
+        let truth = &demo20();
         // Hide the right elbow (marker 13) for a second where it was seen.
         let m = MarkerIndex(12);
         let mut obs = truth.clone();
@@ -620,17 +627,7 @@ mod tests {
             markers: 32,
         };
         let c = candidates(&obs, &opts);
-        let mut e: Vec<f64> = (a..b)
-            .map(|f| {
-                let p = c.values[f * 32 + m.0];
-                let t = truth.position_mm(f, m).unwrap();
-                (0..3)
-                    .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-            })
-            .collect();
-        e.sort_by(f64::total_cmp);
+        let e = sorted_errors_mm(&c, truth, m, a..b);
         assert!(e[e.len() / 2] < 20.0, "median {} mm", e[e.len() / 2]);
         // The model's offset at the gap's ends is blended in: the fill meets the measurement
         // there (0.1 mm here; the model alone is 2.0-2.6 mm off at these frames).

@@ -34,6 +34,15 @@ pub(crate) fn position(rec: &Recording, frame: usize, marker: MarkerIndex) -> Op
         .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
 }
 
+/// [`position`] where the sample is measured (None where a stage filled or replaced it).
+pub(crate) fn measured_position(
+    rec: &Recording,
+    frame: usize,
+    marker: MarkerIndex,
+) -> Option<Point3<f64>> {
+    position(rec, frame, marker).filter(|_| rec.provenance(frame, marker).is_measured())
+}
+
 /// [`position`] of several markers at one frame.
 pub(crate) fn positions(
     rec: &Recording,

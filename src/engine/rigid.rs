@@ -52,33 +52,36 @@ struct Alignment {
 }
 
 fn align(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<Alignment> {
-    align_weighted(body, world, &vec![1.0; body.len()])
+    align_weighted(body, world, None)
 }
 
-/// [`align`] with a weight per pair (the weighted centroids and cross-covariance).
+/// [`align`] with a weight per pair (the weighted centroids and cross-covariance); `None`
+/// weighs every pair 1 without allocating (the per-frame fits).
 fn align_weighted(
     body: &[Point3<f64>],
     world: &[Point3<f64>],
-    weights: &[f64],
+    weights: Option<&[f64]>,
 ) -> Option<Alignment> {
     let n = body.len();
-    if n < 3 || world.len() != n || weights.len() != n {
+    if n < 3 || world.len() != n || weights.is_some_and(|w| w.len() != n) {
         return None;
     }
-    let total: f64 = weights.iter().sum();
-    if !(total.is_finite() && total > 0.0) || weights.iter().any(|&w| w < 0.0) {
+    let weight = |i: usize| weights.map_or(1.0, |w| w[i]);
+    let total: f64 = (0..n).map(weight).sum();
+    if !(total.is_finite() && total > 0.0) || (0..n).any(|i| weight(i) < 0.0) {
         return None;
     }
     let centroid = |p: &[Point3<f64>]| {
         p.iter()
-            .zip(weights)
-            .fold(Vector3::zeros(), |a, (q, &w)| a + q.coords * w)
+            .enumerate()
+            .fold(Vector3::zeros(), |a, (i, q)| a + q.coords * weight(i))
             / total
     };
     let (cb, cw) = (centroid(body), centroid(world));
     let mut h = Matrix3::zeros();
     let mut body_variance = 0.0;
-    for ((b, w), &k) in body.iter().zip(world).zip(weights) {
+    for (i, (b, w)) in body.iter().zip(world).enumerate() {
+        let k = weight(i);
         let (db, dw) = (b.coords - cb, w.coords - cw);
         h += k * db * dw.transpose();
         body_variance += k * db.norm_squared();
@@ -117,13 +120,17 @@ fn rms_mm(
 /// The least-squares rigid transform taking `body[i]` onto `world[i]` (Kabsch), or `None` for
 /// fewer than 3 pairs or mismatched lengths. The rotation is proper (no reflection).
 pub fn fit_rigid(body: &[Point3<f64>], world: &[Point3<f64>]) -> Option<RigidFit> {
-    let a = align(body, world)?;
+    Some(rigid_fit(&align(body, world)?, body, world))
+}
+
+/// The rigid transform of an alignment and its (unweighted) fit.
+fn rigid_fit(a: &Alignment, body: &[Point3<f64>], world: &[Point3<f64>]) -> RigidFit {
     let translation = a.world_centroid - a.rotation * a.body_centroid;
     let world_from_body = Isometry3::from_parts(Translation3::from(translation), a.rotation);
-    Some(RigidFit {
+    RigidFit {
         world_from_body,
         rms_mm: rms_mm(body, world, |b| world_from_body * b),
-    })
+    }
 }
 
 /// [`fit_rigid`] with a weight per pair: pairs that are known to hold better (a neighbour
@@ -133,13 +140,11 @@ pub fn fit_rigid_weighted(
     world: &[Point3<f64>],
     weights: &[f64],
 ) -> Option<RigidFit> {
-    let a = align_weighted(body, world, weights)?;
-    let translation = a.world_centroid - a.rotation * a.body_centroid;
-    let world_from_body = Isometry3::from_parts(Translation3::from(translation), a.rotation);
-    Some(RigidFit {
-        world_from_body,
-        rms_mm: rms_mm(body, world, |b| world_from_body * b),
-    })
+    Some(rigid_fit(
+        &align_weighted(body, world, Some(weights))?,
+        body,
+        world,
+    ))
 }
 
 /// A fitted similarity transform (rotation, translation and uniform scale): one person's

@@ -263,6 +263,27 @@ impl Recording {
         self.expected_error_mm.as_deref()
     }
 
+    /// Sets the expected errors of the given samples (frame, marker, mm), keeping every other
+    /// sample's: how a stage gives its fills its own estimate.
+    pub fn give_expected_errors_mm(
+        &mut self,
+        entries: impl IntoIterator<Item = (usize, MarkerIndex, f32)>,
+    ) {
+        let mut entries = entries.into_iter().peekable();
+        if entries.peek().is_none() {
+            return;
+        }
+        let n = self.positions_mm.len();
+        let mut errors = self
+            .expected_error_mm
+            .take()
+            .unwrap_or_else(|| vec![f32::NAN; n]);
+        for (frame, marker, e) in entries {
+            errors[self.at(frame, marker)] = e;
+        }
+        self.expected_error_mm = Some(errors);
+    }
+
     /// Sets the expected errors of every sample (frame-major, NaN where none), or forgets
     /// them (`None`).
     pub fn set_expected_errors_mm(

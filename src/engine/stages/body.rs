@@ -345,6 +345,14 @@ pub struct BodyTrial {
 }
 
 impl BodyTrial {
+    /// The trial error of `estimator`, mm (None where it could not be tried).
+    pub fn error_mm(&self, estimator: BodyEstimator) -> Option<f64> {
+        match estimator {
+            BodyEstimator::Pca => self.pca_mm,
+            BodyEstimator::RelativePose => self.relative_pose_mm,
+        }
+    }
+
     /// The estimator with the smaller error (the PCA when neither could be tried).
     pub fn choice(&self) -> BodyEstimator {
         match (self.pca_mm, self.relative_pose_mm) {
@@ -543,10 +551,7 @@ impl BlockStage for BodyStage {
                 let gaps = body_gaps(&poses, b);
                 let trial = try_estimators(rec, model, &poses, &sums, b, &gaps, bp.trials);
                 let estimator = trial.choice();
-                let tried_mm = match estimator {
-                    BodyEstimator::Pca => trial.pca_mm,
-                    BodyEstimator::RelativePose => trial.relative_pose_mm,
-                };
+                let tried_mm = trial.error_mm(estimator);
                 // A body that neither estimator recovers well on its own seen stretches is
                 // left missing rather than filled far off.
                 if tried_mm.is_none_or(|mm| mm > bp.max_trial_mm) {
@@ -573,36 +578,28 @@ impl BlockStage for BodyStage {
         }
         // Each body's trial error, the stage's own measure of how hard its gaps are, which
         // the expected-error pass scales to an expected error.
-        let tried: Vec<(usize, f64)> = reports
-            .iter()
-            .enumerate()
-            .filter_map(|(b, r)| {
-                let r = r.as_ref()?;
-                let t = r.trial.as_ref()?;
-                let mm = match r.estimator? {
-                    BodyEstimator::Pca => t.pca_mm,
-                    BodyEstimator::RelativePose => t.relative_pose_mm,
-                }?;
-                (r.filled > 0).then_some((b, mm))
-            })
-            .collect();
-        if !tried.is_empty() {
-            let markers = rec.markers();
-            let mut errors = rec
-                .expected_errors_mm()
-                .map_or_else(|| vec![f32::NAN; rec.frames() * markers], <[f32]>::to_vec);
-            for (b, mm) in tried {
-                for &m in &model.rigid_bodies[b].markers {
-                    for f in 0..rec.frames() {
-                        if rec.provenance(f, m) == Provenance::filled(FillMethod::Body) {
-                            errors[f * markers + m.0] = mm as f32;
-                        }
-                    }
-                }
+        let mut given: Vec<(usize, MarkerIndex, f32)> = Vec::new();
+        for (b, r) in reports.iter().enumerate() {
+            let Some(r) = r.as_ref().filter(|r| r.filled > 0) else {
+                continue;
+            };
+            let Some(mm) = r
+                .trial
+                .as_ref()
+                .zip(r.estimator)
+                .and_then(|(t, e)| t.error_mm(e))
+            else {
+                continue;
+            };
+            for &m in &model.rigid_bodies[b].markers {
+                given.extend(
+                    (0..rec.frames())
+                        .filter(|&f| rec.provenance(f, m) == Provenance::filled(FillMethod::Body))
+                        .map(|f| (f, m, mm as f32)),
+                );
             }
-            // The length matches: made for this recording.
-            let _ = rec.set_expected_errors_mm(Some(errors));
         }
+        rec.give_expected_errors_mm(given);
         report.bodies = reports.into_iter().flatten().collect();
         Ok(Box::new(report))
     }

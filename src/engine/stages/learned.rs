@@ -272,17 +272,10 @@ fn give_expected_error(rec: &mut Recording, m: MarkerIndex, error_mm: Option<f64
     let Some(e) = error_mm else {
         return;
     };
-    let (frames, markers) = (rec.frames(), rec.markers());
-    let mut errors = rec
-        .expected_errors_mm()
-        .map_or_else(|| vec![f32::NAN; frames * markers], <[f32]>::to_vec);
-    for f in 0..frames {
-        if rec.provenance(f, m) == Provenance::filled(FillMethod::Learned) {
-            errors[f * markers + m.0] = e as f32;
-        }
-    }
-    // The length matches: made for this recording.
-    let _ = rec.set_expected_errors_mm(Some(errors));
+    let filled: Vec<usize> = (0..rec.frames())
+        .filter(|&f| rec.provenance(f, m) == Provenance::filled(FillMethod::Learned))
+        .collect();
+    rec.give_expected_errors_mm(filled.into_iter().map(|f| (f, m, e as f32)));
 }
 
 #[cfg(test)]

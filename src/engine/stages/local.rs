@@ -29,7 +29,8 @@
 //! Written here rather than taken from a crate: it is a few lines over the crate's own Kabsch
 //! (`engine::rigid`) and robust statistics (`model::stats`).
 
-use crate::engine::position;
+use crate::engine::measured_position as measured;
+use crate::engine::nonrigid::runs_of;
 use crate::engine::rigid::{fit_rigid_weighted, spread_mm};
 use crate::engine::stage::{
     BlockAt, BlockContext, BlockStage, Report, Run, Section, Stage, StageError, Table, check, same,
@@ -70,17 +71,7 @@ impl BlockStage for Local {
         }
         // Each fill's test error, the stage's own measure of its gap's difficulty, which the
         // expected-error pass scales to an expected error.
-        if !fills.is_empty() {
-            let markers = rec.markers();
-            let mut errors = rec
-                .expected_errors_mm()
-                .map_or_else(|| vec![f32::NAN; rec.frames() * markers], <[f32]>::to_vec);
-            for &(f, m, _, e) in &fills {
-                errors[f * markers + m.0] = e;
-            }
-            // The length matches: made for this recording.
-            let _ = rec.set_expected_errors_mm(Some(errors));
-        }
+        rec.give_expected_errors_mm(fills.iter().map(|&(f, m, _, e)| (f, m, e)));
         Ok(Box::new(report))
     }
 }
@@ -149,23 +140,17 @@ const SPREAD_FLOOR_MM: f64 = 1.0;
 /// A pair's spread needs this many frames where both were measured.
 const SPREAD_MIN_FRAMES: usize = 100;
 
-fn measured(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Point3<f64>> {
-    position(rec, f, m).filter(|_| rec.provenance(f, m).is_measured())
-}
-
 /// The robust spread of the distance between every pair of the first `n` markers over the
-/// measured frames, mm (infinite where too few frames had both), row-major n x n.
+/// measured frames, mm (infinite where too few frames had both, and on the diagonal),
+/// row-major n x n. Each pair is computed once and mirrored.
 pub fn distance_spreads(rec: &Recording, n: usize) -> Vec<f64> {
     let step = rec.frames().div_ceil(SPREAD_FRAMES).max(1);
     let frames: Vec<usize> = (0..rec.frames()).step_by(step).collect();
-    let rows: Vec<Vec<f64>> = (0..n)
+    let upper: Vec<Vec<f64>> = (0..n)
         .into_par_iter()
         .map(|i| {
-            (0..n)
+            (i + 1..n)
                 .map(|j| {
-                    if i == j {
-                        return f64::INFINITY;
-                    }
                     let d: Vec<f64> = frames
                         .iter()
                         .filter_map(|&f| {
@@ -184,7 +169,15 @@ pub fn distance_spreads(rec: &Recording, n: usize) -> Vec<f64> {
                 .collect()
         })
         .collect();
-    rows.concat()
+    let mut all = vec![f64::INFINITY; n * n];
+    for (i, row) in upper.iter().enumerate() {
+        for (k, &s) in row.iter().enumerate() {
+            let j = i + 1 + k;
+            all[i * n + j] = s;
+            all[j * n + i] = s;
+        }
+    }
+    all
 }
 
 /// One fill: frame, marker, position, and the test error of its gap (mm).
@@ -230,7 +223,7 @@ pub fn local_fills(
                 .iter()
                 .map(|&j| 1.0 / (spreads[m * n + j].powi(2) + SPREAD_FLOOR_MM.powi(2)))
                 .collect();
-            for (a, b) in value_runs(rec, mi) {
+            for (a, b) in runs_of(rec, mi) {
                 if b - a > max_frames || b - a == rec.frames() {
                     continue;
                 }
@@ -260,24 +253,6 @@ pub fn local_fills(
         report.markers.push(r);
     }
     (fills, report)
-}
-
-/// Maximal runs of frames (half-open) in which marker `m` has no value.
-fn value_runs(rec: &Recording, m: MarkerIndex) -> Vec<(usize, usize)> {
-    let mut runs = Vec::new();
-    let mut f = 0;
-    while f < rec.frames() {
-        if rec.is_valid(f, m) {
-            f += 1;
-            continue;
-        }
-        let a = f;
-        while f < rec.frames() && !rec.is_valid(f, m) {
-            f += 1;
-        }
-        runs.push((a, f));
-    }
-    runs
 }
 
 /// The fill of frames `a..b` of marker `m` from the first `p.neighbours` of `ranked` measured

@@ -22,7 +22,7 @@
 //! sizes, never below `spike.floor_mm` (the BeMoBIL rule for velocities, applied to relative
 //! accelerations).
 
-use crate::engine::position;
+use crate::engine::measured_position;
 use crate::engine::stage::{
     BlockAt, BlockContext, BlockStage, Report, Run, Section, Stage, StageError, Table, check, same,
 };
@@ -122,10 +122,7 @@ pub fn partners(model: &MarkerModel, m: MarkerIndex) -> Vec<MarkerIndex> {
 }
 
 fn measured(rec: &Recording, f: usize, m: MarkerIndex) -> Option<Vector3<f64>> {
-    rec.provenance(f, m)
-        .is_measured()
-        .then(|| position(rec, f, m).map(|p| p.coords))
-        .flatten()
+    measured_position(rec, f, m).map(|p| p.coords)
 }
 
 /// A step is the marker's only if its world second difference exceeds its partners' median
