@@ -133,6 +133,13 @@ const OWN_ACCELERATION_RATIO: f64 = 2.0;
 /// share of its displacement change.
 const STEP_VELOCITY_SHARE: f64 = 0.5;
 
+/// A partner counts for a run too short to have steps only if its distance to the marker
+/// has at most this robust spread, mm ...
+const SHORT_RUN_MAX_SPREAD_MM: f64 = 15.0;
+
+/// ... and it votes for a jump beyond this many of those spreads.
+const SHORT_RUN_K: f64 = 8.0;
+
 /// Jump segments (half-open frame ranges) and the threshold used (None when the marker has
 /// too few measured frames with partners).
 pub type Jumps = (Vec<(usize, usize)>, Option<f64>);
@@ -199,9 +206,11 @@ pub fn find_jumps(
             .map(|(med, spread)| (med + p.k * spread).max(p.floor_mm))
     };
     // The marker's own step at f: the median of its flagged partners' second differences,
-    // when most partners show it and the marker's own world second difference is more than
-    // `OWN_ACCELERATION_RATIO` times its partners' median (with one partner seen, that
-    // decides which of the two jumped).
+    // when most partners show it, taken over the calm ones: those whose own world second
+    // difference is less than 1 / `OWN_ACCELERATION_RATIO` of the marker's (with one partner
+    // seen, that decides which of the two jumped; with two, a partner jumping at the same
+    // frame does not bend the step: CMU's heel returned from a 95 mm jump as its toe jumped
+    // 78 mm, and the median of both partners gave a return 39 mm off the step out).
     let step: Vec<Option<Vector3<f64>>> = d2
         .iter()
         .enumerate()
@@ -210,30 +219,25 @@ pub fn find_jumps(
                 let v = world(f)?;
                 return (v.norm() > world_thr?).then_some(v);
             }
-            let flagged: Vec<&Vector3<f64>> = ds
-                .iter()
-                .map(|(_, v)| v)
-                .filter(|v| v.norm() > thr)
-                .collect();
-            if flagged.is_empty() {
+            let flagged: Vec<(MarkerIndex, Vector3<f64>)> =
+                ds.iter().copied().filter(|(_, v)| v.norm() > thr).collect();
+            if flagged.is_empty() || flagged.len() * 2 <= ds.len() && ds.len() > 1 {
                 return None;
             }
             // The marker that jumped accelerates far more than the markers it moves with (a
             // 20 mm step against a body's few mm per frame squared); a fast limb whose
             // markers all accelerate is not a jump, however few partners are seen.
             let own = acc(f, m)?;
-            let mut others: Vec<f64> = ds.iter().filter_map(|(j, _)| acc(f, *j)).collect();
-            if own <= OWN_ACCELERATION_RATIO * median(&mut others)? {
-                return None;
-            }
-            if let [(_, v)] = ds.as_slice() {
-                return (v.norm() > thr).then_some(*v);
-            }
-            if flagged.len() * 2 <= ds.len() {
+            let calm: Vec<Vector3<f64>> = flagged
+                .iter()
+                .filter(|(j, _)| acc(f, *j).is_some_and(|a| OWN_ACCELERATION_RATIO * a < own))
+                .map(|(_, v)| *v)
+                .collect();
+            if calm.is_empty() {
                 return None;
             }
             let mut c: [Vec<f64>; 3] = Default::default();
-            for v in &flagged {
+            for v in &calm {
                 for k in 0..3 {
                     c[k].push(v[k]);
                 }
@@ -243,24 +247,28 @@ pub fn find_jumps(
         })
         .collect();
     let max_len = ((p.max_jump_s * rec.rate_hz()).ceil() as usize).max(1);
-    // For the unpaired steps of a rigid marker: its median distance to each partner (over
-    // at most about 2000 frames spread over the recording), and how far a stretch's
-    // distances are from them (the median over its frames of the mean over partners seen).
-    let typical: std::cell::OnceCell<Vec<Option<f64>>> = std::cell::OnceCell::new();
-    let distance_offset = |a: usize, b: usize| -> Option<f64> {
-        let typical = typical.get_or_init(|| {
+    // Its median distance to each partner and that distance's robust spread (over at most
+    // about 2000 frames spread over the recording), for the unpaired steps of a rigid marker
+    // and for runs too short to have steps; and how far a stretch's distances are from them
+    // (the median over its frames of the mean over partners seen).
+    let typical: std::cell::OnceCell<Vec<Option<(f64, f64)>>> = std::cell::OnceCell::new();
+    let typical = || {
+        typical.get_or_init(|| {
             let step = n.div_ceil(2000).max(1);
             partners
                 .iter()
                 .map(|&j| {
-                    let mut d: Vec<f64> = (0..n)
+                    let d: Vec<f64> = (0..n)
                         .step_by(step)
                         .filter_map(|f| Some((measured(rec, f, m)? - measured(rec, f, j)?).norm()))
                         .collect();
-                    median(&mut d)
+                    (d.len() >= 50).then(|| robust_spread(&d)).flatten()
                 })
-                .collect()
-        });
+                .collect::<Vec<_>>()
+        })
+    };
+    let distance_offset = |a: usize, b: usize| -> Option<f64> {
+        let typical = typical();
         let mut per_frame: Vec<f64> = (a..b)
             .filter_map(|f| {
                 let here = measured(rec, f, m)?;
@@ -268,13 +276,40 @@ pub fn find_jumps(
                     .iter()
                     .zip(typical)
                     .filter_map(|(&j, t)| {
-                        Some(((here - measured(rec, f, j)?).norm() - (*t)?).abs())
+                        Some(((here - measured(rec, f, j)?).norm() - (*t)?.0).abs())
                     })
                     .collect();
                 (!offs.is_empty()).then(|| offs.iter().sum::<f64>() / offs.len() as f64)
             })
             .collect();
         median(&mut per_frame)
+    };
+    // A run of one or two measured frames has no second difference to show a step: it is a
+    // jump where, in every frame, most of the partners whose distance to the marker is stable
+    // (robust spread at most `SHORT_RUN_MAX_SPREAD_MM`) and seen put it farther than
+    // `SHORT_RUN_K` spreads (at least `spike.floor_mm`) from its usual distance (HDM05's C7
+    // seen for single frames between occlusions, displaced 220 mm, stayed, and the rigid fill
+    // on either side was blended onto it).
+    let short_run_jumped = |a: usize, b: usize| -> bool {
+        let typical = typical();
+        (a..b).all(|f| {
+            let Some(here) = measured(rec, f, m) else {
+                return false;
+            };
+            let votes: Vec<bool> = partners
+                .iter()
+                .zip(typical)
+                .filter_map(|(&j, t)| {
+                    let (centre, spread) = (*t)?;
+                    if spread > SHORT_RUN_MAX_SPREAD_MM {
+                        return None;
+                    }
+                    let d = (here - measured(rec, f, j)?).norm();
+                    Some((d - centre).abs() > (SHORT_RUN_K * spread).max(p.floor_mm))
+                })
+                .collect();
+            !votes.is_empty() && votes.iter().filter(|&&v| v).count() * 2 > votes.len()
+        })
     };
     let mut out = Vec::new();
     // Each run of measured frames: the displacement rebuilt from the steps.
@@ -289,6 +324,12 @@ pub fn find_jumps(
             f += 1;
         }
         let end = f;
+        if end - start < 3 {
+            if short_run_jumped(start, end) {
+                out.push((start, end));
+            }
+            continue;
+        }
         if !(start + 1..end).any(|g| step[g].is_some()) {
             continue;
         }
@@ -706,5 +747,61 @@ mod tests {
         }
         let (j, _) = find_jumps(&rec, ms[0], &ms[1..], true, &p);
         assert_eq!(j, vec![(150, 190)]);
+    }
+
+    #[test]
+    fn a_jump_that_returns_as_its_partner_jumps_is_found_and_so_is_the_partners() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
+        let p = SpikeParams::default();
+        // The right foot (23-26) with 26 hidden throughout: three markers, two partners each.
+        // 23 jumps 95 mm for 20 frames and returns in the frame 24 jumps 78 mm for 15.
+        let (heel, toe) = (MarkerIndex(22), MarkerIndex(23));
+        let mut rec = truth.clone();
+        for f in 0..rec.frames() {
+            rec.set_missing(f, MarkerIndex(25));
+        }
+        for f in 2000..2020 {
+            shift(&mut rec, f, heel, [55.0, -55.0, 55.0]);
+        }
+        for f in 2020..2035 {
+            shift(&mut rec, f, toe, [0.0, 78.0, 0.0]);
+        }
+        let found = |m: MarkerIndex| {
+            let ps: Vec<MarkerIndex> = partners(&model, m)
+                .into_iter()
+                .filter(|&q| q != MarkerIndex(25))
+                .collect();
+            find_jumps(&rec, m, &ps, true, &p)
+        };
+        let (j, thr) = found(heel);
+        assert_eq!(j, vec![(2000, 2020)], "heel, threshold {thr:?}");
+        let (j, thr) = found(toe);
+        assert_eq!(j, vec![(2020, 2035)], "toe, threshold {thr:?}");
+        // The third marker did not jump.
+        let (j, _) = found(MarkerIndex(24));
+        assert!(j.is_empty(), "{j:?}");
+    }
+
+    #[test]
+    fn a_single_frame_seen_between_gaps_is_removed_only_if_its_distances_are_off() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
+        let p = SpikeParams::default();
+        let m = MarkerIndex(2); // a head marker: six partners at constant distances
+        let mut rec = truth.clone();
+        // Seen at frames 3000 and 3010-3011 only, between hidden stretches.
+        for f in (2990..3000).chain(3001..3010).chain(3012..3020) {
+            rec.set_missing(f, m);
+        }
+        let run = |rec: &Recording| {
+            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
+        };
+        assert!(run(&rec).is_empty(), "{:?}", run(&rec));
+        shift(&mut rec, 3000, m, [0.0, 0.0, 220.0]);
+        for f in 3010..3012 {
+            shift(&mut rec, f, m, [40.0, 0.0, 0.0]);
+        }
+        assert_eq!(run(&rec), vec![(3000, 3001), (3010, 3012)]);
     }
 }

@@ -349,12 +349,15 @@ fn keep_abrupt_outliers(
     }
 }
 
-/// Makes the fills of each gap (rigid, and bridged over time) meet the measured samples on
-/// either side: the offset between measurement and fitted template at the frame before the
-/// gap and at the frame after it is blended linearly across the gap. A cluster that deforms
-/// a little (skin markers) then has no step at the gap's ends, and short gaps follow the
-/// measured motion. Gaps without a fitted, measured frame on both sides keep the plain fill.
-/// `edits` must be sorted by frame.
+/// Makes the fills and replacements of each run (rigid, and bridged over time) meet the
+/// measured samples on either side: the marker's offset from where the body's other markers
+/// put it (a fit without it, as in the run, where the body has three others; else the fit
+/// with it), in the body's frame, at the frame before the run and at the frame after it, is
+/// blended linearly across the run and turned with the body. A cluster that deforms (skin
+/// markers) then has no step at the run's ends, and short runs follow the measured motion: a
+/// CMU back marker filled for two frames between measured ones had been 24 mm off, the
+/// template's shape, not the frame's. A run with a measured end on one side only keeps that
+/// side's offset. Runs with neither keep the plain fill. `edits` must be sorted by frame.
 fn blend_fill_ends(
     rec: &Recording,
     ms: &[MarkerIndex],
@@ -363,16 +366,18 @@ fn blend_fill_ends(
     start: usize,
     edits: &mut [Edit],
 ) {
-    // The offset measured - fitted at a frame (index into `fits`), if both exist.
-    let offset = |j: usize, i: usize| -> Option<Vector3<f64>> {
-        let FrameFit::Fitted {
+    let fitted = |j: usize| match fits.get(j) {
+        Some(FrameFit::Fitted {
             world_from_body,
             outliers,
             ..
-        } = fits.get(j)?
-        else {
-            return None;
-        };
+        }) => Some((*world_from_body, *outliers)),
+        _ => None,
+    };
+    // The offset measured - fitted at a frame (index into `fits`) in the body's frame, and the
+    // body's rotation there, if the marker is measured and not an outlier.
+    let offset = |j: usize, i: usize| -> Option<(Vector3<f64>, UnitQuaternion<f64>)> {
+        let (pose, outliers) = fitted(j)?;
         if outliers & (1 << i) != 0 {
             return None;
         }
@@ -381,30 +386,50 @@ fn blend_fill_ends(
         if !rec.provenance(f, m).is_measured() {
             return None;
         }
-        let q = position(rec, f, m)?;
-        Some(q - world_from_body * template.markers_in_body[i]?)
+        let x = position(rec, f, m)?;
+        let t = template.markers_in_body[i]?;
+        let obs = observed(rec, ms, f);
+        let (b, w): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..ms.len())
+            .filter(|&k| k != i && outliers & (1 << k) == 0)
+            .filter_map(|k| Some((template.markers_in_body[k]?, obs[k]?)))
+            .unzip();
+        let pose = match (b.len() >= 3).then(|| fit_rigid(&b, &w)).flatten() {
+            Some(fit) => fit.world_from_body,
+            None => pose,
+        };
+        Some((pose.rotation.inverse() * (x - pose * t), pose.rotation))
     };
-    for (i, &m) in ms.iter().enumerate() {
-        let series: Vec<Option<()>> = (0..fits.len())
-            .map(|j| rec.is_valid(start + j, m).then_some(()))
-            .collect();
-        for (a, b) in missing_runs(&series) {
-            if a == 0 || b >= fits.len() {
-                continue;
+    for i in 0..ms.len().min(64) {
+        // Runs of consecutive edited frames of marker i (edits are sorted by frame).
+        let mine: Vec<usize> = (0..edits.len()).filter(|&e| edits[e].local == i).collect();
+        let mut r = 0;
+        while r < mine.len() {
+            let mut s = r + 1;
+            while s < mine.len() && edits[mine[s]].frame == edits[mine[s - 1]].frame + 1 {
+                s += 1;
             }
-            let (Some(left), Some(right)) = (offset(a - 1, i), offset(b, i)) else {
-                continue;
+            let (fa, fb) = (edits[mine[r]].frame, edits[mine[s - 1]].frame + 1);
+            let (a, b) = (fa - start, fb - start);
+            let left = a.checked_sub(1).and_then(|j| offset(j, i));
+            let right = offset(b, i);
+            let run = &mine[r..s];
+            r = s;
+            let (left, right) = match (left, right) {
+                (Some(l), Some(r)) => (l, r),
+                (Some(l), None) => (l, l),
+                (None, Some(r)) => (r, r),
+                _ => continue,
             };
-            let first = edits.partition_point(|e| e.frame < start + a);
-            for e in edits[first..]
-                .iter_mut()
-                .take_while(|e| e.frame < start + b)
-                .filter(|e| {
-                    e.local == i && matches!(e.provenance.kind(), ProvenanceKind::Filled(_))
-                })
-            {
-                let s = (e.frame + 1 - start - a) as f64 / (b - a + 1) as f64;
-                let d = left + (right - left) * s;
+            for &e in run {
+                let e = &mut edits[e];
+                let j = e.frame - start;
+                let s = (j + 1 - a) as f64 / (b - a + 1) as f64;
+                let d = left.0 + (right.0 - left.0) * s;
+                let rotation = match fitted(j) {
+                    Some((pose, _)) => pose.rotation,
+                    None => left.1.slerp(&right.1, s),
+                };
+                let d = rotation * d;
                 for k in 0..3 {
                     e.position_mm[k] += d[k];
                 }
@@ -413,21 +438,16 @@ fn blend_fill_ends(
     }
 }
 
-/// Bridges frames `a..b` (indices into `fitted`, which starts at frame `start`) by
-/// interpolating the body pose, then shifts it onto any markers still measured there.
-#[allow(clippy::too_many_arguments)]
-fn bridge_pose(
-    rec: &Recording,
-    ms: &[MarkerIndex],
-    template: &Template,
+/// The body's poses over frames `a..b` of `fitted` (all None there), interpolated from the
+/// fitted poses on either side (translation and sign-continuous quaternion by `opts`).
+fn interpolate_poses(
     fitted: &[Option<Isometry3<f64>>],
-    start: usize,
     a: usize,
     b: usize,
+    rate_hz: f64,
     opts: &TemporalOptions,
-    c: &mut BodyCorrection,
-) -> bool {
-    let ctx = context_frames(b - a, rec.rate_hz(), opts);
+) -> Option<Vec<Isometry3<f64>>> {
+    let ctx = context_frames(b - a, rate_hz, opts);
     let lo = a.saturating_sub(ctx + 1);
     let hi = (b + ctx + 1).min(fitted.len());
     let window = &fitted[lo..hi];
@@ -451,16 +471,39 @@ fn bridge_pose(
             })
         })
         .collect();
-    let (Some(ts), Some(qs)) = (
-        bridge_gap(&translations, a - lo, b - lo, rec.rate_hz(), opts),
-        bridge_gap(&rotations, a - lo, b - lo, rec.rate_hz(), opts),
-    ) else {
+    let ts = bridge_gap(&translations, a - lo, b - lo, rate_hz, opts)?;
+    let qs = bridge_gap(&rotations, a - lo, b - lo, rate_hz, opts)?;
+    Some(
+        ts.iter()
+            .zip(&qs)
+            .map(|(t, q)| {
+                let rotation =
+                    UnitQuaternion::new_normalize(Quaternion::new(q[3], q[0], q[1], q[2]));
+                Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rotation)
+            })
+            .collect(),
+    )
+}
+
+/// Bridges frames `a..b` (indices into `fitted`, which starts at frame `start`) by
+/// interpolating the body pose, then shifts it onto any markers still measured there.
+#[allow(clippy::too_many_arguments)]
+fn bridge_pose(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    template: &Template,
+    fitted: &[Option<Isometry3<f64>>],
+    start: usize,
+    a: usize,
+    b: usize,
+    opts: &TemporalOptions,
+    c: &mut BodyCorrection,
+) -> bool {
+    let Some(poses) = interpolate_poses(fitted, a, b, rec.rate_hz(), opts) else {
         return false;
     };
-    for (j, (t, q)) in ts.iter().zip(&qs).enumerate() {
+    for (j, mut pose) in poses.into_iter().enumerate() {
         let f = start + a + j;
-        let rotation = UnitQuaternion::new_normalize(Quaternion::new(q[3], q[0], q[1], q[2]));
-        let mut pose = Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rotation);
         // Markers still measured in this frame pin the interpolated pose's position.
         let obs = observed(rec, ms, f);
         let shifts: Vec<Vector3<f64>> = (0..ms.len())
@@ -731,6 +774,55 @@ mod tests {
             .sum::<f64>()
             .sqrt();
         assert!(back < 5.0, "the jump's replacement is {back} mm off");
+    }
+
+    #[test]
+    fn a_fill_between_measured_frames_keeps_the_shape_the_body_has_there() {
+        let demo = generate(&DemoConfig {
+            seconds: 10.0,
+            seed: 2,
+            ..Default::default()
+        });
+        let mut seen = demo.truth.clone();
+        let m = MarkerIndex(0);
+        // Head marker 1 slides 60 mm off its template place over 2 s (a loose headband),
+        // stays, and slides back; it is hidden for 2 frames while off and for 10 frames as it
+        // slides back.
+        for f in 1000..4400 {
+            let off = if f < 1960 {
+                (f - 1000) as f32 / 960.0 * 60.0
+            } else if f < 3400 {
+                60.0
+            } else {
+                (4400 - f) as f32 / 1000.0 * 60.0
+            };
+            let p = seen.position_mm(f, m).unwrap();
+            seen.set(f, m, [p[0], p[1] + off, p[2]], Provenance::MEASURED);
+        }
+        let mut rec = seen.clone();
+        let hidden: Vec<usize> = (2200..2202).chain(3800..3810).collect();
+        for &f in &hidden {
+            rec.set_missing(f, m);
+        }
+        let (out, _) = correct_within(&rec, &MarkerModel::audiomaze32());
+        for &f in &hidden {
+            assert_eq!(
+                out.provenance(f, m),
+                Provenance::filled(FillMethod::RigidWithin)
+            );
+            let (a, b) = (
+                out.position_mm(f, m).unwrap(),
+                seen.position_mm(f, m).unwrap(),
+            );
+            let e = (0..3)
+                .map(|k| (a[k] as f64 - b[k] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            // Offsets at the ends taken from the fit with the marker (pulled towards it) left
+            // the sliding stretch's fills 1.4 mm off; from the fit without it, as in the gap,
+            // and turned with the body, 0.03 mm.
+            assert!(e < 0.5, "frame {f}: {e} mm off");
+        }
     }
 
     #[test]
