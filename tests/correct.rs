@@ -302,7 +302,7 @@ fn the_pipeline_scenario_scores_the_whole_correction() {
         all["filled"].as_u64().unwrap() > within["filled"].as_u64().unwrap(),
         "{all}"
     );
-    assert_eq!(all["stages"].as_array().unwrap().len(), 10);
+    assert_eq!(all["stages"].as_array().unwrap().len(), 11);
     // No mask: a one-line error naming the option.
     let out = mocapfix()
         .args(["validate", "--scenario", "pipeline"])

@@ -548,9 +548,19 @@ pub fn estimate(
         min_gap_s: CLASS_LIMITS_S[0],
         markers: model.marker_count,
     });
+    // Held to the clamp stage's bounds where the plan clamps its fills: the candidate is
+    // compared and written as the stage would leave it.
+    let clamped = plan
+        .iter()
+        .any(|st| st.name == super::stages::clamp::STAGE.name)
+        && model.params.clamp.enabled;
     let candidates_of = |rec: &Recording, out: &Recording| {
         gpca.as_ref().map_or_else(Candidates::default, |o| {
-            candidates(&unmeasured_hidden(rec, out), o)
+            let mut c = candidates(&unmeasured_hidden(rec, out), o);
+            if clamped {
+                clamp_candidates(&mut c, out, model);
+            }
+            c
         })
     };
     for r in 0..params.reruns {
@@ -629,6 +639,24 @@ pub fn estimate(
         seconds: t0.elapsed().as_secs_f64(),
         blocks,
     })
+}
+
+/// Moves each of `c`'s values onto the clamp stage's bounds for its marker, with the
+/// partners measured in `out` (see `stages::clamp`).
+fn clamp_candidates(c: &mut Candidates, out: &Recording, model: &MarkerModel) {
+    use super::stages::clamp::{clamp_point, stable_bounds};
+    let markers = out.markers();
+    let n = model.marker_count.min(markers);
+    let bounds = stable_bounds(out, n, &model.params.clamp);
+    for (i, v) in c.values.iter_mut().enumerate() {
+        let (f, m) = (i / markers, i % markers);
+        if m >= n || !v[0].is_finite() {
+            continue;
+        }
+        if let Some(y) = clamp_point(out, f, &bounds[m], *v) {
+            *v = y;
+        }
+    }
 }
 
 /// `rec` with every sample missing that the plan did not keep as measured in `out` (the

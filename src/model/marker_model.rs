@@ -304,6 +304,32 @@ impl Default for LocalParams {
     }
 }
 
+/// The clamp stage: fills held within the distances the recording shows to be stable.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClampParams {
+    pub enabled: bool,
+    /// A pair of markers bounds each other where the robust spread (1.4826 x MAD) of their
+    /// distance over the measured frames is at most this, mm: segment lengths (elbow to
+    /// wrist, knee to ankle), a cluster's markers; not a distance that follows posture.
+    pub max_spread_mm: f64,
+    /// The bound: this quantile of the pair's measured distances ...
+    pub quantile: f64,
+    /// ... plus this, mm.
+    pub margin_mm: f64,
+}
+
+impl Default for ClampParams {
+    fn default() -> Self {
+        ClampParams {
+            enabled: true,
+            max_spread_mm: 10.0,
+            quantile: 0.999,
+            margin_mm: 5.0,
+        }
+    }
+}
+
 /// The body stage: rigid bodies still missing, from the rest of the person.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -428,6 +454,7 @@ pub struct Params {
     pub body: BodyParams,
     pub posture: PostureParams,
     pub learned: LearnedParams,
+    pub clamp: ClampParams,
     pub expected: ExpectedParams,
 }
 
@@ -523,6 +550,19 @@ impl Params {
             );
         }
         positive("local.max_spread_mm", self.local.max_spread_mm)?;
+        positive("clamp.max_spread_mm", self.clamp.max_spread_mm)?;
+        if !(self.clamp.quantile > 0.5 && self.clamp.quantile <= 1.0) {
+            return bad(
+                "clamp.quantile",
+                format!("must be in (0.5, 1], got {}", self.clamp.quantile),
+            );
+        }
+        if !(self.clamp.margin_mm.is_finite() && self.clamp.margin_mm >= 0.0) {
+            return bad(
+                "clamp.margin_mm",
+                format!("must be >= 0, got {}", self.clamp.margin_mm),
+            );
+        }
         positive("local.max_gap_s", self.local.max_gap_s)?;
         positive("local.max_test_error_mm", self.local.max_test_error_mm)?;
         if !(self.local.min_thickness_mm.is_finite() && self.local.min_thickness_mm >= 0.0) {

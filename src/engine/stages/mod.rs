@@ -9,6 +9,7 @@
 
 pub mod between;
 pub mod body;
+pub mod clamp;
 pub mod learned;
 pub mod local;
 pub mod outlier;
@@ -31,6 +32,7 @@ pub static CATALOGUE: &[&Stage] = &[
     &posture::STAGE,
     &pca::STAGE,
     &learned::STAGE,
+    &clamp::STAGE,
 ];
 
 /// The stage named `name`.
@@ -117,7 +119,8 @@ mod tests {
             );
         }
         let sections = [
-            "spike", "local", "rigid", "distance", "body", "posture", "learned", "expected",
+            "spike", "local", "rigid", "distance", "body", "posture", "learned", "clamp",
+            "expected",
         ];
         for s in CATALOGUE {
             assert!(!s.help.is_empty() && !s.title.is_empty(), "{}", s.name);
