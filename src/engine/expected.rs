@@ -1299,6 +1299,67 @@ mod tests {
     }
 
     #[test]
+    fn the_pca_candidate_is_held_to_the_clamp_stages_bounds() {
+        let truth = generate(&DemoConfig {
+            seconds: 10.0,
+            seed: 4,
+            ..Default::default()
+        })
+        .truth;
+        let model = MarkerModel::audiomaze32();
+        let (markers, elbow) = (truth.markers(), MarkerIndex(11));
+        // The elbow hidden for 100 frames, a candidate 90 mm off its truth there (away from
+        // the markers that bound it), another 1 mm off.
+        let bounds = super::super::stages::clamp::stable_bounds(&truth, 32, &model.params.clamp);
+        assert!(!bounds[elbow.0].is_empty());
+        let mut out = truth.clone();
+        for f in 3000..3100 {
+            out.set_missing(f, elbow);
+        }
+        let mut c = Candidates {
+            values: vec![[f32::NAN; 3]; truth.frames() * markers],
+            held_out_mm: vec![f32::NAN; truth.frames() * markers],
+        };
+        for f in 3000..3100 {
+            let t = truth.position_mm(f, elbow).unwrap();
+            let mut away = [0.0f32; 3];
+            for b in &bounds[elbow.0] {
+                let p = truth.position_mm(f, b.partner).unwrap();
+                for k in 0..3 {
+                    away[k] += t[k] - p[k];
+                }
+            }
+            let n = away.iter().map(|x| x * x).sum::<f32>().sqrt();
+            let off = if f < 3050 { 90.0 } else { 1.0 };
+            c.values[f * markers + elbow.0] = [0, 1, 2].map(|k| t[k] + off * away[k] / n);
+            c.held_out_mm[f * markers + elbow.0] = 5.0;
+        }
+        let before = c.values.clone();
+        clamp_candidates(&mut c, &out, &model);
+        let error = |v: [f32; 3], f: usize| distance_mm(v, truth.position_mm(f, elbow).unwrap());
+        let far: Vec<f32> = (3000..3050)
+            .map(|f| error(c.values[f * markers + elbow.0], f))
+            .collect();
+        assert!(
+            far.iter().filter(|&&e| e < 60.0).count() > 40,
+            "the far candidates stayed: {far:?}"
+        );
+        for f in 3000..3100 {
+            let i = f * markers + elbow.0;
+            assert!(
+                error(c.values[i], f) <= error(before[i], f) + 1e-3,
+                "frame {f}"
+            );
+        }
+        // Within its bounds, a candidate stays where it was; nothing else is offered.
+        assert_eq!(
+            c.values[3075 * markers + elbow.0],
+            before[3075 * markers + elbow.0]
+        );
+        assert!(c.values.iter().filter(|v| v[0].is_finite()).count() == 100);
+    }
+
+    #[test]
     fn every_fill_of_the_demo_gets_an_expected_error_and_no_measured_sample_does() {
         let demo = generate(&DemoConfig {
             seconds: 20.0,
