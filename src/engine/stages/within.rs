@@ -270,6 +270,23 @@ pub fn correct_body(
     c
 }
 
+/// The body's pose fitted to the markers of `obs` outside `excluded` (a bit per marker), if
+/// at least three of them are seen: where the others put a marker left out.
+fn fit_without(
+    template: &Template,
+    obs: &[Option<Point3<f64>>],
+    excluded: u64,
+) -> Option<Isometry3<f64>> {
+    let (b, w): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..obs.len().min(64))
+        .filter(|&k| excluded & (1 << k) == 0)
+        .filter_map(|k| Some((template.markers_in_body[k]?, obs[k]?)))
+        .unzip();
+    if b.len() < 3 {
+        return None;
+    }
+    Some(fit_rigid(&b, &w)?.world_from_body)
+}
+
 /// A run of outlier frames must step in or out by at least this share of
 /// `rigid.outlier_residual_mm` to count as an LED jump.
 const ABRUPT_SHARE: f64 = 0.5;
@@ -301,15 +318,8 @@ fn keep_abrupt_outliers(
         let obs = observed(rec, ms, f);
         let x = obs[i]?;
         let t = template.markers_in_body[i]?;
-        let (b, w): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..ms.len())
-            .filter(|&k| k != i)
-            .filter_map(|k| Some((template.markers_in_body[k]?, obs[k]?)))
-            .unzip();
-        if b.len() < 3 {
-            return None;
-        }
-        let fit = fit_rigid(&b, &w)?;
-        Some(x.coords - (fit.world_from_body * t).coords)
+        let pose = fit_without(template, &obs, 1 << i)?;
+        Some(x.coords - (pose * t).coords)
     };
     let is_outlier = |fit: &FrameFit, i: usize| match fit {
         FrameFit::Fitted { outliers, .. } => outliers & (1 << i) != 0,
@@ -389,14 +399,7 @@ fn blend_fill_ends(
         let x = position(rec, f, m)?;
         let t = template.markers_in_body[i]?;
         let obs = observed(rec, ms, f);
-        let (b, w): (Vec<Point3<f64>>, Vec<Point3<f64>>) = (0..ms.len())
-            .filter(|&k| k != i && outliers & (1 << k) == 0)
-            .filter_map(|k| Some((template.markers_in_body[k]?, obs[k]?)))
-            .unzip();
-        let pose = match (b.len() >= 3).then(|| fit_rigid(&b, &w)).flatten() {
-            Some(fit) => fit.world_from_body,
-            None => pose,
-        };
+        let pose = fit_without(template, &obs, outliers | 1 << i).unwrap_or(pose);
         Some((pose.rotation.inverse() * (x - pose * t), pose.rotation))
     };
     for i in 0..ms.len().min(64) {
