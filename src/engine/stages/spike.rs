@@ -330,7 +330,14 @@ pub fn find_jumps(
             }
             continue;
         }
+        // A short run seen between occlusions, displaced throughout, has no step inside:
+        // the same vote as for one or two frames (CMU's pelvis marker seen for 5 frames
+        // between gaps, 39 mm off).
+        let between_gaps = end - start <= max_len;
         if !(start + 1..end).any(|g| step[g].is_some()) {
+            if between_gaps && short_run_jumped(start, end) {
+                out.push((start, end));
+            }
             continue;
         }
         let mut velocity = Vector3::zeros();
@@ -361,6 +368,22 @@ pub fn find_jumps(
             }
             let h1 = (h - 1).min(end.saturating_sub(2));
             if h1 < h0 || h1 + 1 >= end {
+                continue;
+            }
+            // A single step frame next to either end of the run is a step whose other half
+            // fell in the gap: the marker displaced in the run's last frame (the second
+            // difference at end - 1 needs the missing frame end), or in its first. The
+            // weights below, which take the velocity after the cluster, would make it nil
+            // (HDM05's and CMU's foot markers jumped 23-63 mm for the one frame before an
+            // occlusion and stayed); its velocity change cannot be told from a step's.
+            if h0 == h1 && end - start > 3 && (h1 + 2 == end || h0 == start + 1) {
+                if let Some(s) = step[h0] {
+                    events.push(if h1 + 2 == end {
+                        (end - 1, s)
+                    } else {
+                        (start + 1, -s)
+                    });
+                }
                 continue;
             }
             // The change of displacement across the cluster, with the relative velocity
@@ -803,5 +826,47 @@ mod tests {
             shift(&mut rec, f, m, [40.0, 0.0, 0.0]);
         }
         assert_eq!(run(&rec), vec![(3000, 3001), (3010, 3012)]);
+    }
+
+    #[test]
+    fn a_jump_in_the_last_or_first_frame_before_a_gap_is_found() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
+        let p = SpikeParams::default();
+        let m = MarkerIndex(2);
+        let mut rec = truth.clone();
+        // Hidden over 3000..3020; displaced 60 mm in the frame before and the frame after.
+        for f in 3000..3020 {
+            rec.set_missing(f, m);
+        }
+        let run = |rec: &Recording| {
+            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
+        };
+        assert!(run(&rec).is_empty(), "{:?}", run(&rec));
+        shift(&mut rec, 2999, m, [0.0, 60.0, 0.0]);
+        assert_eq!(run(&rec), vec![(2999, 3000)]);
+        shift(&mut rec, 3020, m, [-60.0, 0.0, 0.0]);
+        assert_eq!(run(&rec), vec![(2999, 3000), (3020, 3021)]);
+    }
+
+    #[test]
+    fn a_short_run_seen_between_gaps_is_removed_only_if_displaced() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
+        let p = SpikeParams::default();
+        let m = MarkerIndex(2);
+        let mut rec = truth.clone();
+        // Seen for 6 frames (3010..3016) between hidden stretches: no step inside.
+        for f in (2990..3010).chain(3016..3030) {
+            rec.set_missing(f, m);
+        }
+        let run = |rec: &Recording| {
+            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
+        };
+        assert!(run(&rec).is_empty(), "{:?}", run(&rec));
+        for f in 3010..3016 {
+            shift(&mut rec, f, m, [0.0, 0.0, 40.0]);
+        }
+        assert_eq!(run(&rec), vec![(3010, 3016)]);
     }
 }

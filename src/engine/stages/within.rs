@@ -488,8 +488,49 @@ fn interpolate_poses(
     )
 }
 
+/// A body turns onto two seen markers only if every marker's template spread is at most
+/// this, mm ...
+const HINGE_MAX_SPREAD_MM: f64 = 3.0;
+/// ... and the two keep their template distance to within this, mm.
+const HINGE_MAX_STRETCH_MM: f64 = 5.0;
+
+/// The interpolated `pose` turned onto the two markers of `obs` seen (the smallest rotation
+/// that brings the line between them onto the measured one, about their midpoint), where
+/// exactly two are seen and the body holds its shape ([`HINGE_MAX_SPREAD_MM`],
+/// [`HINGE_MAX_STRETCH_MM`]): only the turn about that line is left to the interpolation.
+fn hinge(
+    template: &Template,
+    obs: &[Option<Point3<f64>>],
+    pose: &Isometry3<f64>,
+) -> Option<Isometry3<f64>> {
+    let seen: Vec<(Point3<f64>, Point3<f64>)> = (0..obs.len())
+        .filter_map(|i| Some((template.markers_in_body[i]?, obs[i]?)))
+        .collect();
+    let [(ba, wa), (bb, wb)] = seen[..] else {
+        return None;
+    };
+    if template
+        .spread_mm
+        .iter()
+        .any(|s| s.is_none_or(|s| s > HINGE_MAX_SPREAD_MM))
+    {
+        return None;
+    }
+    let (pa, pb) = (pose * ba, pose * bb);
+    if ((wb - wa).norm() - (bb - ba).norm()).abs() > HINGE_MAX_STRETCH_MM {
+        return None;
+    }
+    let turn = UnitQuaternion::rotation_between(&(pb - pa), &(wb - wa))?;
+    let (from, to) = (nalgebra::center(&pa, &pb), nalgebra::center(&wa, &wb));
+    let world_from_world = Translation3::from(to.coords)
+        * Isometry3::from_parts(Translation3::identity(), turn)
+        * Translation3::from(-from.coords);
+    Some(world_from_world * pose)
+}
+
 /// Bridges frames `a..b` (indices into `fitted`, which starts at frame `start`) by
-/// interpolating the body pose, then shifts it onto any markers still measured there.
+/// interpolating the body pose, then shifts it onto any markers still measured there (turned
+/// onto them where two are seen and the body holds its shape: [`hinge`]).
 #[allow(clippy::too_many_arguments)]
 fn bridge_pose(
     rec: &Recording,
@@ -512,7 +553,9 @@ fn bridge_pose(
         let shifts: Vec<Vector3<f64>> = (0..ms.len())
             .filter_map(|i| Some(obs[i]? - pose * template.markers_in_body[i]?))
             .collect();
-        if !shifts.is_empty() {
+        if let Some(turned) = hinge(template, &obs, &pose) {
+            pose = turned;
+        } else if !shifts.is_empty() {
             let mean = shifts.iter().sum::<Vector3<f64>>() / shifts.len() as f64;
             pose.translation.vector += mean;
         }
@@ -963,5 +1006,68 @@ mod tests {
             }
         }
         assert!(worst < 30.0, "worst bridged head error {worst:.1} mm");
+    }
+}
+
+#[cfg(test)]
+mod hinge_tests {
+    use super::*;
+
+    fn triangle(spread_mm: f64) -> Template {
+        Template {
+            markers_in_body: vec![
+                Some(Point3::new(0.0, 0.0, 0.0)),
+                Some(Point3::new(100.0, 0.0, 0.0)),
+                Some(Point3::new(30.0, 60.0, 0.0)),
+            ],
+            spread_mm: vec![Some(spread_mm); 3],
+            frames_used: 100,
+        }
+    }
+
+    #[test]
+    fn two_seen_markers_turn_the_interpolated_pose_onto_them_only_where_the_body_holds() {
+        // The truth: the body turned 20 degrees about z and moved; the interpolation missed
+        // the turn and the move.
+        let truth = Isometry3::from_parts(
+            Translation3::new(5.0, -3.0, 2.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 20f64.to_radians()),
+        );
+        let interpolated = Isometry3::identity();
+        let t = triangle(1.0);
+        let seen = |k: usize| Some(truth * t.markers_in_body[k].unwrap_or(Point3::origin()));
+        let obs = vec![seen(0), seen(1), None];
+        let turned = hinge(&t, &obs, &interpolated);
+        let Some(turned) = turned else {
+            panic!("two seen markers of a body that holds its shape turn it");
+        };
+        // The turn is about z, across the seen line: the hidden marker is restored exactly,
+        // where a shift onto the seen markers' mean (the bridge without the hinge) misses it.
+        let hidden = t.markers_in_body[2].unwrap_or(Point3::origin());
+        let err = (turned * hidden - truth * hidden).norm();
+        let mean_shift: Vector3<f64> = [0, 1]
+            .iter()
+            .map(|&k| {
+                let b = t.markers_in_body[k].unwrap_or(Point3::origin());
+                truth * b - interpolated * b
+            })
+            .sum::<Vector3<f64>>()
+            / 2.0;
+        let shifted = interpolated * hidden + mean_shift;
+        let err_shift = (shifted - truth * hidden).norm();
+        assert!(err < 1e-6, "hinged hidden marker {err} mm off");
+        assert!(err_shift > 10.0, "the shift alone was {err_shift} mm off");
+        // The seen markers land on their measurements.
+        for k in 0..2 {
+            let b = t.markers_in_body[k].unwrap_or(Point3::origin());
+            assert!((turned * b - truth * b).norm() < 1e-6);
+        }
+        // A body whose template is loose, a pair that stretched, one or three seen: no turn.
+        assert!(hinge(&triangle(HINGE_MAX_SPREAD_MM + 1.0), &obs, &interpolated).is_none());
+        let mut stretched = obs.clone();
+        stretched[1] = stretched[1].map(|p| p + Vector3::new(HINGE_MAX_STRETCH_MM + 1.0, 0.0, 0.0));
+        assert!(hinge(&t, &stretched, &interpolated).is_none());
+        assert!(hinge(&t, &[seen(0), None, None], &interpolated).is_none());
+        assert!(hinge(&t, &[seen(0), seen(1), seen(2)], &interpolated).is_none());
     }
 }
