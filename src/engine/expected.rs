@@ -7,9 +7,13 @@
 //! others, and LED jumps are added. The plan runs on that copy as it ran on the recording
 //! (the stages' own estimators, nothing else), and every fill or replacement of a hidden or
 //! jumped sample is scored against the measurement. The errors are pooled by marker, fill
-//! method and gap length class; a fill of the real run takes the median of the narrowest
-//! pool with enough evidence: the marker's own, then its rigid body's (or the non-rigid
-//! markers'), then every marker's with that method, then every fill of that gap length.
+//! method and gap length class (for a rigid body's marker also by how many of its body's
+//! other markers were seen in the frame: `Cell`); a fill of the real run takes the median
+//! of the narrowest pool with enough evidence: the marker's own, then its rigid body's (or
+//! the non-rigid markers'), then every marker's with that method, first with the same count
+//! seen, then with any; then every fill of that gap length. Which of the stage's fill and
+//! the PCA candidate is kept is decided on the pools without the count (keyed by it, the
+//! choice followed thin pools: MAE on the demo 2.45 -> 2.90 mm).
 //!
 //! Two decisions follow from it (issue 16). A replacement of a measured sample is kept only
 //! if it moved the sample farther than `replace_ratio` times its expected error; otherwise
@@ -77,12 +81,88 @@ pub enum Level {
     Stage,
 }
 
+/// A gap length class, and for a rigid body's marker how many of the body's other markers
+/// were measured in the frame (up to [`SEEN_MAX`]; None: any, or not on a rigid body). What
+/// the others show decides how well a body's marker can be put back: on CMU 135_02 the pose
+/// bridge of gaps under 0.1 s erred 46 / 5.7 / 2.6 mm (median) with none / one / two of the
+/// three-marker bodies' others seen, and a pool over all of them overestimated a wrist's
+/// bridges with one seen 3-16x.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct Cell {
+    class: usize,
+    seen: Option<u8>,
+}
+
+impl Cell {
+    fn any(class: usize) -> Self {
+        Cell { class, seen: None }
+    }
+}
+
+/// The most of a body's other markers counted as seen: with three a body is fitted.
+const SEEN_MAX: u8 = 3;
+
+/// How many of the other markers of `m`'s rigid body are measured at frame `f` of `rec`
+/// (None where `m` is on no rigid body).
+fn seen_of(rec: &Recording, model: &MarkerModel, m: MarkerIndex, f: usize) -> Option<u8> {
+    seen_count(model, m, |j| {
+        j.0 < rec.markers() && rec.provenance(f, j).is_measured()
+    })
+}
+
+/// [`seen_of`] with `measured` telling which markers are measured in the frame.
+fn seen_count(
+    model: &MarkerModel,
+    m: MarkerIndex,
+    measured: impl Fn(MarkerIndex) -> bool,
+) -> Option<u8> {
+    let b = model.body_of(m)?;
+    let n = model.rigid_bodies[b]
+        .markers
+        .iter()
+        .filter(|&&j| j != m && measured(j))
+        .count();
+    Some((n as u8).min(SEEN_MAX))
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 enum Key {
-    Marker(usize, FillMethod, usize),
-    Group(usize, FillMethod, usize),
-    Method(FillMethod, usize),
+    Marker(usize, FillMethod, Cell),
+    Group(usize, FillMethod, Cell),
+    Method(FillMethod, Cell),
     Class(usize),
+}
+
+/// The keys a value of marker `m` by `method` in `cell` counts for, narrowest first: with
+/// the seen count, then without (with `with_class`, the class alone last).
+fn keys_of(
+    model: &MarkerModel,
+    m: usize,
+    method: FillMethod,
+    cell: Cell,
+    with_class: bool,
+) -> Vec<Key> {
+    let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
+    let any = Cell::any(cell.class);
+    let cells = if cell.seen.is_some() {
+        vec![cell, any]
+    } else {
+        vec![any]
+    };
+    let mut keys: Vec<Key> = cells
+        .into_iter()
+        .flat_map(|c| {
+            [
+                Key::Marker(m, method, c),
+                Key::Group(group, method, c),
+                Key::Method(method, c),
+            ]
+        })
+        .collect();
+    if with_class {
+        keys.push(Key::Class(cell.class));
+    }
+    keys
 }
 
 #[derive(Default)]
@@ -127,13 +207,13 @@ impl Pools {
         event: (usize, usize),
         m: usize,
         method: FillMethod,
-        class: usize,
+        cell: Cell,
         e: &[f32],
     ) {
         if e.is_empty() {
             return;
         }
-        add_to(&mut self.pools, model, event, m, method, class, e, true);
+        add_to(&mut self.pools, model, event, m, method, cell, e, true);
     }
 
     /// What each pool of paired differences says (median, qualifies).
@@ -161,21 +241,14 @@ fn add_to(
     event: (usize, usize),
     m: usize,
     method: FillMethod,
-    class: usize,
+    cell: Cell,
     e: &[f32],
     with_class: bool,
 ) {
     if e.is_empty() {
         return;
     }
-    let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
-    let keys = [
-        Key::Marker(m, method, class),
-        Key::Group(group, method, class),
-        Key::Method(method, class),
-        Key::Class(class),
-    ];
-    for key in &keys[..if with_class { 4 } else { 3 }] {
+    for key in &keys_of(model, m, method, cell, with_class) {
         let p = pools.entry(*key).or_default();
         p.errors_mm.extend_from_slice(e);
         p.events.insert(event);
@@ -201,14 +274,9 @@ fn candidate_wins(
     model: &MarkerModel,
     m: usize,
     x: FillMethod,
-    class: usize,
+    cell: Cell,
 ) -> bool {
-    let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
-    let keys = [
-        Key::Marker(m, x, class),
-        Key::Group(group, x, class),
-        Key::Method(x, class),
-    ];
+    let keys = keys_of(model, m, x, cell, false);
     keys.iter()
         .find_map(|k| pairs.get(k).filter(|(_, ok)| *ok))
         .or_else(|| keys.iter().find_map(|k| pairs.get(k)))
@@ -220,33 +288,42 @@ fn lookup(
     model: &MarkerModel,
     m: usize,
     method: FillMethod,
-    class: usize,
+    cell: Cell,
 ) -> Option<(f32, Level)> {
-    let group = model.body_of(MarkerIndex(m)).unwrap_or(NON_RIGID);
-    let keys = [
-        (Key::Marker(m, method, class), Level::Marker),
-        (Key::Group(group, method, class), Level::Group),
-        (Key::Method(method, class), Level::Method),
-        (Key::Class(class), Level::Class),
-    ];
+    let keys: Vec<(Key, Level)> = keys_of(model, m, method, cell, true)
+        .into_iter()
+        .map(|k| {
+            let level = match k {
+                Key::Marker(..) => Level::Marker,
+                Key::Group(..) => Level::Group,
+                Key::Method(..) => Level::Method,
+                Key::Class(_) => Level::Class,
+            };
+            (k, level)
+        })
+        .collect();
+    let narrow = keys.len() - 1;
     keys.iter()
         .find_map(|(k, l)| medians.get(k).filter(|(_, ok)| *ok).map(|&(e, _)| (e, *l)))
         .or_else(|| {
-            keys[..3]
+            keys[..narrow]
                 .iter()
                 .find_map(|(k, _)| medians.get(k).map(|&(e, _)| (e, Level::Weak)))
         })
         .or_else(|| {
-            (0..class).rev().find_map(|c| {
+            (0..cell.class).rev().find_map(|c| {
                 medians
-                    .get(&Key::Method(method, c))
+                    .get(&Key::Method(method, Cell::any(c)))
                     .map(|&(e, _)| (e, Level::Weak))
             })
         })
 }
 
+/// Values kept per method and seen count.
+type BySeen = Vec<((FillMethod, Option<u8>), Vec<f32>)>;
+
 /// Adds `x` to the values kept for `method`.
-fn push_keyed(by: &mut Vec<(FillMethod, Vec<f32>)>, method: FillMethod, x: f32) {
+fn push_keyed<K: PartialEq>(by: &mut Vec<(K, Vec<f32>)>, method: K, x: f32) {
     match by.iter_mut().find(|(k, _)| *k == method) {
         Some((_, v)) => v.push(x),
         None => by.push((method, vec![x])),
@@ -697,8 +774,9 @@ fn score_trial(
         let mi = MarkerIndex(m);
         for (a, len) in gaps(trial, mi) {
             let class = class_of(len, input.rate_hz());
-            let mut by_method: Vec<(FillMethod, Vec<f32>)> = Vec::new();
-            let mut by_pair: Vec<(FillMethod, Vec<f32>)> = Vec::new();
+            // Keyed by method and the seen count of the marker's body in the frame.
+            let mut by_method: BySeen = Vec::new();
+            let mut by_pair: BySeen = Vec::new();
             let mut ratios: Vec<f32> = Vec::new();
             let mut spline_ratios: Vec<f32> = Vec::new();
             let mut self_ratios: Vec<(FillMethod, Vec<f32>)> = Vec::new();
@@ -735,7 +813,7 @@ fn score_trial(
                     if held > 0.0 {
                         ratios.push(e / held);
                     }
-                    push_keyed(&mut by_method, FillMethod::GlobalPca, e);
+                    push_keyed(&mut by_method, (FillMethod::GlobalPca, None), e);
                 }
                 let (Some(method), Some(p), Some(t)) = (
                     method_of(trial.provenance(f, mi)),
@@ -755,9 +833,10 @@ fn score_trial(
                 {
                     push_keyed(&mut self_ratios, method, e / x.max(SELF_TEST_FLOOR_MM));
                 }
-                push_keyed(&mut by_method, method, e);
+                let seen = seen_of(trial, model, mi, f);
+                push_keyed(&mut by_method, (method, seen), e);
                 if let Some(g) = candidate {
-                    push_keyed(&mut by_pair, method, g - e);
+                    push_keyed(&mut by_pair, (method, seen), g - e);
                 }
             }
             add_to(
@@ -766,7 +845,7 @@ fn score_trial(
                 (rerun, a),
                 m,
                 FillMethod::GlobalPca,
-                class,
+                Cell::any(class),
                 &ratios,
                 false,
             );
@@ -776,7 +855,7 @@ fn score_trial(
                 (rerun, a),
                 m,
                 FillMethod::Spline,
-                class,
+                Cell::any(class),
                 &spline_ratios,
                 false,
             );
@@ -787,28 +866,28 @@ fn score_trial(
                     (rerun, a),
                     m,
                     method,
-                    class,
+                    Cell::any(class),
                     &r,
                     false,
                 );
             }
-            for (method, d) in by_pair {
+            for ((method, seen), d) in by_pair {
                 add_to(
                     &mut pools.pairs.0,
                     model,
                     (rerun, a),
                     m,
                     method,
-                    class,
+                    Cell { class, seen },
                     &d,
                     false,
                 );
             }
-            for (method, e) in by_method {
+            for ((method, seen), e) in by_method {
                 if method != FillMethod::GlobalPca {
                     n += e.len();
                 }
-                pools.add_run(model, (rerun, a), m, method, class, &e);
+                pools.add_run(model, (rerun, a), m, method, Cell { class, seen }, &e);
             }
         }
     }
@@ -833,7 +912,7 @@ fn assign(
         .pools
         .iter()
         .filter_map(|(k, p)| match *k {
-            Key::Method(method, class) if !p.errors_mm.is_empty() => {
+            Key::Method(method, Cell { class, seen: None }) if !p.errors_mm.is_empty() => {
                 let q = |x: f64| quantile_sorted(&p.errors_mm, x).unwrap_or(f32::NAN);
                 Some(PoolRow {
                     method,
@@ -874,6 +953,16 @@ fn assign(
         },
         levels: HashMap::new(),
     };
+    // Which samples the plan kept measured, before any decision here changes them: the
+    // seen counts a fill is estimated with are those its stage saw.
+    let kept: Vec<bool> = corrected
+        .provenance_all()
+        .iter()
+        .map(|p| p.is_measured())
+        .collect();
+    let seen_at = |f: usize, m: MarkerIndex| {
+        seen_count(model, m, |j| j.0 < markers && kept[f * markers + j.0])
+    };
     for m in 0..markers {
         let mi = MarkerIndex(m);
         let mut tally = Tally {
@@ -890,8 +979,10 @@ fn assign(
             let mut f = a;
             while f < a + len {
                 let p = corrected.provenance(f, mi);
+                let seen = seen_at(f, mi);
+                let cell = Cell { class, seen };
                 let mut g = f + 1;
-                while g < a + len && corrected.provenance(g, mi) == p {
+                while g < a + len && corrected.provenance(g, mi) == p && seen_at(g, mi) == seen {
                     g += 1;
                 }
                 // The PCA candidate instead of the stage's fill (or of nothing), where the
@@ -920,7 +1011,7 @@ fn assign(
                 }
                 .and_then(|x| {
                     let method = method_of(p)?;
-                    let (r, level) = lookup(&ratios, model, m, method, class)?;
+                    let (r, level) = lookup(&ratios, model, m, method, Cell::any(class))?;
                     (r * x).is_finite().then_some((r * x, level))
                 });
                 // The candidate's: the gap's own difficulty (its model's held-out error)
@@ -928,10 +1019,12 @@ fn assign(
                 // median.
                 let candidate = offer_here
                     .then(|| {
-                        let plain = lookup(&medians, model, m, FillMethod::GlobalPca, class)?;
+                        let plain =
+                            lookup(&medians, model, m, FillMethod::GlobalPca, Cell::any(class))?;
                         let held = offered.at(f, m, markers).map_or(f32::NAN, |(_, h)| h);
                         Some(
-                            match lookup(&ratios, model, m, FillMethod::GlobalPca, class) {
+                            match lookup(&ratios, model, m, FillMethod::GlobalPca, Cell::any(class))
+                            {
                                 Some((r, level)) if held > 0.0 && (r * held).is_finite() => {
                                     ((r * held, level), true)
                                 }
@@ -946,7 +1039,8 @@ fn assign(
                 // candidate's error minus the stage's.
                 let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (own_gap, per_gap) {
                     (Some((es, _)), true) => eg < es,
-                    _ => method_of(p).is_none_or(|x| candidate_wins(&pairs, model, m, x, class)),
+                    _ => method_of(p)
+                        .is_none_or(|x| candidate_wins(&pairs, model, m, x, Cell::any(class))),
                 };
                 if let Some(((eg, lg), _)) = candidate.filter(|&c| wins(c)) {
                     // A measurement the plan took for wrong stays a replacement.
@@ -985,7 +1079,7 @@ fn assign(
                         // The reruns' pools of the method itself first, then the stage's
                         // own estimate, then pools of other methods or thin evidence.
                         estimate: own_gap.or_else(|| {
-                            let pooled = lookup(&medians, model, m, method, class);
+                            let pooled = lookup(&medians, model, m, method, cell);
                             match pooled {
                                 Some((_, Level::Marker | Level::Group | Level::Method)) => pooled,
                                 _ => stage_estimate(mi, f..g).or(pooled),
@@ -1190,6 +1284,47 @@ mod tests {
         assert_eq!(spline_proxy_mm(&holed, &model, head, 110..150), None);
         // Nor at the recording's start, where a spline has no side to start from.
         assert_eq!(spline_proxy_mm(&rec, &model, head, 0..20), None);
+    }
+
+    #[test]
+    fn a_body_markers_fill_is_expected_from_fills_with_as_many_of_its_body_seen() {
+        let model = MarkerModel::audiomaze32();
+        let m = 0; // a head marker
+        let x = FillMethod::PoseInterpolation;
+        let mut pools = Pools::default();
+        // Five occlusions with none of the head's others seen, 40 mm off; five with two
+        // seen, 2 mm off; one with one seen (too little evidence of its own).
+        for g in 0..5 {
+            let none = Cell {
+                class: 1,
+                seen: Some(0),
+            };
+            pools.add_run(&model, (0, g), m, x, none, &[40.0; 4]);
+            let two = Cell {
+                class: 1,
+                seen: Some(2),
+            };
+            pools.add_run(&model, (0, 100 + g), m, x, two, &[2.0; 4]);
+        }
+        let one = Cell {
+            class: 1,
+            seen: Some(1),
+        };
+        pools.add_run(&model, (0, 200), m, x, one, &[9.0; 4]);
+        let medians = pools.medians();
+        let at = |seen| lookup(&medians, &model, m, x, Cell { class: 1, seen });
+        assert_eq!(at(Some(0)), Some((40.0, Level::Marker)));
+        assert_eq!(at(Some(2)), Some((2.0, Level::Marker)));
+        // The thin pool gives way to the marker's fills with any count seen: their median
+        // (20 of 2 mm, 4 of 9 mm, 20 of 40 mm).
+        let any = at(Some(1));
+        assert_eq!(any, Some((9.0, Level::Marker)));
+        assert_eq!(at(None), any);
+        // A non-rigid marker has no seen count: its key is the class alone.
+        let nr = model.non_rigid[0].marker.0;
+        assert_eq!(seen_count(&model, MarkerIndex(nr), |_| true), None);
+        assert_eq!(seen_count(&model, MarkerIndex(m), |_| true), Some(SEEN_MAX));
+        assert_eq!(seen_count(&model, MarkerIndex(m), |_| false), Some(0));
     }
 
     #[test]
