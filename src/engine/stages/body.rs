@@ -303,7 +303,8 @@ pub fn body_gaps(poses: &[BodyPoses], b: usize) -> Vec<(usize, usize)> {
 }
 
 /// Poses of body `b` over its gap `a..z` by `estimator` (None where it has none), with the
-/// reference body of each frame.
+/// reference body of each frame; `hide(f)`: the markers the PCA takes as missing at frame `f`
+/// even where seen (the stage's trials).
 #[allow(clippy::too_many_arguments)]
 pub fn gap_poses(
     rec: &Recording,
@@ -313,7 +314,7 @@ pub fn gap_poses(
     b: usize,
     gap: (usize, usize),
     estimator: BodyEstimator,
-    hide: &[MarkerIndex],
+    hide: &(dyn Fn(usize) -> Vec<MarkerIndex> + Sync),
 ) -> Vec<Option<(Isometry3<f64>, usize)>> {
     let (a, z) = gap;
     let order = reference_order(poses, b);
@@ -327,7 +328,7 @@ pub fn gap_poses(
             pca_order.extend(order.iter().copied().filter(|&r| Some(r) != first));
             (a..z)
                 .into_par_iter()
-                .map(|f| pca_pose(rec, model, poses, models, b, &pca_order, f, hide))
+                .map(|f| pca_pose(rec, model, poses, models, b, &pca_order, f, &hide(f)))
                 .collect()
         }
         BodyEstimator::RelativePose => relative_poses(poses, b, &order, gap),
@@ -377,29 +378,28 @@ pub fn try_estimators(
     let ms = &model.rigid_bodies[b].markers;
     let template = &poses[b].template;
     let seen = |f: usize| poses[b].world_from_body[f].is_some();
-    // Each trial copies a real gap: its length and which of the body's markers were missing
-    // in its middle (two of three hand markers seen is not the whole hand hidden).
-    let mut lens: Vec<(usize, Vec<MarkerIndex>)> = gaps
-        .iter()
-        .map(|&(a, z)| {
-            let mid = (a + z) / 2;
-            let missing: Vec<MarkerIndex> = ms
-                .iter()
-                .copied()
-                .filter(|&m| !rec.is_valid(mid, m))
-                .collect();
-            (z - a, missing)
-        })
-        .collect();
+    // Each trial copies a real gap: its length and, frame by frame, which markers were
+    // missing there, the body's (two of three hand markers seen is not the whole hand
+    // hidden) and the others' (a hand hidden with its wrist is harder than one hidden alone:
+    // on the demo, with the body's markers only, the trials said 17 mm where the hand's
+    // occlusions of 2.6 s, the wrist hidden for half of them, erred 24-38 mm median).
+    let markers = rec.markers().min(model.marker_count);
+    // (length, first frame) of each real gap; the pattern at its frame `g` is read off `rec`.
+    let mut lens: Vec<(usize, usize)> = gaps.iter().map(|&(a, z)| (z - a, a)).collect();
     lens.sort();
+    let missing_at = |g: usize| -> Vec<MarkerIndex> {
+        (0..markers)
+            .map(MarkerIndex)
+            .filter(|&m| !rec.is_valid(g, m))
+            .collect()
+    };
     let mut errs: [Vec<f64>; 2] = Default::default();
     let mut done = 0;
     for i in 0..trials {
         if lens.is_empty() {
             break;
         }
-        let (len, pattern) = &lens[i * lens.len() / trials];
-        let len = *len;
+        let (len, from) = lens[i * lens.len() / trials];
         // A stretch of seen frames (ends included), spread over the recording.
         let start = (i * n / trials..n.saturating_sub(len + 1))
             .find(|&s| s > 0 && (s - 1..s + len + 1).all(seen));
@@ -417,10 +417,12 @@ pub fn try_estimators(
             .into_iter()
             .enumerate()
         {
-            let got = gap_poses(rec, model, &hidden, &models, b, (a, z), est, pattern);
+            let hide = |f: usize| missing_at(from + (f - a));
+            let got = gap_poses(rec, model, &hidden, &models, b, (a, z), est, &hide);
             for (f, p) in (a..z).zip(got) {
                 let Some((pose, _)) = p else { continue };
-                for (j, &m) in ms.iter().enumerate().filter(|(_, m)| pattern.contains(m)) {
+                let here = hide(f);
+                for (j, &m) in ms.iter().enumerate().filter(|(_, m)| here.contains(m)) {
                     let (Some(in_body), Some(truth)) = (
                         template.markers_in_body.get(j).copied().flatten(),
                         position(rec, f, m),
@@ -457,8 +459,16 @@ pub fn fill_body(
     let r: &Recording = rec;
     let mut estimates: HashMap<usize, (Isometry3<f64>, usize)> = HashMap::new();
     for gap in body_gaps(poses, b) {
-        for (f, p) in (gap.0..gap.1).zip(gap_poses(r, model, poses, models, b, gap, estimator, &[]))
-        {
+        for (f, p) in (gap.0..gap.1).zip(gap_poses(
+            r,
+            model,
+            poses,
+            models,
+            b,
+            gap,
+            estimator,
+            &|_| Vec::new(),
+        )) {
             if let Some(p) = p {
                 estimates.insert(f, p);
             }
@@ -617,6 +627,53 @@ mod tests {
     /// from the other bodies, close to the truth; frames where every body is hidden stay
     /// missing; a foot, which neither estimator recovers from an LED suit's other markers
     /// (one knee marker per leg), is left missing with a 50 mm limit and filled without one.
+    #[test]
+    fn the_trials_hide_what_the_real_gap_hid_beside_the_body() {
+        // The hand hidden for 2 s, once alone and once with the wrist and elbow markers that
+        // connect it: the trials copy each gap's pattern, so the second says the hand is
+        // harder to put back (the PCA loses its nearest predictors).
+        let model = MarkerModel::audiomaze32();
+        let truth = generate(&DemoConfig {
+            seconds: 30.0,
+            seed: 3,
+            ..Default::default()
+        })
+        .truth;
+        let rate = truth.rate_hz();
+        let hand = model
+            .rigid_bodies
+            .iter()
+            .position(|b| b.name == "Hand")
+            .unwrap();
+        let gap = ((10.0 * rate) as usize, (12.0 * rate) as usize);
+        let connecting: Vec<MarkerIndex> = [13, 14, 15]
+            .iter()
+            .map(|&k| MarkerIndex::from_one_based(k).unwrap())
+            .collect();
+        let trial = |with_arm: bool| {
+            let mut rec = truth.clone();
+            for f in gap.0..gap.1 {
+                for &m in &model.rigid_bodies[hand].markers {
+                    rec.set_missing(f, m);
+                }
+                if with_arm {
+                    for &m in &connecting {
+                        rec.set_missing(f, m);
+                    }
+                }
+            }
+            let poses = crate::engine::bodies::all_body_poses(&rec, &model);
+            let sums = body_sums(&rec, &model, &poses);
+            let gaps = body_gaps(&poses, hand);
+            try_estimators(&rec, &model, &poses, &sums, hand, &gaps, 5)
+        };
+        let (alone, with_arm) = (trial(false), trial(true));
+        let (Some(a), Some(w)) = (alone.pca_mm, with_arm.pca_mm) else {
+            panic!("both tried: {alone:?} {with_arm:?}");
+        };
+        assert!(w > 1.2 * a, "hand alone {a:.1} mm, with its arm {w:.1} mm");
+    }
+
     #[test]
     fn a_head_hidden_for_four_seconds_is_filled_from_the_rest_of_the_body() {
         let model = MarkerModel::audiomaze32();
