@@ -27,6 +27,17 @@ use serde::Serialize;
 use std::f64::consts::{PI, TAU};
 use std::path::{Path, PathBuf};
 
+/// The ground truth of the default demo of `seconds` from `seed`: the tests' recording.
+#[cfg(test)]
+pub(crate) fn truth(seconds: f64, seed: u64) -> Recording {
+    generate(&DemoConfig {
+        seconds,
+        seed,
+        ..Default::default()
+    })
+    .truth
+}
+
 /// What to synthesise.
 #[derive(Clone, Debug)]
 pub struct DemoConfig {

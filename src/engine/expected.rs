@@ -1435,12 +1435,7 @@ mod tests {
 
     #[test]
     fn the_pca_candidate_is_held_to_the_clamp_stages_bounds() {
-        let truth = generate(&DemoConfig {
-            seconds: 10.0,
-            seed: 4,
-            ..Default::default()
-        })
-        .truth;
+        let truth = crate::demo::truth(10.0, 4);
         let model = MarkerModel::audiomaze32();
         let (markers, elbow) = (truth.markers(), MarkerIndex(11));
         // The elbow hidden for 100 frames, a candidate 90 mm off its truth there (away from

@@ -618,27 +618,17 @@ impl BlockStage for BodyStage {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::demo::{DemoConfig, generate};
     use crate::engine::stage::Unattended;
     use crate::engine::stages::within;
     use crate::model::stats::median;
 
-    /// A whole body hidden for 4 s (longer than any gap the within stage bridges) is filled
-    /// from the other bodies, close to the truth; frames where every body is hidden stay
-    /// missing; a foot, which neither estimator recovers from an LED suit's other markers
-    /// (one knee marker per leg), is left missing with a 50 mm limit and filled without one.
     #[test]
     fn the_trials_hide_what_the_real_gap_hid_beside_the_body() {
         // The hand hidden for 2 s, once alone and once with the wrist and elbow markers that
         // connect it: the trials copy each gap's pattern, so the second says the hand is
         // harder to put back (the PCA loses its nearest predictors).
         let model = MarkerModel::audiomaze32();
-        let truth = generate(&DemoConfig {
-            seconds: 30.0,
-            seed: 3,
-            ..Default::default()
-        })
-        .truth;
+        let truth = crate::demo::truth(30.0, 3);
         let rate = truth.rate_hz();
         let hand = model
             .rigid_bodies
@@ -674,15 +664,14 @@ mod tests {
         assert!(w > 1.2 * a, "hand alone {a:.1} mm, with its arm {w:.1} mm");
     }
 
+    /// A whole body hidden for 4 s (longer than any gap the within stage bridges) is filled
+    /// from the other bodies, close to the truth; frames where every body is hidden stay
+    /// missing; a foot, which neither estimator recovers from an LED suit's other markers
+    /// (one knee marker per leg), is left missing with a 50 mm limit and filled without one.
     #[test]
     fn a_head_hidden_for_four_seconds_is_filled_from_the_rest_of_the_body() {
         let model = MarkerModel::audiomaze32();
-        let truth = generate(&DemoConfig {
-            seconds: 30.0,
-            seed: 3,
-            ..Default::default()
-        })
-        .truth;
+        let truth = crate::demo::truth(30.0, 3);
         let rate = truth.rate_hz();
         let foot = model
             .rigid_bodies

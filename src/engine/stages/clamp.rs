@@ -255,7 +255,6 @@ impl BlockStage for Clamp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::demo::{DemoConfig, generate};
     use crate::model::{FillMethod, MarkerModel, Provenance};
 
     fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
@@ -264,12 +263,7 @@ mod tests {
 
     #[test]
     fn a_fill_off_its_segment_comes_back_and_none_moves_away_from_the_truth() {
-        let truth = generate(&DemoConfig {
-            seconds: 20.0,
-            seed: 3,
-            ..Default::default()
-        })
-        .truth;
+        let truth = crate::demo::truth(20.0, 3);
         let p = ClampParams::default();
         let bounds = stable_bounds(&truth, 32, &p);
         // The left elbow (12, non-rigid) is bounded by its hand, not by every marker.
@@ -323,12 +317,7 @@ mod tests {
 
     #[test]
     fn balls_without_a_common_point_leave_the_fill_and_the_stage_can_be_off() {
-        let truth = generate(&DemoConfig {
-            seconds: 10.0,
-            seed: 3,
-            ..Default::default()
-        })
-        .truth;
+        let truth = crate::demo::truth(10.0, 3);
         let p = ClampParams::default();
         let bounds = stable_bounds(&truth, 32, &p);
         let m = MarkerIndex(0); // a head marker: its head partners bound it
