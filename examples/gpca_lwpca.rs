@@ -28,7 +28,7 @@ fn main() -> Result<()> {
         Some(s) => s.parse().context("WINDOW_S must be a number of seconds")?,
         None => 60.0,
     };
-    let truth = mocapfix::io::load(std::path::Path::new(&path), &Default::default())?;
+    let (truth, bodies) = open_with_bodies(&path)?;
     let (t, m) = (truth.frames(), truth.markers());
     if t <= 370 || m < 12 {
         bail!("{path}: needs more than 370 frames and at least 12 markers");
@@ -63,6 +63,7 @@ fn main() -> Result<()> {
                 window_s,
                 min_gap_s: 0.1,
                 markers: m,
+                bodies: &bodies,
             };
             let c = candidates(&obs, &opts);
             let (mut sum, mut n) = (0.0, 0usize);
@@ -97,8 +98,22 @@ fn main() -> Result<()> {
 
 /// Fill the samples `mask` lacks and `truth` has, print the score as one JSON line.
 fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
-    let truth = mocapfix::io::load(std::path::Path::new(truth_path), &Default::default())?;
-    let mask = mocapfix::io::load(std::path::Path::new(mask_path), &Default::default())?;
+    let (truth, bodies) = open_with_bodies(truth_path)?;
+    // Bound to the recording's model, so the mask's markers are in the same order.
+    let model = mocapfix::workflow::open::open(
+        std::path::Path::new(truth_path),
+        &Default::default(),
+        None,
+    )?
+    .model()
+    .ok()
+    .cloned();
+    let mask = mocapfix::workflow::open::open(
+        std::path::Path::new(mask_path),
+        &Default::default(),
+        model.as_ref(),
+    )?
+    .recording;
     let (t, m) = (truth.frames(), truth.markers());
     if mask.frames() != t || mask.markers() != m {
         bail!(
@@ -111,6 +126,7 @@ fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
         window_s: 60.0,
         min_gap_s: 0.1,
         markers: m,
+        bodies: &bodies,
     };
     let c = candidates(&mask, &opts);
     let (mut sum, mut n, mut hidden, mut filled) = (0.0, 0usize, 0usize, 0usize);
@@ -141,4 +157,22 @@ fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
     };
     println!("{{\"mae_per_coordinate_mm\": {mae}, \"filled\": {filled}, \"hidden\": {hidden}}}");
     Ok(())
+}
+
+/// The recording at `path` (bound to the model its labels match, if any) and that model's
+/// rigid bodies (0-based markers; none without a model).
+fn open_with_bodies(path: &str) -> Result<(mocapfix::model::Recording, Vec<Vec<usize>>)> {
+    let block =
+        mocapfix::workflow::open::open(std::path::Path::new(path), &Default::default(), None)?;
+    let bodies = block.model().map_or_else(
+        |_| Vec::new(),
+        |model| {
+            model
+                .rigid_bodies
+                .iter()
+                .map(|b| b.markers.iter().map(|k| k.0).collect())
+                .collect()
+        },
+    );
+    Ok((block.recording, bodies))
 }

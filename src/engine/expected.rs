@@ -620,10 +620,16 @@ pub fn estimate(
     let offers_pca = plan
         .iter()
         .any(|st| st.writes.contains(&FillMethod::GlobalPca));
+    let bodies: Vec<Vec<usize>> = model
+        .rigid_bodies
+        .iter()
+        .map(|b| b.markers.iter().map(|k| k.0).collect())
+        .collect();
     let gpca = (params.pca_candidate && offers_pca).then_some(GpcaOptions {
         window_s: params.pca_window_s,
         min_gap_s: CLASS_LIMITS_S[0],
         markers: model.marker_count,
+        bodies: &bodies,
     });
     // Held to the clamp stage's bounds where the plan clamps its fills: the candidate is
     // compared and written as the stage would leave it.

@@ -24,13 +24,17 @@ use nalgebra::{DMatrix, DVector, Point3};
 
 /// How the estimator is set up.
 #[derive(Clone, Copy, Debug)]
-pub struct GpcaOptions {
+pub struct GpcaOptions<'a> {
     /// Frames this far before and after a gap train its model, s.
     pub window_s: f64,
     /// Gaps shorter than this are left to the stages (a spline is as good there), s.
     pub min_gap_s: f64,
     /// Markers the model may use: the first `markers` of the recording (the model's).
     pub markers: usize,
+    /// The rigid bodies' markers (0-based): a gap's coordinates are taken in the frame of
+    /// the body nearest the hidden marker that has at least three predictors (see
+    /// [`Anchor`]); empty: relative to the predictors' centroid only.
+    pub bodies: &'a [Vec<usize>],
 }
 
 /// The most training frames used per gap (spread evenly over the window).
@@ -75,7 +79,7 @@ impl Candidates {
 }
 
 /// Candidate values for every sample of `rec` that has none.
-pub fn candidates(rec: &Recording, opts: &GpcaOptions) -> Candidates {
+pub fn candidates(rec: &Recording, opts: &GpcaOptions<'_>) -> Candidates {
     use rayon::prelude::*;
     let (frames, markers) = (rec.frames(), rec.markers());
     let n = opts.markers.min(markers);
@@ -127,7 +131,7 @@ fn fill_gap(
     rec: &Recording,
     m: usize,
     gap: (usize, usize),
-    opts: &GpcaOptions,
+    opts: &GpcaOptions<'_>,
 ) -> Option<(Vec<[f32; 3]>, f64)> {
     let (a, b) = gap;
     let n = opts.markers.min(rec.markers());
@@ -216,6 +220,7 @@ const PARTIAL_SMOOTH_HZ: f64 = 10.0;
 /// A gap's model for one set of predictors: how to build its rows and what it predicts.
 struct Learned {
     predictors: Vec<usize>,
+    anchor: Option<Anchor>,
     model: Model,
     with: Prediction,
     held_out_mm: f64,
@@ -229,7 +234,7 @@ impl Learned {
         m: usize,
         gap: (usize, usize),
         predictors: &[usize],
-        opts: &GpcaOptions,
+        opts: &GpcaOptions<'_>,
     ) -> Option<Learned> {
         let (a, b) = gap;
         let seen = |f: usize, k: usize| rec.is_valid(f, MarkerIndex(k));
@@ -246,7 +251,6 @@ impl Learned {
         let step = usable.len().div_ceil(MAX_TRAIN);
         let train: Vec<usize> = usable.iter().step_by(step).copied().collect();
         let p = |f: usize, k: usize| position_of(rec, f, k);
-        let row = |f: usize| row_of(rec, predictors, m, f, true);
         let cols = 3 * predictors.len() + 3;
         // Weights: a predictor's by its median distance to m over the training frames.
         let dist: Vec<f64> = predictors
@@ -294,44 +298,64 @@ impl Learned {
         // smaller set too made the fills worse: CMU's rigid median 4.07 -> 4.52 mm).
         // (A tenth clamped to 30..120 is never more than the fifth clamped to 30..300 above.)
         let nearest = nearest_n((train.len() / 10).clamp(MIN_TRAIN / 2, 120));
-        let rows: Vec<Vec<f64>> = train.iter().map(|&f| row(f)).collect();
-        // The rows whose frames `mask` marks (`keep`) or does not.
-        let pick = |mask: &[bool], keep: bool| -> Vec<&Vec<f64>> {
-            rows.iter()
-                .zip(mask)
-                .filter(|(_, h)| **h == keep)
-                .map(|(r, _)| r)
-                .collect()
-        };
-        let (fit_rows, held_rows) = (pick(&near, false), pick(&near, true));
-        let nearest_rows = pick(&nearest, true);
-        let probe = Model::fit(&fit_rows, &weight, known)?;
-        let error_sum = |with: &Prediction, rows: &[&Vec<f64>]| -> f64 {
-            rows.iter()
-                .map(|r| {
-                    let q = with.predict(&probe, r);
-                    (0..3)
-                        .map(|i| (q[i] - r[known + i]).powi(2))
-                        .sum::<f64>()
-                        .sqrt()
+        // The model's frame: the predictors' centroid, or a body's frame (see [`Anchor`]),
+        // whichever predicts m best on the held-out frames nearest the gap.
+        let probe_in = |anchor: Option<Anchor>| {
+            let rows: Vec<Vec<f64>> = train
+                .iter()
+                .map(|&f| row_of(rec, predictors, anchor.as_ref(), m, f, true))
+                .collect();
+            // The rows whose frames `mask` marks (`keep`) or does not.
+            let pick = |mask: &[bool], keep: bool| -> Vec<&Vec<f64>> {
+                rows.iter()
+                    .zip(mask)
+                    .filter(|(_, h)| **h == keep)
+                    .map(|(r, _)| r)
+                    .collect()
+            };
+            let (fit_rows, held_rows) = (pick(&near, false), pick(&near, true));
+            let nearest_rows = pick(&nearest, true);
+            let (fit_sums, held_sums) = (Sums::of(&fit_rows, cols), Sums::of(&held_rows, cols));
+            let probe = Model::fit(&fit_sums, &weight, known)?;
+            let error_sum = |with: &Prediction, rows: &[&Vec<f64>]| -> f64 {
+                rows.iter()
+                    .map(|r| {
+                        let q = with.predict(&probe, r);
+                        (0..3)
+                            .map(|i| (q[i] - r[known + i]).powi(2))
+                            .sum::<f64>()
+                            .sqrt()
+                    })
+                    .sum()
+            };
+            let (best, held_sum) = probe
+                .counts()
+                .into_iter()
+                .filter_map(|n| {
+                    let e = error_sum(&probe.with(n)?, &held_rows);
+                    e.is_finite().then_some((n, e))
                 })
-                .sum()
+                .min_by(|x, y| x.1.total_cmp(&y.1))?;
+            let held_out_mm =
+                error_sum(&probe.with(best)?, &nearest_rows) / nearest_rows.len().max(1) as f64;
+            Some((
+                held_sum,
+                anchor,
+                fit_sums.plus(&held_sums),
+                best,
+                held_out_mm,
+            ))
         };
-        let (best, _) = probe
-            .counts()
-            .into_iter()
-            .filter_map(|n| {
-                let e = error_sum(&probe.with(n)?, &held_rows);
-                e.is_finite().then_some((n, e))
-            })
-            .min_by(|x, y| x.1.total_cmp(&y.1))?;
-        let held_out_mm =
-            error_sum(&probe.with(best)?, &nearest_rows) / nearest_rows.len().max(1) as f64;
-        let all_rows: Vec<&Vec<f64>> = rows.iter().collect();
-        let model = Model::fit(&all_rows, &weight, known)?;
+        let (_, anchor, all_sums, best, held_out_mm) =
+            Anchor::options(rec, m, predictors, opts.bodies, &train, gap)
+                .into_iter()
+                .filter_map(probe_in)
+                .min_by(|x, y| x.0.total_cmp(&y.0))?;
+        let model = Model::fit(&all_sums, &weight, known)?;
         let with = model.with(best)?;
         Some(Learned {
             predictors: predictors.to_vec(),
+            anchor,
             model,
             with,
             held_out_mm,
@@ -340,11 +364,13 @@ impl Learned {
 
     /// The model's m at frame `f` (every predictor seen there).
     fn predict_at(&self, rec: &Recording, f: usize) -> [f64; 3] {
-        let q = self
-            .with
-            .predict(&self.model, &row_of(rec, &self.predictors, 0, f, false));
-        let c = centroid_of(rec, &self.predictors, f);
-        std::array::from_fn(|i| q[i] + c[i])
+        let anchor = self.anchor.as_ref();
+        let q = self.with.predict(
+            &self.model,
+            &row_of(rec, &self.predictors, anchor, 0, f, false),
+        );
+        let q = world_from_local(rec, &self.predictors, anchor, f) * Point3::new(q[0], q[1], q[2]);
+        [q.x, q.y, q.z]
     }
 
     /// The fill of `gap` (every predictor seen throughout it), with the model's offset from
@@ -408,26 +434,177 @@ fn centroid_of(rec: &Recording, predictors: &[usize], f: usize) -> [f64; 3] {
     c.map(|v| v / predictors.len() as f64)
 }
 
-/// A model row at frame `f`: the predictors' coordinates, then (with the target) m's, all
-/// relative to the predictors' centroid.
+/// The frame a gap's model works in: that of a rigid body whose markers are among the
+/// predictors. In world coordinates relative to the centroid, a subject who turns makes the
+/// whole configuration rotate, which a linear model can only approximate; in the body's frame
+/// only the posture is left. On CMU 135_02 (every marker a skin marker), a ridge regression of
+/// one marker on all the others, trained on frames more than 5 s away, erred (median / p90
+/// mm) 9.0 / 21.0 -> 5.0 / 13.4 for the pelvis marker RFWT in the pelvis' frame, 12.0 / 26.7
+/// -> 7.0 / 17.0 for LMT5 in the left foot's, 9.3 / 20.5 -> 6.1 / 10.4 for the knee RKNE in
+/// the pelvis' and 12.2 / 19.7 -> 8.2 / 17.6 for the elbow LELB in the torso's.
+struct Anchor {
+    /// The body's markers among the predictors.
+    markers: Vec<usize>,
+    /// Their positions at the training frame nearest the gap: the frame's definition.
+    template: Vec<Point3<f64>>,
+}
+
+/// A body needs this much spread off the line through its seen markers to define a frame, mm
+/// (see [`super::rigid::spread_mm`]).
+const MIN_ANCHOR_SPREAD_MM: f64 = 10.0;
+
+impl Anchor {
+    /// The frames worth trying for marker `m`'s model: the predictors' centroid (None), the
+    /// frame of m's own body where at least three of its other markers are predictors, and
+    /// that of the other body with three predictors whose centroid is nearest m over the
+    /// training frames. A body frame suits what moves with the body (a skin marker of a
+    /// pelvis in the pelvis' frame), not what hangs from it (the forearm in the hand's frame
+    /// erred more than the centroid's on CMU 135_02), so the gap's held-out frames choose.
+    fn options(
+        rec: &Recording,
+        m: usize,
+        predictors: &[usize],
+        bodies: &[Vec<usize>],
+        train: &[usize],
+        gap: (usize, usize),
+    ) -> Vec<Option<Anchor>> {
+        let (a, b) = gap;
+        let mut out = vec![None];
+        let Some(&reference) = train
+            .iter()
+            .min_by_key(|&&f| if f < a { a - f } else { f + 1 - b })
+        else {
+            return out;
+        };
+        let point = |f: usize, k: usize| {
+            let q = position_of(rec, f, k);
+            Point3::new(q[0], q[1], q[2])
+        };
+        let anchor_of = |body: &Vec<usize>| {
+            let markers: Vec<usize> = body
+                .iter()
+                .copied()
+                .filter(|k| predictors.contains(k))
+                .collect();
+            let template: Vec<Point3<f64>> = markers.iter().map(|&k| point(reference, k)).collect();
+            (markers.len() >= 3 && super::rigid::spread_mm(&template) >= MIN_ANCHOR_SPREAD_MM)
+                .then_some(Anchor { markers, template })
+        };
+        let distance = |anchor: &Anchor| {
+            let mut d: Vec<f64> = train
+                .iter()
+                .step_by(train.len().div_ceil(100).max(1))
+                .map(|&f| {
+                    let c = anchor
+                        .markers
+                        .iter()
+                        .fold(nalgebra::Vector3::zeros(), |s, &k| s + point(f, k).coords)
+                        / anchor.markers.len() as f64;
+                    (point(f, m).coords - c).norm()
+                })
+                .collect();
+            d.sort_by(f64::total_cmp);
+            d[d.len() / 2]
+        };
+        if let Some(own) = bodies.iter().find(|body| body.contains(&m)) {
+            out.extend(anchor_of(own).map(Some));
+        }
+        let nearest = bodies
+            .iter()
+            .filter(|body| !body.contains(&m))
+            .filter_map(anchor_of)
+            .map(|anchor| (distance(&anchor), anchor))
+            .min_by(|x, y| x.0.total_cmp(&y.0));
+        out.extend(nearest.map(|(_, anchor)| Some(anchor)));
+        out
+    }
+}
+
+/// The transform from the model's coordinates to the world at frame `f`: the anchor body's
+/// rigid fit onto its template, or else a shift to the predictors' centroid.
+fn world_from_local(
+    rec: &Recording,
+    predictors: &[usize],
+    anchor: Option<&Anchor>,
+    f: usize,
+) -> nalgebra::Isometry3<f64> {
+    let shift = || {
+        let c = centroid_of(rec, predictors, f);
+        nalgebra::Isometry3::translation(c[0], c[1], c[2])
+    };
+    let Some(anchor) = anchor else {
+        return shift();
+    };
+    let world: Vec<Point3<f64>> = anchor
+        .markers
+        .iter()
+        .map(|&k| {
+            let q = position_of(rec, f, k);
+            Point3::new(q[0], q[1], q[2])
+        })
+        .collect();
+    super::rigid::fit_rigid(&anchor.template, &world).map_or_else(shift, |fit| fit.world_from_body)
+}
+
+/// A model row at frame `f`: the predictors' coordinates, then (with the target) m's, all in
+/// the model's frame ([`world_from_local`]).
 fn row_of(
     rec: &Recording,
     predictors: &[usize],
+    anchor: Option<&Anchor>,
     m: usize,
     f: usize,
     with_target: bool,
 ) -> Vec<f64> {
-    let c = centroid_of(rec, predictors, f);
+    let to_local = world_from_local(rec, predictors, anchor, f).inverse();
+    let local = |k: usize| {
+        let q = position_of(rec, f, k);
+        to_local * Point3::new(q[0], q[1], q[2])
+    };
     let mut r = Vec::with_capacity(3 * predictors.len() + 3);
     for &k in predictors {
-        let q = position_of(rec, f, k);
-        r.extend((0..3).map(|i| q[i] - c[i]));
+        let q = local(k);
+        r.extend([q.x, q.y, q.z]);
     }
     if with_target {
-        let q = position_of(rec, f, m);
-        r.extend((0..3).map(|i| q[i] - c[i]));
+        let q = local(m);
+        r.extend([q.x, q.y, q.z]);
     }
     r
+}
+
+/// The sums a model is fitted from: a set of rows' count, column sums and scatter (the sum
+/// of each row's outer product with itself). Sums of disjoint row sets add, so a model fitted
+/// without some rows and one fitted with all of them come from one pass over the rows.
+#[derive(Clone)]
+struct Sums {
+    n: usize,
+    sum: DVector<f64>,
+    scatter: DMatrix<f64>,
+}
+
+impl Sums {
+    fn of(rows: &[&Vec<f64>], cols: usize) -> Sums {
+        // One row per column (column-major storage: each row is copied whole).
+        let xt = DMatrix::from_iterator(
+            cols,
+            rows.len(),
+            rows.iter().flat_map(|r| r.iter().copied()),
+        );
+        Sums {
+            n: rows.len(),
+            sum: DVector::from_fn(cols, |j, _| xt.row(j).sum()),
+            scatter: &xt * xt.transpose(),
+        }
+    }
+
+    fn plus(&self, other: &Sums) -> Sums {
+        Sums {
+            n: self.n + other.n,
+            sum: &self.sum + &other.sum,
+            scatter: &self.scatter + &other.scatter,
+        }
+    }
 }
 
 /// A principal-component model of standardised, weighted rows (the predictors' `known`
@@ -443,25 +620,21 @@ struct Model {
 }
 
 impl Model {
-    fn fit(rows: &[&Vec<f64>], weight: &[f64], known: usize) -> Option<Model> {
+    fn fit(sums: &Sums, weight: &[f64], known: usize) -> Option<Model> {
         let cols = weight.len();
-        let nt = rows.len() as f64;
-        if rows.len() < MIN_TRAIN / 2 {
+        if sums.n < MIN_TRAIN / 2 {
             return None;
         }
-        let mean: Vec<f64> = (0..cols)
-            .map(|j| rows.iter().map(|r| r[j]).sum::<f64>() / nt)
-            .collect();
+        let nt = sums.n as f64;
+        let mean: Vec<f64> = (0..cols).map(|j| sums.sum[j] / nt).collect();
+        // The covariance of the raw columns, then of the standardised, weighted ones.
+        let cov = |i: usize, j: usize| sums.scatter[(i, j)] / nt - mean[i] * mean[j];
         let sd: Vec<f64> = (0..cols)
-            .map(|j| {
-                let v = rows.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / nt;
-                v.sqrt().max(1.0)
-            })
+            .map(|j| cov(j, j).max(0.0).sqrt().max(1.0))
             .collect();
-        let zt = DMatrix::from_fn(rows.len(), cols, |i, j| {
-            (rows[i][j] - mean[j]) / sd[j] * weight[j]
-        });
-        let eig = (zt.tr_mul(&zt) / nt).symmetric_eigen();
+        let scale: Vec<f64> = (0..cols).map(|j| weight[j] / sd[j]).collect();
+        let z = DMatrix::from_fn(cols, cols, |i, j| cov(i, j) * scale[i] * scale[j]);
+        let eig = z.symmetric_eigen();
         let mut order: Vec<usize> = (0..cols).collect();
         order.sort_by(|&i, &j| eig.eigenvalues[j].total_cmp(&eig.eigenvalues[i]));
         let values: Vec<f64> = order.iter().map(|&i| eig.eigenvalues[i].max(0.0)).collect();
@@ -501,31 +674,36 @@ impl Model {
         out
     }
 
-    /// The prediction with `n` components: the least-squares scores from the predictors.
+    /// The prediction with `n` components: the least-squares scores from the predictors,
+    /// folded into one linear map from the predictors' standardised, weighted coordinates
+    /// to the target's.
     fn with(&self, n: usize) -> Option<Prediction> {
         let v = self.vectors.columns(0, n);
         let vk = v.rows(0, self.known);
         let gram = vk.tr_mul(&vk) + DMatrix::identity(n, n) * 1e-6;
+        let scores_from_known = gram.cholesky()?.solve(&vk.transpose());
         Some(Prediction {
-            n,
-            solve: gram.cholesky()?,
+            map: v.rows(self.known, 3) * scores_from_known,
         })
     }
 }
 
 struct Prediction {
-    n: usize,
-    solve: nalgebra::Cholesky<f64, nalgebra::Dyn>,
+    /// 3 x known: the target's standardised, weighted coordinates from the predictors'.
+    map: DMatrix<f64>,
 }
 
 impl Prediction {
-    /// The target's coordinates (relative to the centroid) from a row's predictors.
+    /// The target's coordinates (in the model's frame) from a row's predictors.
     fn predict(&self, m: &Model, row: &[f64]) -> [f64; 3] {
         let k = m.known;
-        let v = m.vectors.columns(0, self.n);
-        let zk = DVector::from_fn(k, |j, _| (row[j] - m.mean[j]) / m.sd[j] * m.weight[j]);
-        let scores = self.solve.solve(&v.rows(0, k).tr_mul(&zk));
-        let zm = v.rows(k, 3) * scores;
+        let mut zm = [0.0; 3];
+        for (j, x) in row[..k].iter().enumerate() {
+            let z = (x - m.mean[j]) / m.sd[j] * m.weight[j];
+            for (i, out) in zm.iter_mut().enumerate() {
+                *out += self.map[(i, j)] * z;
+            }
+        }
         std::array::from_fn(|i| {
             let j = k + i;
             zm[i] / m.weight[j] * m.sd[j] + m.mean[j]
@@ -555,10 +733,13 @@ mod tests {
         truth: &Recording,
         m: MarkerIndex,
         frames: std::ops::Range<usize>,
+        markers: usize,
     ) -> Vec<f64> {
         let mut e: Vec<f64> = frames
             .map(|f| {
-                let (p, _) = c.at(f, m.0, 32).expect("a value in every frame of the gap");
+                let (p, _) = c
+                    .at(f, m.0, markers)
+                    .expect("a value in every frame of the gap");
                 let t = truth.position_mm(f, m).unwrap();
                 (0..3)
                     .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
@@ -592,9 +773,10 @@ mod tests {
             window_s: 10.0,
             min_gap_s: 0.1,
             markers: 32,
+            bodies: &[],
         };
         let c = candidates(&obs, &opts);
-        let e = sorted_errors_mm(&c, truth, m, a..b);
+        let e = sorted_errors_mm(&c, truth, m, a..b, 32);
         // (5.2 mm median, 8.5 mm p90 here.)
         assert!(e[e.len() / 2] < 10.0, "median {} mm", e[e.len() / 2]);
         // Blended onto the measurement at the gap's ends.
@@ -625,9 +807,10 @@ mod tests {
             window_s: 10.0,
             min_gap_s: 0.1,
             markers: 32,
+            bodies: &[],
         };
         let c = candidates(&obs, &opts);
-        let e = sorted_errors_mm(&c, truth, m, a..b);
+        let e = sorted_errors_mm(&c, truth, m, a..b, 32);
         assert!(e[e.len() / 2] < 20.0, "median {} mm", e[e.len() / 2]);
         // The model's offset at the gap's ends is blended in: the fill meets the measurement
         // there (0.1 mm here; the model alone is 2.0-2.6 mm off at these frames).
@@ -648,5 +831,96 @@ mod tests {
         // Every offered value has its gap's held-out error, a few mm here.
         let (_, held) = c.at(a, m.0, 32).unwrap();
         assert!(held > 0.0 && held < 20.0, "held-out {held} mm");
+    }
+
+    /// A subject of eight markers who walks in a circle, turning once every 12 s and
+    /// rocking forward and back: a body of four (0..4; marker 3 off the plane of the other
+    /// three, a skin marker that slides with the first swinging one) and four that swing
+    /// below it.
+    fn turning_subject() -> Recording {
+        use nalgebra::{Rotation3, Vector3};
+        let (rate_hz, frames) = (120.0, 4800);
+        let tau = std::f64::consts::TAU;
+        let mut positions = Vec::with_capacity(frames * 8);
+        for f in 0..frames {
+            let t = f as f64 / rate_hz;
+            let heading = tau * t / 12.0;
+            let world_from_body = Rotation3::from_axis_angle(&Vector3::z_axis(), heading)
+                * Rotation3::from_axis_angle(&Vector3::y_axis(), 0.2 * (tau * t / 5.0).sin());
+            let centre = Vector3::new(1000.0 * heading.cos(), 1000.0 * heading.sin(), 900.0);
+            let swing = |k: f64| {
+                Vector3::new(
+                    200.0 + 50.0 * (tau * 0.7 * t + k).sin(),
+                    if k < 2.0 { 150.0 } else { -150.0 },
+                    -300.0 + 30.0 * (tau * 0.7 * t + k).cos(),
+                )
+            };
+            let body = [
+                Vector3::new(0.0, 0.0, 0.0),
+                Vector3::new(100.0, 0.0, 0.0),
+                Vector3::new(0.0, 80.0, 0.0),
+                // A skin marker: it slides with the first swinging marker.
+                Vector3::new(30.0, 30.0, 60.0)
+                    + 0.3 * (swing(0.0) - Vector3::new(200.0, 150.0, -300.0)),
+                swing(0.0),
+                swing(1.0),
+                swing(2.5),
+                swing(4.0),
+            ];
+            for p in body {
+                let q = centre + world_from_body * p;
+                positions.push([q.x as f32, q.y as f32, q.z as f32]);
+            }
+        }
+        let labels = (1..=8).map(|k| format!("M{k}")).collect();
+        Recording::from_positions_mm(
+            rate_hz,
+            labels,
+            positions,
+            crate::model::SourceInfo::new("test", crate::model::LengthUnit::Millimetres),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_body_marker_is_predicted_in_its_bodys_frame_where_that_predicts_best() {
+        let truth = &turning_subject();
+        // The body's off-plane marker hidden for 2 s while the subject turns.
+        let m = MarkerIndex(3);
+        let mut obs = truth.clone();
+        let (a, b) = (2400, 2640);
+        for f in a..b {
+            obs.set_missing(f, m);
+        }
+        let errors = |bodies: &[Vec<usize>]| {
+            let opts = GpcaOptions {
+                window_s: 10.0,
+                min_gap_s: 0.1,
+                markers: 8,
+                bodies,
+            };
+            let c = candidates(&obs, &opts);
+            let e = sorted_errors_mm(&c, truth, m, a..b, 8);
+            (e[e.len() / 2], e[e.len() * 9 / 10])
+        };
+        let (with_p50, with_p90) = errors(&[vec![0, 1, 2, 3]]);
+        let (without_p50, without_p90) = errors(&[]);
+        // In the body's frame the skin marker is a linear function of the others; in the
+        // world's it is not (0.00 / 0.00 mm against 0.38 / 0.65 mm here).
+        assert!(
+            with_p90 < 0.05,
+            "in the body's frame {with_p50} / {with_p90} mm"
+        );
+        assert!(
+            without_p50 > 0.2,
+            "relative to the centroid {without_p50} / {without_p90} mm"
+        );
+        // A body that moves apart from the marker (here the swinging markers taken as a
+        // "body") is tried and not taken where the centroid predicts better.
+        let (odd_p50, _) = errors(&[vec![4, 5, 6, 7]]);
+        assert!(
+            odd_p50 <= without_p50 * 1.01,
+            "{odd_p50} against {without_p50} mm"
+        );
     }
 }
