@@ -64,6 +64,7 @@ fn main() -> Result<()> {
                 min_gap_s: 0.1,
                 markers: m,
                 bodies: &bodies,
+                local_frames: true,
             };
             let c = candidates(&obs, &opts);
             let (mut sum, mut n) = (0.0, 0usize);
@@ -127,6 +128,7 @@ fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
         min_gap_s: 0.1,
         markers: m,
         bodies: &bodies,
+        local_frames: true,
     };
     let c = candidates(&mask, &opts);
     let (mut sum, mut n, mut hidden, mut filled) = (0.0, 0usize, 0usize, 0usize);

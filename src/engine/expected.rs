@@ -630,6 +630,7 @@ pub fn estimate(
         min_gap_s: CLASS_LIMITS_S[0],
         markers: model.marker_count,
         bodies: &bodies,
+        local_frames: true,
     });
     // Held to the clamp stage's bounds where the plan clamps its fills: the candidate is
     // compared and written as the stage would leave it.

@@ -33,8 +33,12 @@ pub struct GpcaOptions<'a> {
     pub markers: usize,
     /// The rigid bodies' markers (0-based): a gap's coordinates are taken in the frame of
     /// the body nearest the hidden marker that has at least three predictors (see
-    /// [`Anchor`]); empty: relative to the predictors' centroid only.
+    /// [`Anchor`]).
     pub bodies: &'a [Vec<usize>],
+    /// Whether a gap's model may work in a local frame (a body's, or that of the predictors
+    /// nearest the hidden marker, whichever predicts best beside the gap), or only relative
+    /// to the predictors' centroid (the estimator as it was; for comparisons).
+    pub local_frames: bool,
 }
 
 /// The most training frames used per gap (spread evenly over the window).
@@ -251,7 +255,6 @@ impl Learned {
         let step = usable.len().div_ceil(MAX_TRAIN);
         let train: Vec<usize> = usable.iter().step_by(step).copied().collect();
         let p = |f: usize, k: usize| position_of(rec, f, k);
-        let cols = 3 * predictors.len() + 3;
         // Weights: a predictor's by its median distance to m over the training frames.
         let dist: Vec<f64> = predictors
             .iter()
@@ -268,6 +271,7 @@ impl Learned {
                 d[d.len() / 2]
             })
             .collect();
+        let cols = 3 * predictors.len() + 3;
         let weight: Vec<f64> = (0..cols)
             .map(|j| match j / 3 {
                 i if i < predictors.len() => (-(dist[i] / DISTANCE_SCALE_MM).powi(2) / 2.0).exp(),
@@ -347,7 +351,7 @@ impl Learned {
             ))
         };
         let (_, anchor, all_sums, best, held_out_mm) =
-            Anchor::options(rec, m, predictors, opts.bodies, &train, gap)
+            Anchor::options(rec, m, predictors, &dist, opts, &train, gap)
                 .into_iter()
                 .filter_map(probe_in)
                 .min_by(|x, y| x.0.total_cmp(&y.0))?;
@@ -435,19 +439,24 @@ fn centroid_of(rec: &Recording, predictors: &[usize], f: usize) -> [f64; 3] {
 }
 
 /// The frame a gap's model works in: that of a rigid body whose markers are among the
-/// predictors. In world coordinates relative to the centroid, a subject who turns makes the
+/// predictors, or of the few predictors nearest the hidden marker. In world coordinates relative to the centroid, a subject who turns makes the
 /// whole configuration rotate, which a linear model can only approximate; in the body's frame
 /// only the posture is left. On CMU 135_02 (every marker a skin marker), a ridge regression of
 /// one marker on all the others, trained on frames more than 5 s away, erred (median / p90
 /// mm) 9.0 / 21.0 -> 5.0 / 13.4 for the pelvis marker RFWT in the pelvis' frame, 12.0 / 26.7
 /// -> 7.0 / 17.0 for LMT5 in the left foot's, 9.3 / 20.5 -> 6.1 / 10.4 for the knee RKNE in
-/// the pelvis' and 12.2 / 19.7 -> 8.2 / 17.6 for the elbow LELB in the torso's.
+/// the pelvis' and 12.2 / 19.7 -> 8.2 / 17.6 for the elbow LELB in the torso's; in the frame
+/// of the three markers nearest it, the forearm LFRM 20.5 / 38.8 -> 5.8 / 15.7, the shin RSHN
+/// 8.4 / 12.5 -> 4.2 / 7.0, the wrist RWRA 54.8 / 113.9 -> 18.8 / 38.8.
 struct Anchor {
-    /// The body's markers among the predictors.
+    /// The markers that define the frame (all of them predictors).
     markers: Vec<usize>,
     /// Their positions at the training frame nearest the gap: the frame's definition.
     template: Vec<Point3<f64>>,
 }
+
+/// Besides bodies, the frames of this many predictors nearest the hidden marker are tried.
+const NEAREST_ANCHORS: [usize; 2] = [3, 4];
 
 /// A body needs this much spread off the line through its seen markers to define a frame, mm
 /// (see [`super::rigid::spread_mm`]).
@@ -455,21 +464,28 @@ const MIN_ANCHOR_SPREAD_MM: f64 = 10.0;
 
 impl Anchor {
     /// The frames worth trying for marker `m`'s model: the predictors' centroid (None), the
-    /// frame of m's own body where at least three of its other markers are predictors, and
-    /// that of the other body with three predictors whose centroid is nearest m over the
-    /// training frames. A body frame suits what moves with the body (a skin marker of a
-    /// pelvis in the pelvis' frame), not what hangs from it (the forearm in the hand's frame
-    /// erred more than the centroid's on CMU 135_02), so the gap's held-out frames choose.
+    /// frame of m's own body where at least three of its other markers are predictors, that
+    /// of the other body with three predictors whose centroid is nearest m over the training
+    /// frames, and those of the three and the four predictors nearest m (`dist`: each
+    /// predictor's median distance to m), each set once. A frame suits what moves with it (a
+    /// skin marker of a pelvis in the pelvis' frame, a forearm in that of the elbow and wrist
+    /// markers), not what hangs from it (the forearm in the hand's frame erred more than the
+    /// centroid's on CMU 135_02), so the gap's held-out frames choose.
     fn options(
         rec: &Recording,
         m: usize,
         predictors: &[usize],
-        bodies: &[Vec<usize>],
+        dist: &[f64],
+        opts: &GpcaOptions<'_>,
         train: &[usize],
         gap: (usize, usize),
     ) -> Vec<Option<Anchor>> {
         let (a, b) = gap;
+        let bodies = opts.bodies;
         let mut out = vec![None];
+        if !opts.local_frames {
+            return out;
+        }
         let Some(&reference) = train
             .iter()
             .min_by_key(|&&f| if f < a { a - f } else { f + 1 - b })
@@ -506,16 +522,38 @@ impl Anchor {
             d.sort_by(f64::total_cmp);
             d[d.len() / 2]
         };
+        let mut push = |anchor: Option<Anchor>| {
+            let Some(anchor) = anchor else { return };
+            let mut set = anchor.markers.clone();
+            set.sort_unstable();
+            let known = out.iter().flatten().any(|other| {
+                let mut o = other.markers.clone();
+                o.sort_unstable();
+                o == set
+            });
+            if !known {
+                out.push(Some(anchor));
+            }
+        };
         if let Some(own) = bodies.iter().find(|body| body.contains(&m)) {
-            out.extend(anchor_of(own).map(Some));
+            push(anchor_of(own));
         }
-        let nearest = bodies
+        let nearest_body = bodies
             .iter()
             .filter(|body| !body.contains(&m))
             .filter_map(anchor_of)
             .map(|anchor| (distance(&anchor), anchor))
             .min_by(|x, y| x.0.total_cmp(&y.0));
-        out.extend(nearest.map(|(_, anchor)| Some(anchor)));
+        push(nearest_body.map(|(_, anchor)| anchor));
+        // The nearest three and four predictors, a body or not (LWPCA's locality in space).
+        let mut by_distance: Vec<usize> = (0..predictors.len()).collect();
+        by_distance.sort_by(|&x, &y| dist[x].total_cmp(&dist[y]));
+        for k in NEAREST_ANCHORS {
+            if by_distance.len() >= k {
+                let nearest: Vec<usize> = by_distance[..k].iter().map(|&i| predictors[i]).collect();
+                push(anchor_of(&nearest));
+            }
+        }
         out
     }
 }
@@ -774,6 +812,7 @@ mod tests {
             min_gap_s: 0.1,
             markers: 32,
             bodies: &[],
+            local_frames: true,
         };
         let c = candidates(&obs, &opts);
         let e = sorted_errors_mm(&c, truth, m, a..b, 32);
@@ -808,6 +847,7 @@ mod tests {
             min_gap_s: 0.1,
             markers: 32,
             bodies: &[],
+            local_frames: true,
         };
         let c = candidates(&obs, &opts);
         let e = sorted_errors_mm(&c, truth, m, a..b, 32);
@@ -892,19 +932,21 @@ mod tests {
         for f in a..b {
             obs.set_missing(f, m);
         }
-        let errors = |bodies: &[Vec<usize>]| {
+        let errors = |bodies: &[Vec<usize>], local_frames: bool| {
             let opts = GpcaOptions {
                 window_s: 10.0,
                 min_gap_s: 0.1,
                 markers: 8,
                 bodies,
+                local_frames,
             };
             let c = candidates(&obs, &opts);
             let e = sorted_errors_mm(&c, truth, m, a..b, 8);
             (e[e.len() / 2], e[e.len() * 9 / 10])
         };
-        let (with_p50, with_p90) = errors(&[vec![0, 1, 2, 3]]);
-        let (without_p50, without_p90) = errors(&[]);
+        let body = [vec![0, 1, 2, 3]];
+        let (with_p50, with_p90) = errors(&body, true);
+        let (without_p50, without_p90) = errors(&body, false);
         // In the body's frame the skin marker is a linear function of the others; in the
         // world's it is not (0.00 / 0.00 mm against 0.38 / 0.65 mm here).
         assert!(
@@ -915,12 +957,18 @@ mod tests {
             without_p50 > 0.2,
             "relative to the centroid {without_p50} / {without_p90} mm"
         );
-        // A body that moves apart from the marker (here the swinging markers taken as a
-        // "body") is tried and not taken where the centroid predicts better.
-        let (odd_p50, _) = errors(&[vec![4, 5, 6, 7]]);
+        // Without the body given, the frame of the three markers nearest it is the same.
+        let (nearest_p50, _) = errors(&[], true);
         assert!(
-            odd_p50 <= without_p50 * 1.01,
-            "{odd_p50} against {without_p50} mm"
+            nearest_p50 < 0.05,
+            "in the nearest three's frame {nearest_p50} mm"
+        );
+        // A frame that moves apart from the marker (here the swinging markers taken as a
+        // "body") is tried and not taken where another predicts better.
+        let (odd_p50, _) = errors(&[vec![4, 5, 6, 7]], true);
+        assert!(
+            odd_p50 < 0.05,
+            "with the swinging markers as a body {odd_p50} mm"
         );
     }
 }
