@@ -3,16 +3,18 @@
 //! the locally weighted PCA of Kieu et al. 2022 (PLoS ONE 17(8): e0272407).
 //!
 //! For a gap of marker m (frames a..b), the predictors are the markers seen throughout the
-//! gap (where fewer than three are, each frame has its own: see `fill_gap`). The model is learned from frames near the gap (within `window_s` on either side)
-//! where m and every predictor are seen: coordinates relative to the predictors' centroid
-//! (which removes walking through the room), standardised per coordinate, the predictors
+//! gap (where fewer than three are, each frame has its own: see `fill_gap`). The model is
+//! learned from frames near the gap (within `window_s` on either side) where m and every
+//! predictor are seen: coordinates in a local frame (relative to the predictors' centroid,
+//! which removes walking through the room, or in the frame of a body or of the markers nearest
+//! m, which also removes turning: see `Anchor`), standardised per coordinate, the predictors
 //! weighted by their distance to m (near markers say more, as in Gløersen & Federolf) and m
 //! itself weighted low, so that the components describe the predictors; as many components
-//! as best predict m on held-out training frames. In the gap, the components' scores are
-//! fitted to the predictors alone and the model gives m; the model's offset from the
-//! measurement at the gap's two ends is blended in across it. The estimator only reads
-//! what the recording has; which of it is trusted where is decided by the expected-error
-//! reruns (`engine::expected`), which run it on their own copies.
+//! as best predict m on held-out training frames, in the frame that does so best. In the gap,
+//! the components' scores are fitted to the predictors alone and the model gives m; the
+//! model's offset from the measurement at the gap's two ends is blended in across it. The
+//! estimator only reads what the recording has; which of it is trusted where is decided by the
+//! expected-error reruns (`engine::expected`), which run it on their own copies.
 //!
 //! Written here rather than taken from a crate: no Rust crate fills motion-capture gaps,
 //! and the linear algebra is nalgebra's.
@@ -31,9 +33,8 @@ pub struct GpcaOptions<'a> {
     pub min_gap_s: f64,
     /// Markers the model may use: the first `markers` of the recording (the model's).
     pub markers: usize,
-    /// The rigid bodies' markers (0-based): a gap's coordinates are taken in the frame of
-    /// the body nearest the hidden marker that has at least three predictors (see
-    /// [`Anchor`]).
+    /// The rigid bodies' markers (0-based), whose frames a gap's model may work in (see
+    /// `Anchor::options`).
     pub bodies: &'a [Vec<usize>],
     /// Whether a gap's model may work in a local frame (a body's, or that of the predictors
     /// nearest the hidden marker, whichever predicts best beside the gap), or only relative
@@ -302,7 +303,7 @@ impl Learned {
         // smaller set too made the fills worse: CMU's rigid median 4.07 -> 4.52 mm).
         // (A tenth clamped to 30..120 is never more than the fifth clamped to 30..300 above.)
         let nearest = nearest_n((train.len() / 10).clamp(MIN_TRAIN / 2, 120));
-        // The model's frame: the predictors' centroid, or a body's frame (see [`Anchor`]),
+        // The model's frame: the predictors' centroid, or a local frame (see [`Anchor`]),
         // whichever predicts m best on the held-out frames nearest the gap.
         let probe_in = |anchor: Option<Anchor>| {
             let rows: Vec<Vec<f64>> = train
@@ -439,9 +440,9 @@ fn centroid_of(rec: &Recording, predictors: &[usize], f: usize) -> [f64; 3] {
 }
 
 /// The frame a gap's model works in: that of a rigid body whose markers are among the
-/// predictors, or of the few predictors nearest the hidden marker. In world coordinates relative to the centroid, a subject who turns makes the
-/// whole configuration rotate, which a linear model can only approximate; in the body's frame
-/// only the posture is left. On CMU 135_02 (every marker a skin marker), a ridge regression of
+/// predictors, or of the few predictors nearest the hidden marker. In world coordinates
+/// relative to the centroid, a subject who turns makes the whole configuration rotate, which
+/// a linear model can only approximate; in the body's frame only the posture is left. On CMU 135_02 (every marker a skin marker), a ridge regression of
 /// one marker on all the others, trained on frames more than 5 s away, erred (median / p90
 /// mm) 9.0 / 21.0 -> 5.0 / 13.4 for the pelvis marker RFWT in the pelvis' frame, 12.0 / 26.7
 /// -> 7.0 / 17.0 for LMT5 in the left foot's, 9.3 / 20.5 -> 6.1 / 10.4 for the knee RKNE in
@@ -558,8 +559,8 @@ impl Anchor {
     }
 }
 
-/// The transform from the model's coordinates to the world at frame `f`: the anchor body's
-/// rigid fit onto its template, or else a shift to the predictors' centroid.
+/// The transform from the model's coordinates to the world at frame `f`: the rigid fit of the
+/// anchor's template onto its markers there, or else a shift to the predictors' centroid.
 fn world_from_local(
     rec: &Recording,
     predictors: &[usize],
