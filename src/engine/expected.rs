@@ -600,6 +600,12 @@ pub fn run_estimated(
     Ok(report)
 }
 
+/// The PCA candidate is offered for gaps from this long, s. From 0.1 s (the shortest class's
+/// limit) to 0.04 s: pipeline MAE CMU 135_02 / HDM05 bd / mm / demo 4.63 / 1.07 / 2.04 / 2.30 ->
+/// 4.57 / 1.01 / 1.92 / 2.29 mm, calibration 71 / 88 / 89 / 92 -> 77 / 89 / 88 / 92 %, `correct`
+/// on the 60 s demo 10 % slower; 0.02 s was no better than 0.04.
+const CANDIDATE_MIN_GAP_S: f64 = 0.04;
+
 /// Estimates the expected errors of what the plan did to `input` (giving `corrected`), and
 /// takes the decisions, on `corrected` in place.
 pub fn estimate(
@@ -627,7 +633,7 @@ pub fn estimate(
         .collect();
     let gpca = (params.pca_candidate && offers_pca).then_some(GpcaOptions {
         window_s: params.pca_window_s,
-        min_gap_s: CLASS_LIMITS_S[0],
+        min_gap_s: CANDIDATE_MIN_GAP_S,
         markers: model.marker_count,
         bodies: &bodies,
         local_frames: true,
