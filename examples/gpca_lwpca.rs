@@ -11,7 +11,7 @@
 //! pipeline are scored on the same masks.
 
 use anyhow::{Context, Result, bail};
-use mocapfix::engine::gpca::{GpcaOptions, candidates};
+use mocapfix::engine::gpca::{GpcaOptions, bodies_of, candidates};
 use mocapfix::model::MarkerIndex;
 
 fn main() -> Result<()> {
@@ -28,7 +28,7 @@ fn main() -> Result<()> {
         Some(s) => s.parse().context("WINDOW_S must be a number of seconds")?,
         None => 60.0,
     };
-    let (truth, bodies) = open_with_bodies(&path)?;
+    let (truth, _, bodies) = open_with_bodies(&path)?;
     let (t, m) = (truth.frames(), truth.markers());
     if t <= 370 || m < 12 {
         bail!("{path}: needs more than 370 frames and at least 12 markers");
@@ -99,16 +99,8 @@ fn main() -> Result<()> {
 
 /// Fill the samples `mask` lacks and `truth` has, print the score as one JSON line.
 fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
-    let (truth, bodies) = open_with_bodies(truth_path)?;
+    let (truth, model, bodies) = open_with_bodies(truth_path)?;
     // Bound to the recording's model, so the mask's markers are in the same order.
-    let model = mocapfix::workflow::open::open(
-        std::path::Path::new(truth_path),
-        &Default::default(),
-        None,
-    )?
-    .model()
-    .ok()
-    .cloned();
     let mask = mocapfix::workflow::open::open(
         std::path::Path::new(mask_path),
         &Default::default(),
@@ -161,20 +153,18 @@ fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
     Ok(())
 }
 
-/// The recording at `path` (bound to the model its labels match, if any) and that model's
+/// The recording at `path` (bound to the model its labels match, if any), that model and its
 /// rigid bodies (0-based markers; none without a model).
-fn open_with_bodies(path: &str) -> Result<(mocapfix::model::Recording, Vec<Vec<usize>>)> {
+fn open_with_bodies(
+    path: &str,
+) -> Result<(
+    mocapfix::model::Recording,
+    Option<mocapfix::model::MarkerModel>,
+    Vec<Vec<usize>>,
+)> {
     let block =
         mocapfix::workflow::open::open(std::path::Path::new(path), &Default::default(), None)?;
-    let bodies = block.model().map_or_else(
-        |_| Vec::new(),
-        |model| {
-            model
-                .rigid_bodies
-                .iter()
-                .map(|b| b.markers.iter().map(|k| k.0).collect())
-                .collect()
-        },
-    );
-    Ok((block.recording, bodies))
+    let model = block.model().ok().cloned();
+    let bodies = model.as_ref().map(bodies_of).unwrap_or_default();
+    Ok((block.recording, model, bodies))
 }

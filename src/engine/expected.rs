@@ -626,11 +626,7 @@ pub fn estimate(
     let offers_pca = plan
         .iter()
         .any(|st| st.writes.contains(&FillMethod::GlobalPca));
-    let bodies: Vec<Vec<usize>> = model
-        .rigid_bodies
-        .iter()
-        .map(|b| b.markers.iter().map(|k| k.0).collect())
-        .collect();
+    let bodies = super::gpca::bodies_of(model);
     let gpca = (params.pca_candidate && offers_pca).then_some(GpcaOptions {
         window_s: params.pca_window_s,
         min_gap_s: CANDIDATE_MIN_GAP_S,

@@ -21,7 +21,7 @@
 
 use super::nonrigid::{fill_run, runs_of};
 use crate::model::stats::median;
-use crate::model::{MarkerIndex, Recording};
+use crate::model::{MarkerIndex, MarkerModel, Recording};
 use nalgebra::{DMatrix, DVector, Point3};
 
 /// How the estimator is set up.
@@ -40,6 +40,15 @@ pub struct GpcaOptions<'a> {
     /// nearest the hidden marker, whichever predicts best beside the gap), or only relative
     /// to the predictors' centroid (the estimator as it was; for comparisons).
     pub local_frames: bool,
+}
+
+/// The model's rigid bodies as [`GpcaOptions::bodies`] takes them (0-based markers).
+pub fn bodies_of(model: &MarkerModel) -> Vec<Vec<usize>> {
+    model
+        .rigid_bodies
+        .iter()
+        .map(|b| b.markers.iter().map(|k| k.0).collect())
+        .collect()
 }
 
 /// The most training frames used per gap (spread evenly over the window).
@@ -753,16 +762,10 @@ impl Prediction {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::demo::{DemoConfig, generate};
 
     /// The 20 s demo's ground truth (seed 3).
     fn demo20() -> Recording {
-        generate(&DemoConfig {
-            seconds: 20.0,
-            seed: 3,
-            ..Default::default()
-        })
-        .truth
+        crate::demo::truth(20.0, 3)
     }
 
     /// The distances of the candidate's values of `m` over `frames` from the truth, sorted
