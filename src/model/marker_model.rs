@@ -289,6 +289,13 @@ pub struct LocalParams {
     /// A gap is filled only if the same fit reproduces the marker within this mean distance
     /// on the measured stretches of the gap's length nearest it, mm.
     pub max_test_error_mm: f64,
+    /// The same limit for a marker of a rigid body that does not hold its shape (a skin
+    /// cluster: some pair of its markers keeps its distance less well than
+    /// `stages::local::SOFT_BODY_SPREAD_MM`), mm. There the within stage's bridge can only
+    /// interpolate the body's pose across frames it cannot fit, which on CMU's three-marker
+    /// hands erred 5-30 mm in fast punches, so a local fit that tests worse than
+    /// `max_test_error_mm` is still the better fill.
+    pub soft_body_max_test_error_mm: f64,
 }
 
 impl Default for LocalParams {
@@ -300,6 +307,7 @@ impl Default for LocalParams {
             min_thickness_mm: 10.0,
             max_gap_s: 2.0,
             max_test_error_mm: 10.0,
+            soft_body_max_test_error_mm: 25.0,
         }
     }
 }
@@ -565,6 +573,10 @@ impl Params {
         }
         positive("local.max_gap_s", self.local.max_gap_s)?;
         positive("local.max_test_error_mm", self.local.max_test_error_mm)?;
+        positive(
+            "local.soft_body_max_test_error_mm",
+            self.local.soft_body_max_test_error_mm,
+        )?;
         if !(self.local.min_thickness_mm.is_finite() && self.local.min_thickness_mm >= 0.0) {
             return bad("local.min_thickness_mm", "must be >= 0".into());
         }

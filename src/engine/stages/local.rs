@@ -137,6 +137,14 @@ const SPREAD_FRAMES: usize = 4000;
 /// dominate (a rigid body's others, sub-millimetre), the others still say how it turns; below
 /// this, spreads are measurement noise, mm.
 const SPREAD_FLOOR_MM: f64 = 1.0;
+/// A rigid body holds its shape if every pair of its markers keeps its distance to within this
+/// robust spread, mm (the within stage's hinge asks the same of its template: 3 mm); else its
+/// markers' fills may test up to `local.soft_body_max_test_error_mm`. With 25 mm there (10
+/// elsewhere) the pipeline scenario's jumps repaired on CMU 135_02 went 89.6 -> 91.4 % and its
+/// calibration 77 -> 79 %, every MAE and the demo unchanged (HDM05 bd calibration 89 -> 88 %); the same limit for every
+/// marker had made the demo's MAE 2.29 -> 2.46 mm (its five-marker bodies hold, and their
+/// bridge is the better fill); 40 mm was no better than 25.
+pub const SOFT_BODY_SPREAD_MM: f64 = 3.0;
 /// A pair's spread needs this many frames where both were measured.
 const SPREAD_MIN_FRAMES: usize = 100;
 
@@ -207,6 +215,19 @@ pub fn local_fills(
                 ..Default::default()
             };
             let body = model.body_of(mi).map(|b| &model.rigid_bodies[b].markers);
+            // On a body that does not hold its shape, the fit may test worse.
+            let soft = body.is_some_and(|ms| {
+                ms.iter().any(|x| {
+                    ms.iter().any(|y| {
+                        x.0 < n && y.0 < n && x != y && spreads[x.0 * n + y.0] > SOFT_BODY_SPREAD_MM
+                    })
+                })
+            });
+            let limit_mm = if soft {
+                p.soft_body_max_test_error_mm
+            } else {
+                p.max_test_error_mm
+            };
             let body_fitted = |f: usize| {
                 body.is_some_and(|ms| {
                     ms.iter()
@@ -227,7 +248,9 @@ pub fn local_fills(
                 if b - a > max_frames || b - a == rec.frames() {
                     continue;
                 }
-                if let Some((fill, test_mm)) = fill_gap(rec, mi, &ranked, &weights, a, b, p) {
+                if let Some((fill, test_mm)) =
+                    fill_gap(rec, mi, &ranked, &weights, a, b, p, limit_mm)
+                {
                     // A rigid body's marker only where its body cannot be fitted: where it
                     // can, the body's template (from the whole block) is the better shape.
                     let before = out.len();
@@ -257,9 +280,10 @@ pub fn local_fills(
 
 /// The fill of frames `a..b` of marker `m` from the first `p.neighbours` of `ranked` measured
 /// throughout and at the gap's measured ends, if the same fit reproduces the marker within
-/// `p.max_test_error_mm` on the measured stretches of the same length nearest the gap (None:
-/// no measured end, fewer than three such neighbours, a shape too thin to fit at an end, no
-/// stretch to test on, or a test over the limit).
+/// `limit_mm` on the measured stretches of the same length nearest the gap (None: no measured
+/// end, fewer than three such neighbours, a shape too thin to fit at an end, no stretch to
+/// test on, or a test over the limit).
+#[allow(clippy::too_many_arguments)]
 fn fill_gap(
     rec: &Recording,
     m: MarkerIndex,
@@ -268,6 +292,7 @@ fn fill_gap(
     a: usize,
     b: usize,
     p: &LocalParams,
+    limit_mm: f64,
 ) -> Option<(Vec<[f32; 3]>, f64)> {
     let ends: Vec<usize> = [a.checked_sub(1), (b < rec.frames()).then_some(b)]
         .into_iter()
@@ -325,7 +350,7 @@ fn fill_gap(
             })
             .sum::<f64>()
             / len as f64;
-        if e > p.max_test_error_mm {
+        if e > limit_mm {
             return None;
         }
         tests.push(e);
@@ -502,6 +527,85 @@ mod tests {
         )
         .expect("the stage runs");
         assert!(!study[0][0].is_valid(310, MarkerIndex(2)));
+    }
+
+    /// [`plate`] with a sixth marker G on the plate, and D wobbling 1 mm off it (so that its
+    /// fit from the plate tests a little off, while its distances stay within 3 mm).
+    fn wobbly_plate(frames: usize) -> Recording {
+        let truth = plate(frames);
+        let mut pos = Vec::new();
+        for f in 0..frames {
+            let at = |m: usize| {
+                let p = truth.position_mm(f, MarkerIndex(m)).expect("full");
+                Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+            };
+            let (a, b, c) = (at(0), at(1), at(2));
+            let g = a + (b - a) * 0.5 + (c - a) * 0.7;
+            let wobble = (c - a).normalize() * (1.0 * (f as f64 * 0.9).sin());
+            for x in [a, b, c, at(3) + wobble, at(4), g] {
+                pos.push([x.x as f32, x.y as f32, x.z as f32]);
+            }
+        }
+        Recording::from_positions_mm(
+            100.0,
+            ["A", "B", "C", "D", "E", "G"].map(String::from).to_vec(),
+            pos,
+            crate::model::SourceInfo::new("t", crate::model::LengthUnit::Millimetres),
+        )
+        .expect("a recording")
+    }
+
+    #[test]
+    fn a_marker_of_a_body_that_does_not_hold_its_shape_is_filled_on_a_looser_test() {
+        let truth = wobbly_plate(600);
+        let mut rec = truth.clone();
+        for f in 200..230 {
+            rec.set_missing(f, MarkerIndex(3));
+        }
+        // D's fill tests this far off with any limit.
+        let open = LocalParams {
+            max_test_error_mm: 1e6,
+            soft_body_max_test_error_mm: 1e6,
+            ..LocalParams::default()
+        };
+        let model = |bodies: &str| {
+            MarkerModel::from_toml(&format!(
+                "name = \"plate\"\nlabels = [\"A\", \"B\", \"C\", \"D\", \"E\", \"G\"]\n{bodies}"
+            ))
+            .expect("a model")
+        };
+        let none = model("");
+        let (fills, _) = local_fills(&rec, &none, &open);
+        assert_eq!(fills.len(), 30);
+        let test_mm = fills[0].3 as f64;
+        assert!(test_mm > 0.01, "D tests off its plate: {test_mm}");
+        // Between the two limits: filled only where D's body does not hold its shape (C, D
+        // and the hinged E: E's distances change by tens of mm); on a body that holds (C, D,
+        // G: D's wobble is within SOFT_BODY_SPREAD_MM) and on none, the plain limit stands.
+        // With D hidden, neither body can be fitted, so the local fill is the one asked for.
+        let p = LocalParams {
+            max_test_error_mm: test_mm / 2.0,
+            soft_body_max_test_error_mm: test_mm * 2.0,
+            ..LocalParams::default()
+        };
+        let soft = model("[[rigid_body]]\nname = \"soft\"\nmarkers = [\"C\", \"D\", \"E\"]\n");
+        let holds = model("[[rigid_body]]\nname = \"holds\"\nmarkers = [\"C\", \"D\", \"G\"]\n");
+        let spreads = distance_spreads(&rec, 6);
+        assert!(spreads[3 * 6 + 4] > SOFT_BODY_SPREAD_MM);
+        assert!(
+            spreads[3 * 6 + 2] <= SOFT_BODY_SPREAD_MM && spreads[3 * 6 + 5] <= SOFT_BODY_SPREAD_MM
+        );
+        let (fills, report) = local_fills(&rec, &soft, &p);
+        assert_eq!(fills.len(), 30, "{report:?}");
+        assert!(fills.iter().all(|x| x.1 == MarkerIndex(3)));
+        assert!(local_fills(&rec, &holds, &p).0.is_empty());
+        assert!(local_fills(&rec, &none, &p).0.is_empty());
+        // Over the looser limit too: left open on the soft body as well.
+        let tight = LocalParams {
+            soft_body_max_test_error_mm: test_mm / 2.0,
+            ..p
+        };
+        assert!(local_fills(&rec, &soft, &tight).0.is_empty());
     }
 
     #[test]
