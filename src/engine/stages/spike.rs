@@ -17,7 +17,9 @@
 //! `spike.max_jump_s` are a jump, as is a step without return near either end of a run of
 //! measured frames (the marker was hidden across the other end) if it is
 //! `spike.unpaired_share` times the threshold (on a rigid body, only if the short side's
-//! distances to the body's other markers are the ones off). Threshold per marker from its own
+//! distances to the body's other markers are the ones off); a short run seen after a gap that
+//! such a jump ran into, with the marker still where the jump put it, is the same jump.
+//! Threshold per marker from its own
 //! data: the median plus `spike.k` (20) robust standard deviations (1.4826 x MAD) of the spike
 //! sizes, never below `spike.floor_mm` (the BeMoBIL rule for velocities, applied to relative
 //! accelerations).
@@ -139,6 +141,10 @@ const SHORT_RUN_MAX_SPREAD_MM: f64 = 15.0;
 
 /// ... and it votes for a jump beyond this many of those spreads.
 const SHORT_RUN_K: f64 = 8.0;
+
+/// The relative velocity on either side of a gap, for the drift across it, from up to this
+/// many frames.
+const ACROSS_VELOCITY_FRAMES: usize = 3;
 
 /// Jump segments (half-open frame ranges) and the threshold used (None when the marker has
 /// too few measured frames with partners).
@@ -311,6 +317,59 @@ pub fn find_jumps(
             !votes.is_empty() && votes.iter().filter(|&&v| v).count() * 2 > votes.len()
         })
     };
+    // Across a gap: how the marker's position relative to its partners changed from frame `x`
+    // (the last measured before the gap; frames from `x_lo` on are on its side) to frame `y`
+    // (the first after it; frames before `y_hi` on its side), less the drift that the relative
+    // velocities on either side (over up to `ACROSS_VELOCITY_FRAMES` frames each, the partner
+    // seen throughout) explain; the median over the partners seen at both frames.
+    let across = |x_lo: usize, x: usize, y: usize, y_hi: usize| -> Option<Vector3<f64>> {
+        let k = (y - x) as f64;
+        let mut c: [Vec<f64>; 3] = Default::default();
+        for &j in partners {
+            let (Some(rx), Some(ry)) = (rel(x, j), rel(y, j)) else {
+                continue;
+            };
+            let before = (1..=ACROSS_VELOCITY_FRAMES.min(x - x_lo))
+                .map_while(|w| Some((rx - rel(x - w, j)?) / w as f64))
+                .last();
+            let after = (1..=ACROSS_VELOCITY_FRAMES.min(y_hi.saturating_sub(y + 1)))
+                .map_while(|w| Some((rel(y + w, j)? - ry) / w as f64))
+                .last();
+            let v = match (before, after) {
+                (Some(a), Some(b)) => (a + b) / 2.0,
+                (Some(a), None) | (None, Some(a)) => a,
+                (None, None) => Vector3::zeros(),
+            };
+            let d = ry - rx - v * k;
+            for i in 0..3 {
+                c[i].push(d[i]);
+            }
+        }
+        let [a, b, z] = &mut c;
+        Some(Vector3::new(median(a)?, median(b)?, median(z)?))
+    };
+    // A short run seen after a gap that a jump found earlier ran into, where the marker is
+    // where the jump had put it: the jump went on behind the gap (HDM05's elbow, 310 mm off
+    // for 10 frames, then 2 frames hidden, then 2 more seen between occlusions, which stayed,
+    // and the local fill across the gap was drawn onto them, up to 287 mm off).
+    let continues_jump = |a: usize, b: usize, flagged: &[(usize, usize)]| -> bool {
+        let Some(x) = (a.saturating_sub(max_len + 1)..a)
+            .rev()
+            .find(|&g| measured(rec, g, m).is_some())
+        else {
+            return false;
+        };
+        let Some(&(p, _)) = flagged.iter().find(|&&(p, q)| q == x + 1 && p >= 1) else {
+            return false;
+        };
+        if measured(rec, p - 1, m).is_none() {
+            return false;
+        }
+        let (Some(jump), Some(since)) = (across(0, p - 1, p, x + 1), across(p, x, a, b)) else {
+            return false;
+        };
+        jump.norm() >= thr && since.norm() < (thr / 2.0).max(0.2 * jump.norm())
+    };
     let mut out = Vec::new();
     // Each run of measured frames: the displacement rebuilt from the steps.
     let mut f = 0;
@@ -325,7 +384,7 @@ pub fn find_jumps(
         }
         let end = f;
         if end - start < 3 {
-            if short_run_jumped(start, end) {
+            if short_run_jumped(start, end) || continues_jump(start, end, &out) {
                 out.push((start, end));
             }
             continue;
@@ -335,7 +394,7 @@ pub fn find_jumps(
         // between gaps, 39 mm off).
         let between_gaps = end - start <= max_len;
         if !(start + 1..end).any(|g| step[g].is_some()) {
-            if between_gaps && short_run_jumped(start, end) {
+            if between_gaps && (short_run_jumped(start, end) || continues_jump(start, end, &out)) {
                 out.push((start, end));
             }
             continue;
@@ -847,6 +906,61 @@ mod tests {
         assert_eq!(run(&rec), vec![(2999, 3000)]);
         shift(&mut rec, 3020, m, [-60.0, 0.0, 0.0]);
         assert_eq!(run(&rec), vec![(2999, 3000), (3020, 3021)]);
+    }
+
+    #[test]
+    fn a_jump_that_goes_on_behind_a_short_gap_is_removed_on_both_sides() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
+        let p = SpikeParams::default();
+        // The right elbow (13, non-rigid): displaced from 2000 for 14 frames, of which 2010 and
+        // 2011 are hidden; then hidden again from 2014.
+        let m = MarkerIndex(12);
+        let mut rec = truth.clone();
+        for f in (2010..2012).chain(2014..2040) {
+            rec.set_missing(f, m);
+        }
+        let run = |rec: &Recording| {
+            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
+        };
+        assert!(run(&rec).is_empty(), "{:?}", run(&rec));
+        // Displaced by its mirror image through the plane of its partners whose distance to it
+        // is stable (the hand's): those distances, all a run of two frames has to vote with,
+        // stay as they were, and only the jump before the gap tells.
+        let at = |f: usize, j: MarkerIndex| {
+            let p = truth.position_mm(f, j).expect("the truth is complete");
+            Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+        };
+        let stable: Vec<MarkerIndex> = partners(&model, m)
+            .into_iter()
+            .filter(|&j| {
+                let d: Vec<f64> = (0..truth.frames())
+                    .map(|f| (at(f, m) - at(f, j)).norm())
+                    .collect();
+                robust_spread(&d).is_some_and(|(_, s)| s <= SHORT_RUN_MAX_SPREAD_MM)
+            })
+            .collect();
+        assert!(stable.len() >= 3, "{stable:?}");
+        let (a, b, c) = (
+            at(2000, stable[0]),
+            at(2000, stable[1]),
+            at(2000, stable[2]),
+        );
+        let normal = (b - a).cross(&(c - a)).normalize();
+        let e = at(2000, m);
+        let by = -2.0 * (e - a).dot(&normal) * normal;
+        assert!(by.norm() > 60.0, "{}", by.norm());
+        for f in (2000..2010).chain(2012..2014) {
+            shift(&mut rec, f, m, [by.x as f32, by.y as f32, by.z as f32]);
+        }
+        assert_eq!(run(&rec), vec![(2000, 2010), (2012, 2014)]);
+        // Back where it belongs behind the gap: only the jump before it.
+        let mut back = rec.clone();
+        for f in 2012..2014 {
+            let t = truth.position_mm(f, m).expect("truth");
+            back.set(f, m, t, Provenance::MEASURED);
+        }
+        assert_eq!(run(&back), vec![(2000, 2010)]);
     }
 
     #[test]
