@@ -203,10 +203,19 @@ fn pipeline(args: &Args) -> Result<()> {
             );
             outln!(
                 out,
-                "  jumps: {} samples, {:.1} % repaired (within {} mm), {:.1} % left missing",
+                "  jumps: {} samples, {:.1} % repaired (within {} mm), {:.1} % found but filled farther off, {:.1} % not found (kept as measured), {:.1} % left missing",
                 s.jump_samples,
                 pct(s.jumps_repaired, s.jump_samples),
                 opts.repaired_mm,
+                pct(
+                    s.jumps_changed
+                        .saturating_sub(s.jumps_repaired + s.jumps_removed),
+                    s.jump_samples
+                ),
+                pct(
+                    s.jump_samples.saturating_sub(s.jumps_changed),
+                    s.jump_samples
+                ),
                 pct(s.jumps_removed, s.jump_samples)
             );
             outln!(

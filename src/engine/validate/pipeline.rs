@@ -154,6 +154,9 @@ pub struct PipelineScore {
     pub jump_samples: usize,
     /// Of those, within `repaired_mm` of the truth after the correction.
     pub jumps_repaired: usize,
+    /// Of those, changed at all by the correction (found), repaired or not: the rest were
+    /// kept as measured.
+    pub jumps_changed: usize,
     /// Of those, left missing.
     pub jumps_removed: usize,
     /// Seen and not jumped: good samples.
@@ -415,6 +418,7 @@ pub fn score(
         s.good_moved += ms.good_moved;
         s.jump_samples += ms.jump_samples;
         s.jumps_repaired += ms.jumps_repaired;
+        s.jumps_changed += ms.jumps_changed;
         s.measured_ended_missing += ms.measured_ended_missing;
         if ms.good > 0 {
             let share = ms.good_moved as f64 / ms.good as f64;
@@ -705,6 +709,9 @@ mod tests {
         assert!(s.jumps_repaired > 0);
         let listed: usize = s.jumps.iter().map(|j| j.repaired).sum();
         assert_eq!(listed, s.jumps_repaired);
+        let changed: usize = s.jumps.iter().map(|j| j.changed).sum();
+        assert_eq!(changed, s.jumps_changed);
+        assert!(s.jumps_changed >= s.jumps_repaired && s.jumps_changed <= s.jump_samples);
         assert_eq!(s.stages, ["within"]);
     }
 }
