@@ -570,16 +570,10 @@ impl BlockStage for Spike {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::demo::{DemoConfig, generate};
 
     /// Ten seconds of the demo's truth (no jump anywhere).
     fn truth() -> Recording {
-        generate(&DemoConfig {
-            seconds: 10.0,
-            seed: 5,
-            ..Default::default()
-        })
-        .truth
+        crate::demo::truth(10.0, 5)
     }
 
     /// Moves marker `m` by `by` mm at frame `f`, keeping it measured.

@@ -596,12 +596,7 @@ mod tests {
 
     #[test]
     fn a_mask_laid_from_frame_zero_hides_its_own_samples() {
-        let truth = generate(&DemoConfig {
-            seconds: 4.0,
-            seed: 3,
-            ..Default::default()
-        })
-        .truth;
+        let truth = crate::demo::truth(4.0, 3);
         let mask_rec = generate(&DemoConfig {
             seconds: 4.0,
             seed: 4,
@@ -630,12 +625,7 @@ mod tests {
 
     #[test]
     fn the_observation_follows_the_mask_and_the_scores_count_what_the_stages_did() {
-        let truth = generate(&DemoConfig {
-            seconds: 8.0,
-            seed: 3,
-            ..Default::default()
-        })
-        .truth;
+        let truth = crate::demo::truth(8.0, 3);
         let mask_rec = generate(&DemoConfig {
             seconds: 5.0,
             seed: 4,
