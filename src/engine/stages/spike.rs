@@ -14,8 +14,10 @@
 //! statistics. Each cluster of step frames gives its step's change of displacement (the
 //! change across the cluster, the relative velocity taken as the mean of those before and
 //! after it); a step and its return (opposite changes) no farther apart than
-//! `spike.max_jump_s` are a jump, as is a step without return near either end of a run of
-//! measured frames (the marker was hidden across the other end) if it is
+//! `spike.max_jump_s` are a jump, as is a chain of steps whose sum comes back to nil within
+//! that time, the marker displaced throughout (jumps back to back), and a step without return
+//! near either end of a run of measured frames (the marker was hidden across the other end) if
+//! it is
 //! `spike.unpaired_share` times the threshold (on a rigid body, only if the short side's
 //! distances to the body's other markers are the ones off); a short run seen after a gap that
 //! such a jump ran into, with the marker still where the jump put it, is the same jump.
@@ -494,6 +496,31 @@ pub fn find_jumps(
                 out.push((pi, events[j].0));
             }
         }
+        // Jumps back to back (one displacement ending where another begins, the LED
+        // jumping on before it came back) leave a chain of steps whose sum returns to nil
+        // within `spike.max_jump_s`, the marker displaced all along: one excursion, however
+        // no two of its steps are opposite (HDM05 mm's front waist marker 29 mm off for 9
+        // frames, then 25 mm off in another direction for 16, stayed, and the rigid fit
+        // replaced only the first 9, blended onto the second).
+        for i in 0..events.len() {
+            if used[i] {
+                continue;
+            }
+            let (pi, mut cum) = events[i];
+            let mut largest = cum.norm();
+            for j in i + 1..events.len() {
+                if used[j] || events[j].0 - pi > max_len || cum.norm() < thr / 2.0 {
+                    break;
+                }
+                cum += events[j].1;
+                if cum.norm() < (thr / 2.0).max(0.2 * largest) {
+                    used[i..=j].fill(true);
+                    out.push((pi, events[j].0));
+                    break;
+                }
+                largest = largest.max(cum.norm());
+            }
+        }
         for (i, &(pi, di)) in events.iter().enumerate() {
             if used[i] || di.norm() < p.unpaired_share * thr {
                 continue;
@@ -900,6 +927,55 @@ mod tests {
         assert_eq!(run(&rec), vec![(2999, 3000)]);
         shift(&mut rec, 3020, m, [-60.0, 0.0, 0.0]);
         assert_eq!(run(&rec), vec![(2999, 3000), (3020, 3021)]);
+    }
+
+    #[test]
+    fn jumps_back_to_back_are_removed_as_one_excursion() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
+        let p = SpikeParams::default();
+        // Hand marker 16 (rigid) and the right elbow (13, non-rigid): 29 mm up for 9 frames,
+        // then, without coming back, 24 mm off in another direction for 16 frames. No two of
+        // the three steps are opposite (+A, B - A, -B), and none is big enough alone.
+        for m in [15usize, 12] {
+            let mut rec = truth.clone();
+            let mi = MarkerIndex(m);
+            for f in 2000..2009 {
+                shift(&mut rec, f, mi, [0.0, 0.0, 29.0]);
+            }
+            for f in 2009..2025 {
+                shift(&mut rec, f, mi, [20.0, 0.0, -14.0]);
+            }
+            let (j, thr) = find_jumps(
+                &rec,
+                mi,
+                &partners(&model, mi),
+                model.body_of(mi).is_some(),
+                &p,
+            );
+            assert_eq!(j, vec![(2000, 2025)], "marker {}, threshold {thr:?}", m + 1);
+            // A chain that does not come back within spike.max_jump_s stays: the same two
+            // displacements with the second held for a second.
+            let mut long = truth.clone();
+            for f in 2000..2009 {
+                shift(&mut long, f, mi, [0.0, 0.0, 29.0]);
+            }
+            for f in 2009..2009 + 480 {
+                shift(&mut long, f, mi, [20.0, 0.0, -14.0]);
+            }
+            let (j, _) = find_jumps(
+                &long,
+                mi,
+                &partners(&model, mi),
+                model.body_of(mi).is_some(),
+                &p,
+            );
+            assert!(
+                j.iter().all(|&(a, b)| b <= 2009 || a >= 2009 + 480),
+                "marker {}: {j:?}",
+                m + 1
+            );
+        }
     }
 
     #[test]
