@@ -15,9 +15,10 @@
 //! change across the cluster, the relative velocity taken as the mean of those before and
 //! after it); a step and its return (opposite changes) no farther apart than
 //! `spike.max_jump_s` are a jump, as is a chain of steps whose sum comes back to nil within
-//! that time, the marker displaced throughout (jumps back to back), and a step without return
-//! near either end of a run of measured frames (the marker was hidden across the other end) if
-//! it is
+//! that time, the marker displaced throughout (jumps back to back), as are a step into a gap
+//! and the opposite step out of it within that time, the marker nearer to where the first put
+//! it than to back across the gap; a step without return near either end of a run of
+//! measured frames (the marker was hidden across the other end) is one if it is
 //! `spike.unpaired_share` times the threshold (on a rigid body, only if the short side's
 //! distances to the body's other markers are the ones off); a short run seen after a gap that
 //! such a jump ran into, with the marker still where the jump put it, is the same jump.
@@ -147,6 +148,9 @@ const SHORT_RUN_K: f64 = 8.0;
 /// The relative velocity on either side of a gap, for the drift across it, from up to this
 /// many frames.
 const ACROSS_VELOCITY_FRAMES: usize = 3;
+
+/// A step: the first frame it displaced, and the change of displacement.
+type StepEvent = (usize, Vector3<f64>);
 
 /// Jump segments (half-open frame ranges) and the threshold used (None when the marker has
 /// too few measured frames with partners).
@@ -373,6 +377,9 @@ pub fn find_jumps(
         jump.norm() >= thr && since.norm() < (thr / 2.0).max(0.2 * jump.norm())
     };
     let mut out = Vec::new();
+    // The previous run of measured frames (first frame, end) and its steps without return
+    // near its end, too small to count alone, for a return seen after the gap.
+    let mut into_gap: Option<(usize, usize, Vec<StepEvent>)> = None;
     // Each run of measured frames: the displacement rebuilt from the steps.
     let mut f = 0;
     while f < n {
@@ -385,6 +392,7 @@ pub fn find_jumps(
             f += 1;
         }
         let end = f;
+        let before_gap = into_gap.take();
         if end - start < 3 {
             if short_run_jumped(start, end) || continues_jump(start, end, &out) {
                 out.push((start, end));
@@ -416,7 +424,7 @@ pub fn find_jumps(
         // Step events: clusters of consecutive step frames h0..=h1, each changing the
         // displacement by `d` from frame h0 + 1 on. A cluster whose net change is nil (a
         // jump of one or two frames) holds its excursion inside.
-        let mut events: Vec<(usize, Vector3<f64>)> = Vec::new();
+        let mut events: Vec<StepEvent> = Vec::new();
         let mut h = start;
         while h < end {
             if step[h].is_none() {
@@ -521,6 +529,49 @@ pub fn find_jumps(
                 largest = largest.max(cum.norm());
             }
         }
+        // A step into a gap and the opposite step out of it, no farther apart than
+        // `spike.max_jump_s`, the marker where the first put it on both sides of the gap
+        // (its position relative to its partners unchanged across it, less the drift): a
+        // jump that went on while the marker was hidden, with both its steps seen (HDM05
+        // bd's elbow 24 mm off for 3 frames before a 15-frame gap and 12 after it; each step
+        // alone is under `spike.unpaired_share` x the threshold).
+        if let Some((prev_start, prev_end, prev)) = before_gap {
+            for i in 0..events.len() {
+                let (pj, dj) = events[i];
+                if used[i] || pj - start > max_len {
+                    continue;
+                }
+                let tol = (thr / 2.0).max(0.2 * dj.norm());
+                let Some(&(pi, di)) = prev
+                    .iter()
+                    .find(|&&(pi, di)| pj - pi <= max_len && (di + dj).norm() < tol)
+                else {
+                    continue;
+                };
+                // Nearer to having stayed than to having come back in the gap (across a
+                // gap the partners' drift is only extrapolated: 11 mm over that elbow's 14
+                // frames).
+                let held = across(pi.max(prev_start), prev_end - 1, start, pj)
+                    .is_some_and(|v| v.norm() < (v + di).norm());
+                if held {
+                    used[i] = true;
+                    out.push((pi, prev_end));
+                    out.push((start, pj));
+                }
+            }
+        }
+        into_gap = Some((
+            start,
+            end,
+            events
+                .iter()
+                .zip(&used)
+                .filter(|&(&(pi, di), &u)| {
+                    !u && end - pi <= max_len && di.norm() < p.unpaired_share * thr
+                })
+                .map(|(&e, _)| e)
+                .collect(),
+        ));
         for (i, &(pi, di)) in events.iter().enumerate() {
             if used[i] || di.norm() < p.unpaired_share * thr {
                 continue;
@@ -975,6 +1026,53 @@ mod tests {
                 "marker {}: {j:?}",
                 m + 1
             );
+        }
+    }
+
+    #[test]
+    fn a_jump_seen_stepping_into_a_gap_and_out_of_it_is_removed_on_both_sides() {
+        let model = MarkerModel::audiomaze32();
+        let truth = truth();
+        let p = SpikeParams::default();
+        // Hand marker 16 (rigid) and the right elbow (13, non-rigid), hidden over 2004..2018;
+        // displaced 30 mm from 2001 to 2030, across the gap: each step alone is under
+        // spike.unpaired_share x the threshold.
+        for m in [15usize, 12] {
+            let mi = MarkerIndex(m);
+            let mut rec = truth.clone();
+            for f in 2004..2018 {
+                rec.set_missing(f, mi);
+            }
+            let run = |rec: &Recording| {
+                find_jumps(
+                    rec,
+                    mi,
+                    &partners(&model, mi),
+                    model.body_of(mi).is_some(),
+                    &p,
+                )
+            };
+            assert!(run(&rec).0.is_empty(), "{:?}", run(&rec));
+            for f in (2001..2004).chain(2018..2030) {
+                shift(&mut rec, f, mi, [0.0, 21.0, 21.4]);
+            }
+            let (j, thr) = run(&rec);
+            assert!(thr.is_some_and(|t| 30.0 < p.unpaired_share * t), "{thr:?}");
+            assert_eq!(j, vec![(2001, 2004), (2018, 2030)], "marker {}", m + 1);
+            // Back in the gap, and from 2030 on shifted the other way: the same two
+            // opposite steps, but the stretch after the gap is where it belongs.
+            let mut other = truth.clone();
+            for f in 2004..2018 {
+                other.set_missing(f, mi);
+            }
+            for f in 2001..2004 {
+                shift(&mut other, f, mi, [0.0, 21.0, 21.4]);
+            }
+            for f in 2030..other.frames() {
+                shift(&mut other, f, mi, [0.0, -21.0, -21.4]);
+            }
+            let (j, _) = run(&other);
+            assert!(!j.contains(&(2018, 2030)), "marker {}: {j:?}", m + 1);
         }
     }
 
