@@ -509,7 +509,7 @@ pub fn find_jumps(
         // within `spike.max_jump_s`, the marker displaced all along: one excursion, however
         // no two of its steps are opposite (HDM05 mm's front waist marker 29 mm off for 9
         // frames, then 25 mm off in another direction for 16, stayed, and the rigid fit
-        // replaced only the first 9, blended onto the second).
+        // replaced only the first 10 frames, blended onto the next).
         for i in 0..events.len() {
             if used[i] {
                 continue;
@@ -536,18 +536,19 @@ pub fn find_jumps(
         // bd's elbow 24 mm off for 3 frames before a 15-frame gap and 12 after it; each step
         // alone is under `spike.unpaired_share` x the threshold).
         if let Some((prev_start, prev_end, prev)) = before_gap {
+            let mut paired = vec![false; prev.len()];
             for i in 0..events.len() {
                 let (pj, dj) = events[i];
                 if used[i] || pj - start > max_len {
                     continue;
                 }
                 let tol = (thr / 2.0).max(0.2 * dj.norm());
-                let Some(&(pi, di)) = prev
-                    .iter()
-                    .find(|&&(pi, di)| pj - pi <= max_len && (di + dj).norm() < tol)
-                else {
+                let Some(k) = (0..prev.len()).find(|&k| {
+                    !paired[k] && pj - prev[k].0 <= max_len && (prev[k].1 + dj).norm() < tol
+                }) else {
                     continue;
                 };
+                let (pi, di) = prev[k];
                 // Nearer to having stayed than to having come back in the gap (across a
                 // gap the partners' drift is only extrapolated: 11 mm over that elbow's 14
                 // frames).
@@ -555,6 +556,7 @@ pub fn find_jumps(
                     .is_some_and(|v| v.norm() < (v + di).norm());
                 if held {
                     used[i] = true;
+                    paired[k] = true;
                     out.push((pi, prev_end));
                     out.push((start, pj));
                 }
