@@ -22,10 +22,9 @@
 //! `spike.unpaired_share` times the threshold (on a rigid body, only if the short side's
 //! distances to the body's other markers are the ones off); a short run seen after a gap that
 //! such a jump ran into, with the marker still where the jump put it, is the same jump.
-//! Threshold per marker from its own
-//! data: the median plus `spike.k` (20) robust standard deviations (1.4826 x MAD) of the spike
-//! sizes, never below `spike.floor_mm` (the BeMoBIL rule for velocities, applied to relative
-//! accelerations).
+//! Threshold per marker from its own data: the median plus `spike.k` (20) robust standard
+//! deviations (1.4826 x MAD) of the spike sizes, never below `spike.floor_mm` (the BeMoBIL
+//! rule for velocities, applied to relative accelerations).
 
 use crate::engine::measured_position;
 use crate::engine::stage::{
@@ -358,6 +357,9 @@ pub fn find_jumps(
     // where the jump had put it: the jump went on behind the gap (HDM05's elbow, 310 mm off
     // for 10 frames, then 2 frames hidden, then 2 more seen between occlusions, which stayed,
     // and the local fill across the gap was drawn onto them, up to 287 mm off).
+    // How close two changes of displacement must come to cancel, for a change of `size_mm`:
+    // half the threshold, or a fifth of the change.
+    let tolerance_mm = |size_mm: f64| (thr / 2.0).max(0.2 * size_mm);
     let continues_jump = |a: usize, b: usize, flagged: &[(usize, usize)]| -> bool {
         let Some(x) = (a.saturating_sub(max_len + 1)..a)
             .rev()
@@ -374,7 +376,7 @@ pub fn find_jumps(
         let (Some(jump), Some(since)) = (across(0, p - 1, p, x + 1), across(p, x, a, b)) else {
             return false;
         };
-        jump.norm() >= thr && since.norm() < (thr / 2.0).max(0.2 * jump.norm())
+        jump.norm() >= thr && since.norm() < tolerance_mm(jump.norm())
     };
     let mut out = Vec::new();
     // The previous run of measured frames (first frame, end) and its steps without return
@@ -496,7 +498,7 @@ pub fn find_jumps(
             let partner = (i + 1..events.len()).find(|&j| {
                 !used[j]
                     && events[j].0 - pi <= max_len
-                    && (di + events[j].1).norm() < (thr / 2.0).max(0.2 * di.norm())
+                    && (di + events[j].1).norm() < tolerance_mm(di.norm())
             });
             if let Some(j) = partner {
                 used[i] = true;
@@ -521,7 +523,7 @@ pub fn find_jumps(
                     break;
                 }
                 cum += events[j].1;
-                if cum.norm() < (thr / 2.0).max(0.2 * largest) {
+                if cum.norm() < tolerance_mm(largest) {
                     used[i..=j].fill(true);
                     out.push((pi, events[j].0));
                     break;
@@ -542,7 +544,7 @@ pub fn find_jumps(
                 if used[i] || pj - start > max_len {
                     continue;
                 }
-                let tol = (thr / 2.0).max(0.2 * dj.norm());
+                let tol = tolerance_mm(dj.norm());
                 let Some(k) = (0..prev.len()).find(|&k| {
                     !paired[k] && pj - prev[k].0 <= max_len && (prev[k].1 + dj).norm() < tol
                 }) else {
@@ -611,6 +613,17 @@ pub fn find_jumps(
     (out, Some(thr))
 }
 
+/// [`find_jumps`] of marker `m` against the partners `model` gives it ([`partners`]; rigid
+/// where it is on a rigid body): what the stage runs on every marker.
+pub fn find_jumps_in_model(
+    rec: &Recording,
+    model: &MarkerModel,
+    m: MarkerIndex,
+    p: &SpikeParams,
+) -> Jumps {
+    find_jumps(rec, m, &partners(model, m), model.body_of(m).is_some(), p)
+}
+
 impl BlockStage for Spike {
     fn run(&self, rec: &mut Recording, cx: &BlockContext) -> Result<Box<dyn Report>, StageError> {
         let model = cx.model;
@@ -625,7 +638,7 @@ impl BlockStage for Spike {
         // Found on the recording as it came in, every marker against the same partners.
         let found: Vec<Jumps> = ms
             .iter()
-            .map(|&m| find_jumps(rec, m, &partners(model, m), model.body_of(m).is_some(), p))
+            .map(|&m| find_jumps_in_model(rec, model, m, p))
             .collect();
         for (&m, (segments, thr)) in ms.iter().zip(found) {
             let mut r = SpikeMarkerReport {
@@ -675,13 +688,7 @@ mod tests {
         // Nothing on the truth: no false jump anywhere.
         for m in 0..32 {
             let m = MarkerIndex(m);
-            let (j, _) = find_jumps(
-                &truth,
-                m,
-                &partners(&model, m),
-                model.body_of(m).is_some(),
-                &p,
-            );
+            let (j, _) = find_jumps_in_model(&truth, &model, m, &p);
             assert!(j.is_empty(), "marker {}: {j:?}", m.one_based());
         }
         // A 25 mm jump of hand marker 16 (Hand has five markers) for 12 frames, and of the
@@ -695,13 +702,7 @@ mod tests {
             for f in 2000..2000 + len {
                 shift(&mut rec, f, mi, dir.map(|d| 25.0 * d));
             }
-            let (j, thr) = find_jumps(
-                &rec,
-                mi,
-                &partners(&model, mi),
-                model.body_of(mi).is_some(),
-                &p,
-            );
+            let (j, thr) = find_jumps_in_model(&rec, &model, mi, &p);
             assert_eq!(
                 j,
                 vec![(2000, 2000 + len)],
@@ -710,13 +711,7 @@ mod tests {
             );
             // Its partners are not blamed.
             for q in partners(&model, mi) {
-                let (jq, _) = find_jumps(
-                    &rec,
-                    q,
-                    &partners(&model, q),
-                    model.body_of(q).is_some(),
-                    &p,
-                );
+                let (jq, _) = find_jumps_in_model(&rec, &model, q, &p);
                 assert!(jq.is_empty(), "partner {} blamed: {jq:?}", q.one_based());
             }
         }
@@ -737,13 +732,7 @@ mod tests {
         for f in 3010..3110 {
             rec.set_missing(f, m);
         }
-        let (j, thr) = find_jumps(
-            &rec,
-            m,
-            &partners(&model, m),
-            model.body_of(m).is_some(),
-            &p,
-        );
+        let (j, thr) = find_jumps_in_model(&rec, &model, m, &p);
         assert_eq!(j, vec![(3000, 3010)], "threshold {thr:?}");
         // The same step of 1.5 x the threshold has too little evidence without its return
         // (a real recording's single step of a centimetre), and counts with the share at 1.
@@ -755,25 +744,13 @@ mod tests {
         for f in 3010..3110 {
             rec.set_missing(f, m);
         }
-        let (j, _) = find_jumps(
-            &rec,
-            m,
-            &partners(&model, m),
-            model.body_of(m).is_some(),
-            &p,
-        );
+        let (j, _) = find_jumps_in_model(&rec, &model, m, &p);
         assert!(j.is_empty(), "{j:?}");
         let lenient = SpikeParams {
             unpaired_share: 1.0,
             ..SpikeParams::default()
         };
-        let (j, _) = find_jumps(
-            &rec,
-            m,
-            &partners(&model, m),
-            model.body_of(m).is_some(),
-            &lenient,
-        );
+        let (j, _) = find_jumps_in_model(&rec, &model, m, &lenient);
         assert_eq!(j, vec![(3000, 3010)]);
         // A smooth push of the marker alone (30 mm over 40 frames and back, a skin marker
         // pushed by a sleeve) is no jump.
@@ -783,13 +760,7 @@ mod tests {
             let bump = 30.0 * (std::f32::consts::PI * x).sin().powi(2);
             shift(&mut rec, f, m, [bump, 0.0, 0.0]);
         }
-        let (j, thr) = find_jumps(
-            &rec,
-            m,
-            &partners(&model, m),
-            model.body_of(m).is_some(),
-            &p,
-        );
+        let (j, thr) = find_jumps_in_model(&rec, &model, m, &p);
         assert!(j.is_empty(), "{j:?}, threshold {thr:?}");
     }
 
@@ -950,9 +921,7 @@ mod tests {
         for f in (2990..3000).chain(3001..3010).chain(3012..3020) {
             rec.set_missing(f, m);
         }
-        let run = |rec: &Recording| {
-            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
-        };
+        let run = |rec: &Recording| find_jumps_in_model(rec, &model, m, &p).0;
         assert!(run(&rec).is_empty(), "{:?}", run(&rec));
         shift(&mut rec, 3000, m, [0.0, 0.0, 220.0]);
         for f in 3010..3012 {
@@ -972,9 +941,7 @@ mod tests {
         for f in 3000..3020 {
             rec.set_missing(f, m);
         }
-        let run = |rec: &Recording| {
-            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
-        };
+        let run = |rec: &Recording| find_jumps_in_model(rec, &model, m, &p).0;
         assert!(run(&rec).is_empty(), "{:?}", run(&rec));
         shift(&mut rec, 2999, m, [0.0, 60.0, 0.0]);
         assert_eq!(run(&rec), vec![(2999, 3000)]);
@@ -999,13 +966,7 @@ mod tests {
             for f in 2009..2025 {
                 shift(&mut rec, f, mi, [20.0, 0.0, -14.0]);
             }
-            let (j, thr) = find_jumps(
-                &rec,
-                mi,
-                &partners(&model, mi),
-                model.body_of(mi).is_some(),
-                &p,
-            );
+            let (j, thr) = find_jumps_in_model(&rec, &model, mi, &p);
             assert_eq!(j, vec![(2000, 2025)], "marker {}, threshold {thr:?}", m + 1);
             // A chain that does not come back within spike.max_jump_s stays: the same two
             // displacements with the second held for a second.
@@ -1016,13 +977,7 @@ mod tests {
             for f in 2009..2009 + 480 {
                 shift(&mut long, f, mi, [20.0, 0.0, -14.0]);
             }
-            let (j, _) = find_jumps(
-                &long,
-                mi,
-                &partners(&model, mi),
-                model.body_of(mi).is_some(),
-                &p,
-            );
+            let (j, _) = find_jumps_in_model(&long, &model, mi, &p);
             assert!(
                 j.iter().all(|&(a, b)| b <= 2009 || a >= 2009 + 480),
                 "marker {}: {j:?}",
@@ -1045,15 +1000,7 @@ mod tests {
             for f in 2004..2018 {
                 rec.set_missing(f, mi);
             }
-            let run = |rec: &Recording| {
-                find_jumps(
-                    rec,
-                    mi,
-                    &partners(&model, mi),
-                    model.body_of(mi).is_some(),
-                    &p,
-                )
-            };
+            let run = |rec: &Recording| find_jumps_in_model(rec, &model, mi, &p);
             assert!(run(&rec).0.is_empty(), "{:?}", run(&rec));
             for f in (2001..2004).chain(2018..2030) {
                 shift(&mut rec, f, mi, [0.0, 21.0, 21.4]);
@@ -1090,9 +1037,7 @@ mod tests {
         for f in (2010..2012).chain(2014..2040) {
             rec.set_missing(f, m);
         }
-        let run = |rec: &Recording| {
-            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
-        };
+        let run = |rec: &Recording| find_jumps_in_model(rec, &model, m, &p).0;
         assert!(run(&rec).is_empty(), "{:?}", run(&rec));
         // Displaced by its mirror image through the plane of its partners whose distance to it
         // is stable (the hand's): those distances, all a run of two frames has to vote with,
@@ -1144,9 +1089,7 @@ mod tests {
         for f in (2990..3010).chain(3016..3030) {
             rec.set_missing(f, m);
         }
-        let run = |rec: &Recording| {
-            find_jumps(rec, m, &partners(&model, m), model.body_of(m).is_some(), &p).0
-        };
+        let run = |rec: &Recording| find_jumps_in_model(rec, &model, m, &p).0;
         assert!(run(&rec).is_empty(), "{:?}", run(&rec));
         for f in 3010..3016 {
             shift(&mut rec, f, m, [0.0, 0.0, 40.0]);
