@@ -231,11 +231,14 @@ fn pipeline(args: &Args) -> Result<()> {
             if let Some(share) = s.calibrated_share {
                 outln!(
                     out,
-                    "  expected error: {:.1} % of the fills carry one; within a factor of 1.5 of the actual median error in {:.0} % of {} marker x gap length classes (with fills from >= {} gaps)",
+                    "  expected error: {:.1} % of the fills carry one; within a factor of 1.5 of the actual median error in {:.0} % of {} marker x gap length classes (with fills from >= {} gaps), in {} of {} gaps one by one",
                     pct(s.filled_with_expected, s.filled),
                     100.0 * share,
                     s.calibration_rows_judged,
-                    mocapfix::engine::validate::pipeline::CALIBRATION_MIN_GAPS
+                    mocapfix::engine::validate::pipeline::CALIBRATION_MIN_GAPS,
+                    s.gap_calibrated_share
+                        .map_or("-".into(), |x| format!("{:.0} %", 100.0 * x)),
+                    s.gap_calibration.iter().map(|g| g.runs).sum::<usize>()
                 );
             }
             if printed.is_ok() {

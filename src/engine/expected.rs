@@ -346,10 +346,15 @@ const SPLINE_PROXY_FLOOR_MM: f32 = 0.5;
 const SELF_TEST_FLOOR_MM: f32 = 0.2;
 
 /// Stages that test their method on the recording itself and give each fill that test's
-/// error (the local stage on the measured stretches beside a gap, the body stage on
-/// stretches where the body was seen): a measure of the gap's difficulty, scaled by the
-/// reruns' ratio of actual to tested error like the spline's proxy.
-const SELF_TESTED: [FillMethod; 2] = [FillMethod::LocalFit, FillMethod::Body];
+/// error (the local stage and the within stage's pose bridge on the measured stretches
+/// beside a gap, the body stage on stretches where the body was seen): a measure of the
+/// gap's difficulty, scaled by the reruns' ratio of actual to tested error like the
+/// spline's proxy.
+const SELF_TESTED: [FillMethod; 3] = [
+    FillMethod::LocalFit,
+    FillMethod::Body,
+    FillMethod::PoseInterpolation,
+];
 
 /// How hard a spline finds `frames` of marker `m`: the mean distance by which a spline
 /// across the same frames misses the markers it moves with (`spike::partners`: its rigid
@@ -1046,8 +1051,12 @@ fn assign(
                 // stage), the smaller wins; else it
                 // is decided on the reruns' samples both filled: the median of the
                 // candidate's error minus the stage's.
+                // Not the pose bridge's test: it says how hard a gap is for the bridge, not
+                // for the candidate, and deciding by it chose worse (pipeline MAE on CMU
+                // 135_02 / HDM05 mm / the demo 4.58 / 1.87 / 2.29 -> 5.61 / 2.10 / 2.47 mm).
+                let decides = method_of(p).is_some_and(|x| x != FillMethod::PoseInterpolation);
                 let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (own_gap, per_gap) {
-                    (Some((es, _)), true) => eg < es,
+                    (Some((es, _)), true) if decides => eg < es,
                     _ => method_of(p)
                         .is_none_or(|x| candidate_wins(&pairs, model, m, x, Cell::any(class))),
                 };

@@ -337,7 +337,13 @@ mod tests {
                 "frame {f}"
             );
         }
-        assert!((0..out.frames()).all(|f| out.expected_error_mm(f, MarkerIndex(0)).is_none()));
+        // (the within stage's pose bridges of the head keep theirs, untouched).
+        let head = MarkerIndex(0);
+        assert!(
+            (0..out.frames())
+                .all(|f| out.expected_error_mm(f, head) == rigid.expected_error_mm(f, head))
+        );
+        assert!((0..out.frames()).any(|f| rigid.expected_error_mm(f, head).is_some()));
         let ratio = expected as f64 / med;
         assert!(
             ratio > 0.5 && ratio < 2.0,

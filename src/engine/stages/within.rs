@@ -148,6 +148,9 @@ pub struct Edit {
     pub local: usize,
     pub position_mm: [f64; 3],
     pub provenance: Provenance,
+    /// The stage's own measure of the fill's difficulty, mm, where it has one (the pose
+    /// bridge's test error).
+    pub expected_mm: Option<f32>,
 }
 
 /// What correcting one body over a range of frames produced.
@@ -214,6 +217,7 @@ pub fn correct_body(
                         local: i,
                         position_mm: to_array(world_from_body * t),
                         provenance,
+                        expected_mm: None,
                     });
                 }
             }
@@ -441,8 +445,9 @@ fn blend_fill_ends(
     }
 }
 
-/// The body's poses over frames `a..b` of `fitted` (all None there), interpolated from the
-/// fitted poses on either side (translation and sign-continuous quaternion by `opts`).
+/// The body's poses over frames `a..b` of `fitted` (taken as unknown there), interpolated
+/// from the fitted poses on either side (translation and sign-continuous quaternion by
+/// `opts`).
 fn interpolate_poses(
     fitted: &[Option<Isometry3<f64>>],
     a: usize,
@@ -453,7 +458,9 @@ fn interpolate_poses(
     let ctx = context_frames(b - a, rate_hz, opts);
     let lo = a.saturating_sub(ctx + 1);
     let hi = (b + ctx + 1).min(fitted.len());
-    let window = &fitted[lo..hi];
+    let window: Vec<Option<Isometry3<f64>>> = (lo..hi)
+        .map(|j| if (a..b).contains(&j) { None } else { fitted[j] })
+        .collect();
     let translations: Vec<Option<[f64; 3]>> = window
         .iter()
         .map(|p| p.map(|p| to_array(Point3::from(p.translation.vector))))
@@ -528,9 +535,89 @@ fn hinge(
     Some(world_from_world * pose)
 }
 
+/// The interpolated `pose` of a frame placed on the markers of `obs` seen there: turned onto
+/// them where two are seen and the body holds its shape ([`hinge`]), else shifted by their
+/// mean offset.
+fn pin_pose(
+    template: &Template,
+    obs: &[Option<Point3<f64>>],
+    pose: Isometry3<f64>,
+) -> Isometry3<f64> {
+    if let Some(turned) = hinge(template, obs, &pose) {
+        return turned;
+    }
+    let shifts: Vec<Vector3<f64>> = (0..obs.len())
+        .filter_map(|i| Some(obs[i]? - pose * template.markers_in_body[i]?))
+        .collect();
+    let mut pose = pose;
+    if !shifts.is_empty() {
+        pose.translation.vector += shifts.iter().sum::<Vector3<f64>>() / shifts.len() as f64;
+    }
+    pose
+}
+
+/// How many stretches, half a gap apart, are tried on each side of a gap for the pose
+/// bridge's test.
+const POSE_TEST_TRIES: usize = 8;
+
+/// The pose bridge's own measure of a gap's difficulty: the same bridge over stretches of
+/// the gap's length where the body was fitted (and at their ends), the nearest on either
+/// side of the gap, with the gap's pattern of seen markers copied frame by frame; the mean
+/// distance by which it misses the markers the pattern hides, over both stretches, mm (None
+/// where no such stretch is found). A bridge's error is the body's motion it cannot see, and
+/// the motion beside a gap is seen: on the demo, feet hidden for 0.4-0.9 s erred 8-43 mm
+/// where the pool of the feet's bridges said 7.5 mm for all of them.
+#[allow(clippy::too_many_arguments)]
+fn pose_bridge_test_mm(
+    rec: &Recording,
+    ms: &[MarkerIndex],
+    template: &Template,
+    fitted: &[Option<Isometry3<f64>>],
+    start: usize,
+    a: usize,
+    b: usize,
+    opts: &TemporalOptions,
+) -> Option<f32> {
+    let len = b - a;
+    let stretch_ok = |s: usize| {
+        s >= 1 && s + len < fitted.len() && fitted[s - 1..=s + len].iter().all(Option::is_some)
+    };
+    let step = (len / 2).max(1);
+    let before = (1..=POSE_TEST_TRIES)
+        .filter_map(|k| a.checked_sub(1 + k * step).filter(|&s| s + len < a))
+        .find(|&s| stretch_ok(s));
+    let after = (0..POSE_TEST_TRIES)
+        .map(|k| b + 1 + k * step)
+        .find(|&s| stretch_ok(s));
+    let mut tests = Vec::new();
+    for s in [before, after].into_iter().flatten() {
+        let Some(poses) = interpolate_poses(fitted, s, s + len, rec.rate_hz(), opts) else {
+            continue;
+        };
+        let (mut sum, mut n) = (0.0, 0usize);
+        for (j, pose) in poses.into_iter().enumerate() {
+            let pattern = observed(rec, ms, start + a + j);
+            let here = observed(rec, ms, start + s + j);
+            let seen: Vec<Option<Point3<f64>>> =
+                (0..ms.len()).map(|i| pattern[i].and(here[i])).collect();
+            let pose = pin_pose(template, &seen, pose);
+            for i in (0..ms.len()).filter(|&i| pattern[i].is_none()) {
+                if let (Some(x), Some(t)) = (here[i], template.markers_in_body[i]) {
+                    sum += (pose * t - x).norm();
+                    n += 1;
+                }
+            }
+        }
+        if n > 0 {
+            tests.push(sum / n as f64);
+        }
+    }
+    (!tests.is_empty()).then(|| (tests.iter().sum::<f64>() / tests.len() as f64) as f32)
+}
+
 /// Bridges frames `a..b` (indices into `fitted`, which starts at frame `start`) by
-/// interpolating the body pose, then shifts it onto any markers still measured there (turned
-/// onto them where two are seen and the body holds its shape: [`hinge`]).
+/// interpolating the body pose, then pins it on any markers still measured there
+/// ([`pin_pose`]). Each fill carries the bridge's test error ([`pose_bridge_test_mm`]).
 #[allow(clippy::too_many_arguments)]
 fn bridge_pose(
     rec: &Recording,
@@ -546,19 +633,10 @@ fn bridge_pose(
     let Some(poses) = interpolate_poses(fitted, a, b, rec.rate_hz(), opts) else {
         return false;
     };
-    for (j, mut pose) in poses.into_iter().enumerate() {
+    let test_mm = pose_bridge_test_mm(rec, ms, template, fitted, start, a, b, opts);
+    for (j, pose) in poses.into_iter().enumerate() {
         let f = start + a + j;
-        // Markers still measured in this frame pin the interpolated pose's position.
-        let obs = observed(rec, ms, f);
-        let shifts: Vec<Vector3<f64>> = (0..ms.len())
-            .filter_map(|i| Some(obs[i]? - pose * template.markers_in_body[i]?))
-            .collect();
-        if let Some(turned) = hinge(template, &obs, &pose) {
-            pose = turned;
-        } else if !shifts.is_empty() {
-            let mean = shifts.iter().sum::<Vector3<f64>>() / shifts.len() as f64;
-            pose.translation.vector += mean;
-        }
+        let pose = pin_pose(template, &observed(rec, ms, f), pose);
         for (i, &m) in ms.iter().enumerate() {
             if let Some(tb) = template.markers_in_body[i]
                 && !rec.is_valid(f, m)
@@ -568,6 +646,7 @@ fn bridge_pose(
                     local: i,
                     position_mm: to_array(pose * tb),
                     provenance: Provenance::filled(FillMethod::PoseInterpolation),
+                    expected_mm: test_mm,
                 });
             }
         }
@@ -651,6 +730,7 @@ fn bridge_markers(
                     local: i,
                     position_mm,
                     provenance: Provenance::filled(FillMethod::Spline),
+                    expected_mm: None,
                 });
             }
         }
@@ -658,7 +738,7 @@ fn bridge_markers(
     true
 }
 
-/// Applies a body's edits to a recording.
+/// Applies a body's edits to a recording, with the expected errors they carry.
 pub fn apply_edits(out: &mut Recording, ms: &[MarkerIndex], edits: &[Edit]) {
     for e in edits {
         let p = e.position_mm;
@@ -669,6 +749,11 @@ pub fn apply_edits(out: &mut Recording, ms: &[MarkerIndex], edits: &[Edit]) {
             e.provenance,
         );
     }
+    out.give_expected_errors_mm(
+        edits
+            .iter()
+            .filter_map(|e| Some((e.frame, ms[e.local], e.expected_mm?))),
+    );
 }
 
 /// Runs the within-block rigid stage. `rec` must be in model order (see `io::bind`).
@@ -1006,6 +1091,116 @@ mod tests {
             }
         }
         assert!(worst < 30.0, "worst bridged head error {worst:.1} mm");
+    }
+}
+
+#[cfg(test)]
+mod pose_test_tests {
+    use super::*;
+    use crate::model::{LengthUnit, SourceInfo};
+
+    /// Four markers of a rigid plate, 100 Hz, translated along x by `x_mm(t)`.
+    fn plate(x_mm: impl Fn(f64) -> f64) -> Recording {
+        let offsets = [
+            [0.0, 0.0, 0.0],
+            [80.0, 0.0, 0.0],
+            [0.0, 60.0, 0.0],
+            [30.0, 20.0, 50.0],
+        ];
+        let frames = 1000;
+        let mut pos = Vec::with_capacity(frames * 4);
+        for f in 0..frames {
+            let x = x_mm(f as f64 / 100.0);
+            for o in offsets {
+                pos.push([(o[0] + x) as f32, o[1] as f32, (o[2] + 1000.0) as f32]);
+            }
+        }
+        let labels = (1..=4).map(|k| format!("P{k}")).collect();
+        Recording::from_positions_mm(
+            100.0,
+            labels,
+            pos,
+            SourceInfo::new("test", LengthUnit::Millimetres),
+        )
+        .unwrap()
+    }
+
+    /// The plate as `seen`, hidden over `gap`, corrected: the bridge's fills, their expected errors and
+    /// their actual errors (mean, mm).
+    fn bridged(truth: &Recording, seen: &Recording, gap: Range<usize>) -> (Vec<Edit>, f64) {
+        let ms: Vec<MarkerIndex> = (0..4).map(MarkerIndex).collect();
+        let mut rec = seen.clone();
+        for f in gap.clone() {
+            for &m in &ms {
+                rec.set_missing(f, m);
+            }
+        }
+        let p = RigidParams::default();
+        let template = body_template(&rec, &ms, &p, &|_| false);
+        let c = correct_body(&rec, &ms, &template, &p, 0..rec.frames());
+        let fills: Vec<Edit> = c
+            .edits
+            .into_iter()
+            .filter(|e| gap.contains(&e.frame))
+            .collect();
+        assert!(
+            fills
+                .iter()
+                .all(|e| e.provenance == Provenance::filled(FillMethod::PoseInterpolation))
+        );
+        assert_eq!(fills.len(), gap.len() * 4);
+        let actual = fills
+            .iter()
+            .map(|e| {
+                let t = truth.position_mm(e.frame, ms[e.local]).unwrap();
+                (0..3)
+                    .map(|k| (e.position_mm[k] - t[k] as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .sum::<f64>()
+            / fills.len() as f64;
+        (fills, actual)
+    }
+
+    #[test]
+    fn a_pose_bridge_carries_its_test_beside_the_gap_as_expected_error() {
+        // Steady walking: the bridge is exact and tests so.
+        let steady = plate(|t| 1200.0 * t);
+        let (fills, actual) = bridged(&steady, &steady, 500..560);
+        let e = fills[0].expected_mm.expect("a test error");
+        assert!(fills.iter().all(|f| f.expected_mm == Some(e)));
+        assert!(e < 0.5 && actual < 0.5, "test {e} mm, actual {actual} mm");
+        // A sway that a 0.6 s gap hides: the bridge errs, and the same bridge beside the
+        // gap, where the sway goes on, says how much. The stretches tried are 61 frames
+        // before and after the gap; with a period of 61 frames they see the sway as the gap
+        // hid it (at other phases they see more or less of it: the reruns' ratio and pools
+        // take the average).
+        let sway = |t: f64| 1200.0 * t + 60.0 * (std::f64::consts::TAU * t * 100.0 / 61.0).sin();
+        let swaying = plate(sway);
+        let (fills, actual) = bridged(&swaying, &swaying, 500..560);
+        let e = fills[0].expected_mm.expect("a test error") as f64;
+        assert!(actual > 5.0, "the sway is not seen: {actual} mm");
+        assert!(
+            e > actual / 1.2 && e < actual * 1.2,
+            "test {e} mm, actual {actual} mm"
+        );
+        // At another phase the test is still of the sway's size, not of steady walking's.
+        let (fills, actual) = bridged(&swaying, &swaying, 520..580);
+        let e = fills[0].expected_mm.expect("a test error") as f64;
+        assert!(
+            e > actual / 4.0 && e < actual * 4.0,
+            "test {e} mm, actual {actual} mm"
+        );
+        // Where no stretch beside the gap is fitted throughout (two of the four markers
+        // missing every 40 frames), there is no test.
+        let mut holed = steady.clone();
+        for f in (0..1000).filter(|f| f % 40 == 0) {
+            holed.set_missing(f, MarkerIndex(0));
+            holed.set_missing(f, MarkerIndex(1));
+        }
+        let (fills, _) = bridged(&steady, &holed, 500..560);
+        assert!(fills.iter().all(|f| f.expected_mm.is_none()));
     }
 }
 

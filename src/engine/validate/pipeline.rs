@@ -181,6 +181,23 @@ pub struct PipelineScore {
     pub calibrated_share: Option<f64>,
     /// How many rows that share is of.
     pub calibration_rows_judged: usize,
+    /// Expected against actual error gap by gap: per fill method, of the runs of hidden
+    /// samples filled by it (consecutive, one method), how many have a median expected error
+    /// within a factor of 1.5 of their median actual error. A class's median can be right
+    /// while every gap in it is wrong; this says how well each fill's own number holds.
+    pub gap_calibration: Vec<GapCalibration>,
+    /// Of all those runs, the share within a factor of 1.5.
+    pub gap_calibrated_share: Option<f64>,
+}
+
+/// How well the expected error held gap by gap for one fill method (see
+/// [`PipelineScore::gap_calibration`]).
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct GapCalibration {
+    pub method: Option<crate::model::FillMethod>,
+    pub runs: usize,
+    /// Runs whose median expected error is within a factor of 1.5 of the median actual.
+    pub within: usize,
 }
 
 /// One added LED jump (a run of consecutive jump samples of one marker, overlapping jumps
@@ -573,6 +590,7 @@ fn calibrate(
             });
         }
     }
+    calibrate_gaps(s, truth, obs, corrected);
     let judged: Vec<&CalibrationRow> = s
         .calibration
         .iter()
@@ -588,11 +606,129 @@ fn calibrate(
     });
 }
 
+/// Whether an expected error is within a factor of 1.5 of an actual one (both floored at
+/// [`CALIBRATION_FLOOR_MM`]).
+fn within_calibration(expected_mm: f64, actual_mm: f64) -> bool {
+    let r = expected_mm.max(CALIBRATION_FLOOR_MM) / actual_mm.max(CALIBRATION_FLOOR_MM);
+    (1.0 / 1.5..=1.5).contains(&r)
+}
+
+/// The gap-by-gap calibration ([`PipelineScore::gap_calibration`]).
+fn calibrate_gaps(
+    s: &mut PipelineScore,
+    truth: &Recording,
+    obs: &Recording,
+    corrected: &Recording,
+) {
+    use crate::model::ProvenanceKind;
+    let median = |v: &mut [f64]| crate::model::stats::median(v).unwrap_or(f64::NAN);
+    let mut by: std::collections::BTreeMap<u8, GapCalibration> = Default::default();
+    for m in 0..truth.markers().min(corrected.markers()) {
+        let mi = MarkerIndex(m);
+        let mut f = 0;
+        while f < truth.frames() {
+            if obs.is_valid(f, mi) {
+                f += 1;
+                continue;
+            }
+            let p = corrected.provenance(f, mi);
+            let (mut expected, mut actual) = (Vec::new(), Vec::new());
+            while f < truth.frames() && !obs.is_valid(f, mi) && corrected.provenance(f, mi) == p {
+                if let (Some(t), Some(x), Some(e)) = (
+                    truth.position_mm(f, mi),
+                    corrected.position_mm(f, mi),
+                    corrected.expected_error_mm(f, mi),
+                ) {
+                    expected.push(e as f64);
+                    actual.push(distance_mm(x, [t[0] as f64, t[1] as f64, t[2] as f64]));
+                }
+                f += 1;
+            }
+            if expected.is_empty() {
+                continue;
+            }
+            let method = match p.kind() {
+                ProvenanceKind::Filled(x) | ProvenanceKind::Replaced(x) => Some(x),
+                _ => None,
+            };
+            let row = by
+                .entry(method.map_or(u8::MAX, |x| x as u8))
+                .or_insert(GapCalibration {
+                    method,
+                    ..Default::default()
+                });
+            row.runs += 1;
+            if within_calibration(median(&mut expected), median(&mut actual)) {
+                row.within += 1;
+            }
+        }
+    }
+    s.gap_calibration = by.into_values().collect();
+    let (runs, within) = s
+        .gap_calibration
+        .iter()
+        .fold((0, 0), |(r, w), g| (r + g.runs, w + g.within));
+    s.gap_calibrated_share = (runs > 0).then(|| within as f64 / runs as f64);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::demo::{DemoConfig, generate};
     use crate::engine::stages;
+
+    #[test]
+    fn each_gap_is_judged_on_its_own_expected_error() {
+        use crate::model::{FillMethod, LengthUnit, Provenance, SourceInfo};
+        // One marker, 100 frames at rest; two gaps filled 4 mm off, by one method each, the
+        // first expected to err 4.5 mm (within 1.5x), the second 20 mm (not).
+        let truth = Recording::from_positions_mm(
+            100.0,
+            vec!["A".into()],
+            vec![[0.0; 3]; 100],
+            SourceInfo::new("test", LengthUnit::Millimetres),
+        )
+        .unwrap();
+        let mut obs = truth.clone();
+        let mut corrected = truth.clone();
+        let m = MarkerIndex(0);
+        let mut expected = Vec::new();
+        for (gap, method, e) in [
+            (10..20, FillMethod::Spline, 4.5),
+            (50..60, FillMethod::GlobalPca, 20.0),
+        ] {
+            for f in gap {
+                obs.set_missing(f, m);
+                corrected.set(f, m, [4.0, 0.0, 0.0], Provenance::filled(method));
+                expected.push((f, m, e));
+            }
+        }
+        corrected.give_expected_errors_mm(expected);
+        let mut s = PipelineScore::default();
+        calibrate_gaps(&mut s, &truth, &obs, &corrected);
+        let row = |x| {
+            s.gap_calibration
+                .iter()
+                .find(|g| g.method == Some(x))
+                .cloned()
+        };
+        assert_eq!(
+            row(FillMethod::Spline).map(|g| (g.runs, g.within)),
+            Some((1, 1))
+        );
+        assert_eq!(
+            row(FillMethod::GlobalPca).map(|g| (g.runs, g.within)),
+            Some((1, 0))
+        );
+        assert_eq!(s.gap_calibrated_share, Some(0.5));
+        // Two methods in one gap are two runs, each judged on its own.
+        corrected.set(15, m, [4.0, 0.0, 0.0], Provenance::filled(FillMethod::Body));
+        corrected.give_expected_errors_mm([(15, m, 4.0)]);
+        let mut s = PipelineScore::default();
+        calibrate_gaps(&mut s, &truth, &obs, &corrected);
+        assert_eq!(s.gap_calibration.iter().map(|g| g.runs).sum::<usize>(), 4);
+        assert_eq!(s.gap_calibrated_share, Some(0.75));
+    }
 
     #[test]
     fn a_mask_laid_from_frame_zero_hides_its_own_samples() {
