@@ -566,7 +566,7 @@ const POSE_TEST_TRIES: usize = 8;
 /// distance by which it misses the markers the pattern hides, over both stretches, mm (None
 /// where no such stretch is found). A bridge's error is the body's motion it cannot see, and
 /// the motion beside a gap is seen: on the demo, feet hidden for 0.4-0.9 s erred 8-43 mm
-/// where the pool of the feet's bridges said 7.5 mm for all of them.
+/// where the pools of the feet's bridges said 7.5-19 mm per marker, whatever the gap.
 #[allow(clippy::too_many_arguments)]
 fn pose_bridge_test_mm(
     rec: &Recording,
