@@ -556,6 +556,58 @@ fn pin_pose(
     pose
 }
 
+/// The body's poses over frames `a..b` of `fitted` (taken as unknown there), each pinned on
+/// the markers `seen(j)` says are seen in frame `j` (an index into `fitted`): the poses are
+/// interpolated from the fitted ones on either side, then, where two markers are seen and the
+/// body holds its shape, turned onto them ([`hinge`]); those frames are then knots of a second
+/// interpolation of the frames between them, so that a foot seen by its heel and toe in the
+/// middle of a long gap turns the frames around them too (HDM05 mm, a foot kicking through a
+/// 0.8 s run without a fit: the toe of the poses interpolated from the run's ends only erred up
+/// to 195 mm, 1.6 mm where heel and fifth metatarsal were seen). The others are pinned by
+/// [`pin_pose`].
+#[allow(clippy::too_many_arguments)]
+fn bridge_poses(
+    template: &Template,
+    fitted: &[Option<Isometry3<f64>>],
+    a: usize,
+    b: usize,
+    rate_hz: f64,
+    opts: &TemporalOptions,
+    seen: &dyn Fn(usize) -> Vec<Option<Point3<f64>>>,
+) -> Option<Vec<Isometry3<f64>>> {
+    let first = interpolate_poses(fitted, a, b, rate_hz, opts)?;
+    let knots: Vec<Option<Isometry3<f64>>> = first
+        .iter()
+        .enumerate()
+        .map(|(j, pose)| hinge(template, &seen(a + j), pose))
+        .collect();
+    let mut poses = first;
+    if knots.iter().any(Option::is_some) {
+        // The window the gap's interpolation reads (a shorter run reads less of it).
+        let ctx = context_frames(b - a, rate_hz, opts);
+        let lo = a.saturating_sub(ctx + 1);
+        let hi = (b + ctx + 1).min(fitted.len());
+        let mut with_knots = fitted[lo..hi].to_vec();
+        for (j, k) in knots.iter().enumerate() {
+            with_knots[a - lo + j] = *k;
+        }
+        for (ra, rb) in missing_runs(&knots) {
+            let (ra, rb) = (a - lo + ra, a - lo + rb);
+            let Some(between) = interpolate_poses(&with_knots, ra, rb, rate_hz, opts) else {
+                continue;
+            };
+            poses[ra + lo - a..rb + lo - a].copy_from_slice(&between);
+        }
+    }
+    Some(
+        poses
+            .into_iter()
+            .enumerate()
+            .map(|(j, pose)| pin_pose(template, &seen(a + j), pose))
+            .collect(),
+    )
+}
+
 /// How many stretches, half a gap apart, are tried on each side of a gap for the pose
 /// bridge's test.
 const POSE_TEST_TRIES: usize = 8;
@@ -591,16 +643,20 @@ fn pose_bridge_test_mm(
         .find(|&s| stretch_ok(s));
     let mut tests = Vec::new();
     for s in [before, after].into_iter().flatten() {
-        let Some(poses) = interpolate_poses(fitted, s, s + len, rec.rate_hz(), opts) else {
+        // Frame `j` of the stretch sees the markers frame `j` of the gap saw.
+        let seen = |j: usize| -> Vec<Option<Point3<f64>>> {
+            let pattern = observed(rec, ms, start + a + (j - s));
+            let here = observed(rec, ms, start + j);
+            (0..ms.len()).map(|i| pattern[i].and(here[i])).collect()
+        };
+        let Some(poses) = bridge_poses(template, fitted, s, s + len, rec.rate_hz(), opts, &seen)
+        else {
             continue;
         };
         let (mut sum, mut n) = (0.0, 0usize);
         for (j, pose) in poses.into_iter().enumerate() {
             let pattern = observed(rec, ms, start + a + j);
             let here = observed(rec, ms, start + s + j);
-            let seen: Vec<Option<Point3<f64>>> =
-                (0..ms.len()).map(|i| pattern[i].and(here[i])).collect();
-            let pose = pin_pose(template, &seen, pose);
             for i in (0..ms.len()).filter(|&i| pattern[i].is_none()) {
                 if let (Some(x), Some(t)) = (here[i], template.markers_in_body[i]) {
                     sum += (pose * t - x).norm();
@@ -616,8 +672,8 @@ fn pose_bridge_test_mm(
 }
 
 /// Bridges frames `a..b` (indices into `fitted`, which starts at frame `start`) by
-/// interpolating the body pose, then pins it on any markers still measured there
-/// ([`pin_pose`]). Each fill carries the bridge's test error ([`pose_bridge_test_mm`]).
+/// interpolating the body pose and pinning it on any markers still measured there
+/// ([`bridge_poses`]). Each fill carries the bridge's test error ([`pose_bridge_test_mm`]).
 #[allow(clippy::too_many_arguments)]
 fn bridge_pose(
     rec: &Recording,
@@ -630,13 +686,13 @@ fn bridge_pose(
     opts: &TemporalOptions,
     c: &mut BodyCorrection,
 ) -> bool {
-    let Some(poses) = interpolate_poses(fitted, a, b, rec.rate_hz(), opts) else {
+    let seen = |j: usize| observed(rec, ms, start + j);
+    let Some(poses) = bridge_poses(template, fitted, a, b, rec.rate_hz(), opts, &seen) else {
         return false;
     };
     let test_mm = pose_bridge_test_mm(rec, ms, template, fitted, start, a, b, opts);
     for (j, pose) in poses.into_iter().enumerate() {
         let f = start + a + j;
-        let pose = pin_pose(template, &observed(rec, ms, f), pose);
         for (i, &m) in ms.iter().enumerate() {
             if let Some(tb) = template.markers_in_body[i]
                 && !rec.is_valid(f, m)
@@ -1101,6 +1157,11 @@ mod pose_test_tests {
 
     /// Four markers of a rigid plate, 100 Hz, translated along x by `x_mm(t)`.
     fn plate(x_mm: impl Fn(f64) -> f64) -> Recording {
+        plate_posed(|t| Isometry3::translation(x_mm(t), 0.0, 1000.0))
+    }
+
+    /// The plate posed by `world_from_body(t)`.
+    fn plate_posed(world_from_body: impl Fn(f64) -> Isometry3<f64>) -> Recording {
         let offsets = [
             [0.0, 0.0, 0.0],
             [80.0, 0.0, 0.0],
@@ -1110,9 +1171,10 @@ mod pose_test_tests {
         let frames = 1000;
         let mut pos = Vec::with_capacity(frames * 4);
         for f in 0..frames {
-            let x = x_mm(f as f64 / 100.0);
+            let pose = world_from_body(f as f64 / 100.0);
             for o in offsets {
-                pos.push([(o[0] + x) as f32, o[1] as f32, (o[2] + 1000.0) as f32]);
+                let p = pose * Point3::new(o[0], o[1], o[2]);
+                pos.push([p.x as f32, p.y as f32, p.z as f32]);
             }
         }
         let labels = (1..=4).map(|k| format!("P{k}")).collect();
@@ -1201,6 +1263,76 @@ mod pose_test_tests {
         }
         let (fills, _) = bridged(&steady, &holed, 500..560);
         assert!(fills.iter().all(|f| f.expected_mm.is_none()));
+    }
+
+    #[test]
+    fn two_markers_seen_inside_a_long_gap_turn_the_frames_around_them() {
+        // The plate turns to and fro about the vertical (0.8 rad at 1 Hz) while it walks; it
+        // is unfitted over 0.6 s, and its first two markers are seen for 5 frames in the
+        // middle.
+        let truth = plate_posed(|t| {
+            Isometry3::new(
+                Vector3::new(1200.0 * t, 0.0, 1000.0),
+                Vector3::z() * 0.8 * (std::f64::consts::TAU * t).sin(),
+            )
+        });
+        let ms: Vec<MarkerIndex> = (0..4).map(MarkerIndex).collect();
+        let gap = 500..560;
+        let knots = 528..533;
+        let mut rec = truth.clone();
+        for f in gap.clone() {
+            for &m in &ms[if knots.contains(&f) { 2 } else { 0 }..] {
+                rec.set_missing(f, m);
+            }
+        }
+        let p = RigidParams::default();
+        let template = body_template(&rec, &ms, &p, &|_| false);
+        let c = correct_body(&rec, &ms, &template, &p, 0..rec.frames());
+        let error = |f: usize, i: usize, x: Point3<f64>| {
+            let t = truth.position_mm(f, ms[i]).unwrap();
+            (x - Point3::new(t[0] as f64, t[1] as f64, t[2] as f64)).norm()
+        };
+        let fills: Vec<(usize, usize, f64)> = c
+            .edits
+            .iter()
+            .filter(|e| gap.contains(&e.frame))
+            .map(|e| {
+                let x = Point3::from(Vector3::from(e.position_mm));
+                (e.frame, e.local, error(e.frame, e.local, x))
+            })
+            .collect();
+        assert_eq!(fills.len(), gap.len() * 4 - knots.len() * 2);
+        // Where the two are seen, the others are where they are.
+        assert!(
+            fills
+                .iter()
+                .filter(|(f, _, _)| knots.contains(f))
+                .all(|(_, _, e)| *e < 1.0)
+        );
+        // Over the gap, half the error or less of poses interpolated from its ends alone.
+        let mean = fills.iter().map(|(_, _, e)| e).sum::<f64>() / fills.len() as f64;
+        let opts = TemporalOptions {
+            max_gap_s: p.max_gap_s,
+            lowpass_hz: p.lowpass_hz,
+            ..Default::default()
+        };
+        let fitted: Vec<Option<Isometry3<f64>>> = (0..rec.frames())
+            .map(|f| fit_without(&template, &observed(&rec, &ms, f), 0))
+            .collect();
+        let ends_only = interpolate_poses(&fitted, gap.start, gap.end, 100.0, &opts).unwrap();
+        let plain: Vec<f64> = fills
+            .iter()
+            .map(|&(f, i, _)| {
+                let pose = ends_only[f - gap.start];
+                error(f, i, pose * template.markers_in_body[i].unwrap())
+            })
+            .collect();
+        let plain_mean = plain.iter().sum::<f64>() / plain.len() as f64;
+        assert!(plain_mean > 5.0, "the turn is not seen: {plain_mean} mm");
+        assert!(
+            mean < plain_mean / 2.0,
+            "{mean} mm against {plain_mean} mm from the ends"
+        );
     }
 }
 
