@@ -253,6 +253,25 @@ pub fn missing_runs<T>(series: &[Option<T>]) -> Vec<(usize, usize)> {
     runs
 }
 
+/// How many stretches, half a gap apart, a stage that tests its method beside a gap tries on
+/// each side of it ([`stretches_beside`]).
+pub const TEST_STRETCH_TRIES: usize = 8;
+
+/// Where a stage tests its method beside the gap `a..b`: the first frame of the nearest
+/// stretch of the gap's length on each side for which `ok` holds (before: ending before `a`;
+/// after: from `b + 1`; [`TEST_STRETCH_TRIES`] tries each, half a gap apart).
+pub fn stretches_beside(a: usize, b: usize, ok: impl Fn(usize) -> bool) -> [Option<usize>; 2] {
+    let len = b - a;
+    let step = (len / 2).max(1);
+    let before = (1..=TEST_STRETCH_TRIES)
+        .filter_map(|k| a.checked_sub(1 + k * step).filter(|&s| s + len < a))
+        .find(|&s| ok(s));
+    let after = (0..TEST_STRETCH_TRIES)
+        .map(|k| b + 1 + k * step)
+        .find(|&s| ok(s));
+    [before, after]
+}
+
 /// Context frames [`bridge_gap`] reads on either side of a gap of `gap` frames.
 pub fn context_frames(gap: usize, rate_hz: f64, opts: &TemporalOptions) -> usize {
     ((opts.context_s * rate_hz).ceil() as usize)

@@ -29,6 +29,7 @@
 //! Written here rather than taken from a crate: it is a few lines over the crate's own Kabsch
 //! (`engine::rigid`) and robust statistics (`model::stats`).
 
+use crate::engine::interp::stretches_beside;
 use crate::engine::measured_position as measured;
 use crate::engine::nonrigid::runs_of;
 use crate::engine::rigid::{fit_rigid_weighted, spread_mm};
@@ -331,15 +332,8 @@ fn fill_gap(
                     && chosen.iter().all(|&j| measured(rec, f, j).is_some())
             })
     };
-    let step = (len / 2).max(1);
-    let before = (1..=TEST_TRIES)
-        .filter_map(|k| a.checked_sub(1 + k * step).filter(|&s| s + len < a))
-        .find(|&s| stretch_ok(s));
-    let after = (0..TEST_TRIES)
-        .map(|k| b + 1 + k * step)
-        .find(|&s| stretch_ok(s));
     let mut tests = Vec::new();
-    for s in [before, after].into_iter().flatten() {
+    for s in stretches_beside(a, b, stretch_ok).into_iter().flatten() {
         let got = fit.predict(&[s - 1, s + len], s, s + len)?;
         let e = got
             .iter()
@@ -361,9 +355,6 @@ fn fill_gap(
     let test_mm = tests.iter().sum::<f64>() / tests.len() as f64;
     Some((fit.predict(&ends, a, b)?, test_mm))
 }
-
-/// How many stretches, half a gap apart, are tried on each side for the test.
-const TEST_TRIES: usize = 8;
 
 /// A marker carried by the rigid fit of its chosen neighbours.
 struct Fit<'a> {

@@ -7,7 +7,7 @@
 
 use crate::engine::bodies::{FrameFit, SpreadTable, body_template, fit_frame, observed};
 use crate::engine::interp::{
-    Interpolant, TemporalOptions, bridge_gap, context_frames, missing_runs,
+    Interpolant, TemporalOptions, bridge_gap, context_frames, missing_runs, stretches_beside,
 };
 use crate::engine::position;
 use crate::engine::rigid::{Template, fit_rigid};
@@ -576,10 +576,11 @@ fn bridge_poses(
     seen: &dyn Fn(usize) -> Vec<Option<Point3<f64>>>,
 ) -> Option<Vec<Isometry3<f64>>> {
     let first = interpolate_poses(fitted, a, b, rate_hz, opts)?;
+    let seen: Vec<Vec<Option<Point3<f64>>>> = (a..b).map(seen).collect();
     let knots: Vec<Option<Isometry3<f64>>> = first
         .iter()
-        .enumerate()
-        .map(|(j, pose)| hinge(template, &seen(a + j), pose))
+        .zip(&seen)
+        .map(|(pose, obs)| hinge(template, obs, pose))
         .collect();
     let mut poses = first;
     if knots.iter().any(Option::is_some) {
@@ -602,23 +603,20 @@ fn bridge_poses(
     Some(
         poses
             .into_iter()
-            .enumerate()
-            .map(|(j, pose)| pin_pose(template, &seen(a + j), pose))
+            .zip(&seen)
+            .map(|(pose, obs)| pin_pose(template, obs, pose))
             .collect(),
     )
 }
 
-/// How many stretches, half a gap apart, are tried on each side of a gap for the pose
-/// bridge's test.
-const POSE_TEST_TRIES: usize = 8;
-
 /// The pose bridge's own measure of a gap's difficulty: the same bridge over stretches of
 /// the gap's length where the body was fitted (and at their ends), the nearest on either
-/// side of the gap, with the gap's pattern of seen markers copied frame by frame; the mean
-/// distance by which it misses the markers the pattern hides, over both stretches, mm (None
-/// where no such stretch is found). A bridge's error is the body's motion it cannot see, and
-/// the motion beside a gap is seen: on the demo, feet hidden for 0.4-0.9 s erred 8-43 mm
-/// where the pools of the feet's bridges said 7.5-19 mm per marker, whatever the gap.
+/// side of the gap ([`stretches_beside`]), with the gap's pattern of seen markers copied frame
+/// by frame; the mean distance by which it misses the markers the pattern hides, over both
+/// stretches, mm (None where no such stretch is found). A bridge's error is the body's motion
+/// it cannot see, and the motion beside a gap is seen: on the demo, feet hidden for 0.4-0.9 s
+/// erred 8-43 mm where the pools of the feet's bridges said 7.5-19 mm per marker, whatever the
+/// gap.
 #[allow(clippy::too_many_arguments)]
 fn pose_bridge_test_mm(
     rec: &Recording,
@@ -634,19 +632,16 @@ fn pose_bridge_test_mm(
     let stretch_ok = |s: usize| {
         s >= 1 && s + len < fitted.len() && fitted[s - 1..=s + len].iter().all(Option::is_some)
     };
-    let step = (len / 2).max(1);
-    let before = (1..=POSE_TEST_TRIES)
-        .filter_map(|k| a.checked_sub(1 + k * step).filter(|&s| s + len < a))
-        .find(|&s| stretch_ok(s));
-    let after = (0..POSE_TEST_TRIES)
-        .map(|k| b + 1 + k * step)
-        .find(|&s| stretch_ok(s));
+    // The gap's pattern of seen markers, frame by frame.
+    let pattern: Vec<Vec<Option<Point3<f64>>>> =
+        (a..b).map(|j| observed(rec, ms, start + j)).collect();
     let mut tests = Vec::new();
-    for s in [before, after].into_iter().flatten() {
+    for s in stretches_beside(a, b, stretch_ok).into_iter().flatten() {
+        let here: Vec<Vec<Option<Point3<f64>>>> =
+            (s..s + len).map(|j| observed(rec, ms, start + j)).collect();
         // Frame `j` of the stretch sees the markers frame `j` of the gap saw.
         let seen = |j: usize| -> Vec<Option<Point3<f64>>> {
-            let pattern = observed(rec, ms, start + a + (j - s));
-            let here = observed(rec, ms, start + j);
+            let (pattern, here) = (&pattern[j - s], &here[j - s]);
             (0..ms.len()).map(|i| pattern[i].and(here[i])).collect()
         };
         let Some(poses) = bridge_poses(template, fitted, s, s + len, rec.rate_hz(), opts, &seen)
@@ -655,10 +650,8 @@ fn pose_bridge_test_mm(
         };
         let (mut sum, mut n) = (0.0, 0usize);
         for (j, pose) in poses.into_iter().enumerate() {
-            let pattern = observed(rec, ms, start + a + j);
-            let here = observed(rec, ms, start + s + j);
-            for i in (0..ms.len()).filter(|&i| pattern[i].is_none()) {
-                if let (Some(x), Some(t)) = (here[i], template.markers_in_body[i]) {
+            for i in (0..ms.len()).filter(|&i| pattern[j][i].is_none()) {
+                if let (Some(x), Some(t)) = (here[j][i], template.markers_in_body[i]) {
                     sum += (pose * t - x).norm();
                     n += 1;
                 }
