@@ -917,13 +917,7 @@ mod tests {
             }
         }
         let labels = (1..=8).map(|k| format!("M{k}")).collect();
-        Recording::from_positions_mm(
-            rate_hz,
-            labels,
-            positions,
-            crate::model::SourceInfo::new("test", crate::model::LengthUnit::Millimetres),
-        )
-        .unwrap()
+        Recording::for_test(rate_hz, labels, positions)
     }
 
     #[test]

@@ -428,6 +428,16 @@ pub fn strip_subject_prefix(label: &str) -> &str {
 }
 
 #[cfg(test)]
+impl Recording {
+    /// A test's recording from frame-major positions in mm (non-finite samples missing).
+    pub(crate) fn for_test(rate_hz: f64, labels: Vec<String>, positions_mm: Vec<[f32; 3]>) -> Self {
+        let source = SourceInfo::new("test", LengthUnit::Millimetres);
+        Recording::from_positions_mm(rate_hz, labels, positions_mm, source)
+            .expect("a test recording of a whole number of frames at a positive rate")
+    }
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
 
@@ -439,13 +449,7 @@ mod tests {
             [4.0, 5.0, 6.0],
             [7.0, 8.0, 9.0],
         ];
-        Recording::from_positions_mm(
-            100.0,
-            labels,
-            pos,
-            SourceInfo::new("test", LengthUnit::Millimetres),
-        )
-        .unwrap()
+        Recording::for_test(100.0, labels, pos)
     }
 
     #[test]

@@ -393,13 +393,7 @@ mod tests {
         let n = f32::NAN;
         let xs = [1.0, 5.0, n, 2.0, 9.0, 3.0, 4.0, 0.0];
         let pos = xs.iter().map(|&x| [x, 0.0, 0.0]).collect();
-        let mut rec = Recording::from_positions_mm(
-            100.0,
-            vec!["a".into()],
-            pos,
-            SourceInfo::new("test", LengthUnit::Millimetres),
-        )
-        .unwrap();
+        let mut rec = Recording::for_test(100.0, vec!["a".into()], pos);
         rec.set(
             5,
             MarkerIndex(0),
@@ -432,13 +426,7 @@ mod tests {
     fn speed_keeps_the_peak_of_each_bucket() {
         let xs = [0.0, 1.0, 2.0, 12.0, 13.0, 14.0];
         let pos = xs.iter().map(|&x| [x, 0.0, 0.0]).collect();
-        let rec = Recording::from_positions_mm(
-            100.0,
-            vec!["a".into()],
-            pos,
-            SourceInfo::new("test", LengthUnit::Millimetres),
-        )
-        .unwrap();
+        let rec = Recording::for_test(100.0, vec!["a".into()], pos);
         // Steps of 1 mm at 100 Hz are 100 mm/s; the 10 mm jump is 1000 mm/s.
         let v = speed_envelope(&rec, MarkerIndex(0), 0..6, 1);
         assert_eq!(v, vec![Some((2, 1000.0))]);

@@ -1146,7 +1146,6 @@ mod tests {
 #[cfg(test)]
 mod pose_test_tests {
     use super::*;
-    use crate::model::{LengthUnit, SourceInfo};
 
     /// Four markers of a rigid plate, 100 Hz, translated along x by `x_mm(t)`.
     fn plate(x_mm: impl Fn(f64) -> f64) -> Recording {
@@ -1171,13 +1170,7 @@ mod pose_test_tests {
             }
         }
         let labels = (1..=4).map(|k| format!("P{k}")).collect();
-        Recording::from_positions_mm(
-            100.0,
-            labels,
-            pos,
-            SourceInfo::new("test", LengthUnit::Millimetres),
-        )
-        .unwrap()
+        Recording::for_test(100.0, labels, pos)
     }
 
     /// The plate as `seen`, hidden over `gap`, corrected: the bridge's fills, their expected errors and

@@ -679,16 +679,10 @@ mod tests {
 
     #[test]
     fn each_gap_is_judged_on_its_own_expected_error() {
-        use crate::model::{FillMethod, LengthUnit, Provenance, SourceInfo};
+        use crate::model::{FillMethod, Provenance};
         // One marker, 100 frames at rest; two gaps filled 4 mm off, by one method each, the
         // first expected to err 4.5 mm (within 1.5x), the second 20 mm (not).
-        let truth = Recording::from_positions_mm(
-            100.0,
-            vec!["A".into()],
-            vec![[0.0; 3]; 100],
-            SourceInfo::new("test", LengthUnit::Millimetres),
-        )
-        .unwrap();
+        let truth = Recording::for_test(100.0, vec!["A".into()], vec![[0.0; 3]; 100]);
         let mut obs = truth.clone();
         let mut corrected = truth.clone();
         let m = MarkerIndex(0);
