@@ -169,6 +169,15 @@ pub fn run(
     plan: &[&'static Stage],
     control: &dyn Control,
 ) -> Result<RunReport, StageError> {
+    if let Some(empty) = study.iter().flatten().find(|r| r.frames() == 0) {
+        return Err(StageError::EmptyBlock {
+            block: empty
+                .source
+                .path
+                .as_ref()
+                .map_or_else(|| "a recording".to_owned(), |p| p.display().to_string()),
+        });
+    }
     let mut report = RunReport::default();
     let mut poses: Vec<Vec<PoseCache>> = study
         .iter()
@@ -369,6 +378,18 @@ mod tests {
     use crate::engine::stage::{BlockStage, Section, Unattended, same};
     use crate::engine::stages;
     use crate::model::{FillMethod, MarkerIndex, Provenance};
+
+    #[test]
+    fn a_block_without_frames_is_an_error_naming_it_not_a_panic() {
+        let mut empty =
+            Recording::for_test(120.0, vec!["a".into(), "b".into(), "c".into()], Vec::new());
+        empty.source.path = Some("empty.c3d".into());
+        let model = MarkerModel::audiomaze32();
+        let plan = stages::parse_list("all").unwrap();
+        let err = run(&mut [vec![empty]], &model, &plan, &Unattended).unwrap_err();
+        assert!(matches!(err, StageError::EmptyBlock { .. }), "{err}");
+        assert_eq!(err.to_string(), "empty.c3d: no frame to correct");
+    }
 
     /// A stage defined outside the catalogue: fills marker 1's missing samples with a fixed
     /// point. The runner needs nothing else to run it.

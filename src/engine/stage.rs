@@ -122,6 +122,10 @@ pub enum StageError {
         stage: &'static str,
         problem: String,
     },
+    /// A block without a single frame (the readers refuse such files; a caller that builds
+    /// recordings itself may still hand one over).
+    #[error("{block}: no frame to correct")]
+    EmptyBlock { block: String },
     /// A summary handed to a stage that did not make it (a phase's files mixed up).
     #[error("the {stage} stage: {problem}")]
     Summary {

@@ -904,6 +904,34 @@ mod tests {
     }
 
     #[test]
+    fn a_file_with_no_readable_frame_is_an_error_and_a_partial_one_reads_what_is_there() {
+        let full = encode(&sample(), LengthUnit::Millimetres).unwrap();
+        // Frames of three float points (x, y, z, residual: 4 bytes each) from the data
+        // start block (header word 9).
+        let frame_bytes = 3 * 4 * 4;
+        let data_start = (u16::from_le_bytes([full[16], full[17]]) as usize - 1) * 512;
+        let dir = tempfile::tempdir().unwrap();
+        let cut = |keep: usize, name: &str| {
+            let path = dir.path().join(name);
+            std::fs::write(&path, &full[..keep]).unwrap();
+            (crate::io::load(&path, &LoadOptions::default()), path)
+        };
+        let (none, path) = cut(data_start + frame_bytes / 2, "none.c3d");
+        let msg = none.expect_err("no frame read must fail").to_string();
+        assert!(msg.contains(&path.display().to_string()), "{msg}");
+        assert!(msg.contains("no frame could be read"), "{msg}");
+        assert!(msg.contains("truncated"), "{msg}");
+        let (two, _) = cut(data_start + 2 * frame_bytes + 5, "two.c3d");
+        let two = two.expect("a partly readable file reads");
+        assert_eq!(two.frames(), 2);
+        assert!(
+            two.source.warnings.iter().any(|w| w.contains("truncated")),
+            "{:?}",
+            two.source.warnings
+        );
+    }
+
+    #[test]
     fn garbage_is_an_error_not_a_panic() {
         assert!(parse(b"hello", &LoadOptions::default()).is_err());
         let mut b = encode(&sample(), LengthUnit::Millimetres).unwrap();

@@ -161,7 +161,25 @@ pub fn load(path: &Path, opts: &LoadOptions) -> Result<Recording, IoError> {
         }
     };
     rec.source.path = Some(path.to_owned());
+    require_frames(&rec, path)?;
     Ok(rec)
+}
+
+/// A file from which no frame could be read is an error, not an empty recording (a C3D cut
+/// short inside its parameter section reads as zero frames): the reader's warnings say why.
+/// A partly readable file keeps its warnings and what could be read.
+pub(crate) fn require_frames(rec: &Recording, path: &Path) -> Result<(), IoError> {
+    if rec.frames() > 0 {
+        return Ok(());
+    }
+    let why = match rec.source.warnings.as_slice() {
+        [] => String::new(),
+        w => format!(" ({})", w.join("; ")),
+    };
+    Err(IoError::format(
+        path,
+        format!("no frame could be read{why}"),
+    ))
 }
 
 /// Writes a recording, format chosen by the extension, atomically.

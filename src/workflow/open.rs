@@ -85,6 +85,7 @@ pub fn open(
         let set = SetFile::read(path)?;
         let mut mocap = set.mocap(&opts)?;
         mocap.recording.source.path = Some(path.to_owned());
+        io::require_frames(&mocap.recording, path)?;
         FileData::Set(Box::new(set), Box::new(mocap))
     } else {
         FileData::Other(Box::new(io::load(path, &opts)?))
