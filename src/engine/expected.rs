@@ -266,21 +266,31 @@ fn medians_of(pools: &mut HashMap<Key, Pool>) -> HashMap<Key, (f32, bool)> {
         .collect()
 }
 
-/// Whether the PCA candidate beats the stage's method `x` on marker `m`'s gaps of `class`:
-/// the paired differences of the narrowest pool with enough evidence, else of the narrowest
-/// with any.
+/// Where a stage's fill replaces measured samples, the PCA candidate takes its place only if
+/// the paired differences say it errs this much less, mm. Pools of jumps alone are too thin
+/// to decide by (HDM05 mm: no rerun jump of the left hand was bridged), and the pools over
+/// all gaps call it a tie there (median -0.01 mm for the pose bridge): with the margin,
+/// jumps repaired within 10 mm on CMU 135_02 / HDM05 bd / mm 91.3 / 96.3 / 94.5 -> 91.6 /
+/// 96.5 / 96.6 %, the fills of gaps unchanged (1.0 mm gave the same); the same margin on
+/// every gap made them worse (MAE 4.58 / 1.01 / 1.63 -> 4.92 / 1.04 / 1.75 mm).
+const REPLACED_MARGIN_MM: f32 = 0.5;
+
+/// Whether the PCA candidate beats the stage's method `x` on marker `m`'s gaps of `class`
+/// by more than `margin_mm`: the paired differences of the narrowest pool with enough
+/// evidence, else of the narrowest with any.
 fn candidate_wins(
     pairs: &HashMap<Key, (f32, bool)>,
     model: &MarkerModel,
     m: usize,
     x: FillMethod,
     cell: Cell,
+    margin_mm: f32,
 ) -> bool {
     let keys = keys_of(model, m, x, cell, false);
     keys.iter()
         .find_map(|k| pairs.get(k).filter(|(_, ok)| *ok))
         .or_else(|| keys.iter().find_map(|k| pairs.get(k)))
-        .is_some_and(|(d, _)| *d < 0.0)
+        .is_some_and(|(d, _)| *d < -margin_mm)
 }
 
 fn lookup(
@@ -1055,10 +1065,20 @@ fn assign(
                 // for the candidate, and deciding by it chose worse (pipeline MAE on CMU
                 // 135_02 / HDM05 mm / the demo 4.58 / 1.87 / 2.29 -> 5.61 / 2.10 / 2.47 mm).
                 let decides = method_of(p).is_some_and(|x| x != FillMethod::PoseInterpolation);
+                // Over measurements the plan replaced (a jump), the paired differences come
+                // from the reruns' gaps as much as from their jumps: a tie is no reason to
+                // swap the stage's fill, anchored on the measured frames either side.
+                let replaces_measured = (f..g).all(|k| input.provenance(k, mi).is_measured());
+                let margin_mm = if replaces_measured {
+                    REPLACED_MARGIN_MM
+                } else {
+                    0.0
+                };
                 let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (own_gap, per_gap) {
                     (Some((es, _)), true) if decides => eg < es,
-                    _ => method_of(p)
-                        .is_none_or(|x| candidate_wins(&pairs, model, m, x, Cell::any(class))),
+                    _ => method_of(p).is_none_or(|x| {
+                        candidate_wins(&pairs, model, m, x, Cell::any(class), margin_mm)
+                    }),
                 };
                 if let Some(((eg, lg), _)) = candidate.filter(|&c| wins(c)) {
                     // A measurement the plan took for wrong stays a replacement.
@@ -1343,6 +1363,39 @@ mod tests {
         assert_eq!(seen_count(&model, MarkerIndex(nr), |_| true), None);
         assert_eq!(seen_count(&model, MarkerIndex(m), |_| true), Some(SEEN_MAX));
         assert_eq!(seen_count(&model, MarkerIndex(m), |_| false), Some(0));
+    }
+
+    #[test]
+    fn a_tie_does_not_swap_a_replaced_measurement_for_the_candidate() {
+        let model = MarkerModel::audiomaze32();
+        let (m, x, cell) = (16, FillMethod::PoseInterpolation, Cell::any(1));
+        let pairs_saying = |d: f32| HashMap::from([(Key::Method(x, cell), (d, true))]);
+        // The pools over all gaps call it a tie: a gap takes the candidate, a replaced
+        // measurement keeps the stage's fill.
+        let tie = pairs_saying(-0.01);
+        assert!(candidate_wins(&tie, &model, m, x, cell, 0.0));
+        assert!(!candidate_wins(
+            &tie,
+            &model,
+            m,
+            x,
+            cell,
+            REPLACED_MARGIN_MM
+        ));
+        // A clear win swaps both.
+        let clear = pairs_saying(-2.0);
+        assert!(candidate_wins(
+            &clear,
+            &model,
+            m,
+            x,
+            cell,
+            REPLACED_MARGIN_MM
+        ));
+        // The narrowest qualifying pool decides: the marker's own says the stage is better.
+        let mut own = clear.clone();
+        own.insert(Key::Marker(m, x, cell), (0.3, true));
+        assert!(!candidate_wins(&own, &model, m, x, cell, 0.0));
     }
 
     #[test]
