@@ -228,6 +228,51 @@ fn errors_name_the_file_and_exit_1() {
 }
 
 #[test]
+fn a_file_cut_short_is_corrected_with_a_warning_and_one_with_no_frame_is_an_error() {
+    let full = std::fs::read(data_file("cmu_85_02.c3d")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // Cut inside the parameter section: nothing to read.
+    let none = dir.path().join("none.c3d");
+    std::fs::write(&none, &full[..3000]).unwrap();
+    let out_dir = dir.path().join("out");
+    for cmd in [&["info"][..], &["correct", "--output-dir"]] {
+        let mut args: Vec<&std::ffi::OsStr> = cmd.iter().map(|a| a.as_ref()).collect();
+        if cmd.len() > 1 {
+            args.push(out_dir.as_os_str());
+        }
+        args.push(none.as_os_str());
+        let e = fail(&args);
+        assert!(
+            e.contains("none.c3d") && e.contains("no frame could be read"),
+            "{e}"
+        );
+    }
+    assert!(!out_dir.join("none.c3d").exists());
+    // Cut after some frames: corrected, and the report says the file was cut short.
+    let part = dir.path().join("part.c3d");
+    std::fs::write(&part, &full[..full.len() / 3]).unwrap();
+    let report = dir.path().join("r.json");
+    let out = mocapfix()
+        .args(["correct".as_ref(), part.as_os_str()])
+        .args(["--stages", "within", "--no-expected-error", "--output-dir"])
+        .arg(&out_dir)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("warning: the header announces"), "{text}");
+    let v: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let w = &v["warnings"][part.display().to_string()][0];
+    assert!(w.as_str().unwrap().contains("truncated"), "{v}");
+}
+
+#[test]
 fn info_prints_a_readable_table() {
     let out = mocapfix()
         .arg("info")

@@ -49,6 +49,9 @@ pub struct BlockResult {
     pub complete: Vec<BodyComplete>,
     pub frames: usize,
     pub seconds: f64,
+    /// What the reader said of the input (a file cut short: the frames it holds were read).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -85,6 +88,7 @@ impl BlockResult {
                 .collect(),
             frames: after.frames(),
             seconds,
+            warnings: before.source.warnings.clone(),
         }
     }
 
@@ -98,6 +102,7 @@ impl BlockResult {
             complete: Vec::new(),
             frames: 0,
             seconds,
+            warnings: Vec::new(),
         }
     }
 }
@@ -226,6 +231,9 @@ pub fn text(report: &StudyReport, run: &RunReport, at: &[BlockAt]) -> String {
                 .as_ref()
                 .map_or("(not stored)".into(), |p| p.display().to_string())
         );
+        for w in &b.warnings {
+            out += &format!("  warning: {w}\n");
+        }
         out += &sections_text(&run.sections(*at), "  ");
     }
     let per_stage: Vec<String> = report
@@ -259,6 +267,16 @@ pub fn correct_json(report: &StudyReport, inputs: &[Vec<String>]) -> serde_json:
         ),
     );
     m.insert("model".into(), serde_json::json!(report.model));
+    // What the readers said of the inputs (a file cut short), by input.
+    let warnings: serde_json::Map<String, serde_json::Value> = report
+        .blocks
+        .iter()
+        .filter(|b| !b.warnings.is_empty())
+        .map(|b| (b.path.display().to_string(), serde_json::json!(b.warnings)))
+        .collect();
+    if !warnings.is_empty() {
+        m.insert("warnings".into(), serde_json::Value::Object(warnings));
+    }
     let mut timing = serde_json::json!({
         "load": report.load_s, "stages": report.stages_s, "store": report.store_s
     });
