@@ -76,11 +76,7 @@ fn demo_then_info_and_convert() {
         .arg(&c3d)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::assert_success(&out);
     for side in ["demo.truth.c3d", "demo.truth.json"] {
         assert!(dir.path().join(side).exists(), "{side}");
     }
@@ -260,11 +256,7 @@ fn a_file_cut_short_is_corrected_with_a_warning_and_one_with_no_frame_is_an_erro
         .arg(&report)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::assert_success(&out);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("warning: the header announces"), "{text}");
     let v: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();

@@ -4,6 +4,7 @@
 // A test (or benchmark) may panic where library code may not.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
 use assert_cmd::Command;
 use mocapfix::io::eeglab::SetFile;
 use mocapfix::io::{self, LoadOptions, SaveOptions};
@@ -214,11 +215,7 @@ fn validate_writes_rows_with_the_promised_fields() {
         .arg(&c3d)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::assert_success(&out);
     let table = String::from_utf8_lossy(&out.stdout);
     assert!(
         table.contains("median mm") && table.contains("rigid"),
@@ -283,11 +280,7 @@ fn the_pipeline_scenario_scores_the_whole_correction() {
             .arg(&json)
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        common::assert_success(&out);
         let v: Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
         v["rows"][0].clone()
     };

@@ -6,6 +6,7 @@
 // A test (or benchmark) may panic where library code may not.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
 use mocapfix::demo::{DemoConfig, generate};
 use mocapfix::io::video::VideoTarget;
 use mocapfix::model::{MarkerModel, Recording, SignedAxis};
@@ -199,11 +200,7 @@ fn the_command_line_writes_a_movie_and_refuses_an_odd_size() {
         .args(["--view", "overlay", "--stage", "within"])
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::assert_success(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("25 frames 480x270"), "{stdout}");
     let file = std::fs::File::open(&movie).unwrap();

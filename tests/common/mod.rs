@@ -35,6 +35,16 @@ pub fn mocap(name: &str) -> PathBuf {
     shared_data(&format!("mocap/{name}"))
 }
 
+/// Asserts that a finished command succeeded, showing what it wrote to stderr if not.
+#[allow(dead_code)]
+pub fn assert_success(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// `mocapfix info PATH --json EXTRA...`, which must succeed, parsed.
 #[allow(dead_code)]
 pub fn info_json(path: &std::path::Path, extra: &[&str]) -> serde_json::Value {
@@ -45,10 +55,6 @@ pub fn info_json(path: &std::path::Path, extra: &[&str]) -> serde_json::Value {
         .args(extra)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     serde_json::from_slice(&out.stdout).unwrap()
 }
