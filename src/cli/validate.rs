@@ -241,6 +241,14 @@ fn pipeline(args: &Args) -> Result<()> {
                     s.gap_calibration.iter().map(|g| g.runs).sum::<usize>()
                 );
             }
+            if let Some(share) = s.jump_calibrated_share {
+                outln!(
+                    out,
+                    "  expected error of the jumps' fills: within a factor of 1.5 of the actual median error in {:.0} % of {} jumps replaced whole",
+                    100.0 * share,
+                    s.jumps_judged
+                );
+            }
             if printed.is_ok() {
                 printed = print_stdout(&out);
             }

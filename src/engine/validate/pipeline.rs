@@ -188,6 +188,11 @@ pub struct PipelineScore {
     pub gap_calibration: Vec<GapCalibration>,
     /// Of all those runs, the share within a factor of 1.5.
     pub gap_calibrated_share: Option<f64>,
+    /// The same for the jumps the correction changed whole ([`JumpScore::expected_mm`]
+    /// against [`JumpScore::after_mm`]): a replaced measurement's fill says how sure it is
+    /// as a gap's fill does, and the hidden samples alone would not show it.
+    pub jumps_judged: usize,
+    pub jump_calibrated_share: Option<f64>,
 }
 
 /// How well the expected error held gap by gap for one fill method (see
@@ -218,6 +223,9 @@ pub struct JumpScore {
     pub repaired: usize,
     /// The median distance from the truth after the correction, mm (None: all removed).
     pub after_mm: Option<f64>,
+    /// The median expected error the correction gave the samples it changed, mm (None: it
+    /// changed none, or gave them none).
+    pub expected_mm: Option<f64>,
 }
 
 /// A calibration row counts with fills from this many gaps.
@@ -452,6 +460,7 @@ pub fn score(
     s.fill_nonrigid = ErrorSummary::of(fill_nonrigid);
     s.fill_mae_per_coordinate_mm = (abs_n > 0).then(|| abs_sum / abs_n as f64);
     s.jumps = jump_scores(truth, obs, corrected, jumped, model, opts);
+    (s.jumps_judged, s.jump_calibrated_share) = calibrate_jumps(&s.jumps);
     calibrate(&mut s, truth, obs, corrected, model);
     s
 }
@@ -470,8 +479,9 @@ fn jump_scores(
     let mut out = Vec::new();
     for m in 0..markers {
         let mi = MarkerIndex(m);
-        // The sample's displacement as observed and after the correction, if it is a jump.
-        let sample = |f: usize| -> Option<(f64, Option<f64>, bool)> {
+        // The sample's displacement as observed and after the correction, if it is a jump,
+        // whether the correction changed it, and the expected error it gave it.
+        let sample = |f: usize| -> Option<(f64, Option<f64>, bool, Option<f32>)> {
             if !jumped[f * markers + m] {
                 return None;
             }
@@ -483,7 +493,8 @@ fn jump_scores(
             }
             let p = corrected.position_mm(f, mi);
             let changed = p.is_none_or(|p| distance_mm(p, as64(o)) > opts.moved_mm);
-            Some((seen, p.map(|p| distance_mm(p, t)), changed))
+            let expected = corrected.expected_error_mm(f, mi).filter(|_| changed);
+            Some((seen, p.map(|p| distance_mm(p, t)), changed, expected))
         };
         let mut f = 0;
         while f < frames {
@@ -500,6 +511,7 @@ fn jump_scores(
             }
             let mut sizes: Vec<f64> = run.iter().map(|x| x.0).collect();
             let mut after: Vec<f64> = run.iter().filter_map(|x| x.1).collect();
+            let mut expected: Vec<f64> = run.iter().filter_map(|x| x.3.map(f64::from)).collect();
             out.push(JumpScore {
                 marker: mi.one_based(),
                 label: model.label(mi),
@@ -513,10 +525,30 @@ fn jump_scores(
                     .filter(|x| x.1.is_some_and(|e| e < opts.repaired_mm))
                     .count(),
                 after_mm: crate::model::stats::median(&mut after),
+                expected_mm: crate::model::stats::median(&mut expected),
             });
         }
     }
     out
+}
+
+/// Of the jumps the correction changed whole and gave an expected error, how many, and the
+/// share whose median expected error is within a factor of 1.5 of their median actual error
+/// ([`PipelineScore::jump_calibrated_share`]).
+fn calibrate_jumps(jumps: &[JumpScore]) -> (usize, Option<f64>) {
+    let judged: Vec<(f64, f64)> = jumps
+        .iter()
+        .filter(|j| j.changed == j.frames)
+        .filter_map(|j| Some((j.expected_mm?, j.after_mm?)))
+        .collect();
+    let within = judged
+        .iter()
+        .filter(|(e, a)| within_calibration(*e, *a))
+        .count();
+    (
+        judged.len(),
+        (!judged.is_empty()).then(|| within as f64 / judged.len() as f64),
+    )
 }
 
 /// Compares the expected errors the correction gave its fills of hidden samples with their
@@ -833,5 +865,49 @@ mod tests {
         assert_eq!(changed, s.jumps_changed);
         assert!(s.jumps_changed >= s.jumps_repaired && s.jumps_changed <= s.jump_samples);
         assert_eq!(s.stages, ["within"]);
+    }
+
+    #[test]
+    fn a_jumps_fill_is_judged_on_its_expected_error_and_a_jump_kept_is_not() {
+        use crate::model::{FillMethod, Provenance};
+        // 32 markers at rest; marker 1 jumps 50 mm three times. The first two are replaced
+        // 4 mm off, expected to err 4.5 mm (within 1.5x) and 0.5 mm (not: floored at 1 mm,
+        // still 4x too sure); the third is kept as measured.
+        let (frames, markers) = (100, 32);
+        let labels = (1..=markers).map(|i| format!("M{i}")).collect();
+        let truth = Recording::for_test(100.0, labels, vec![[0.0; 3]; frames * markers]);
+        let (mut obs, mut corrected) = (truth.clone(), truth.clone());
+        let mut jumped = vec![false; frames * markers];
+        let m = MarkerIndex(0);
+        let mut expected = Vec::new();
+        for (run, e) in [(10..20, Some(4.5)), (40..45, Some(0.5)), (70..80, None)] {
+            for f in run {
+                obs.set(f, m, [50.0, 0.0, 0.0], Provenance::MEASURED);
+                jumped[f * markers] = true;
+                match e {
+                    Some(e) => {
+                        let p = Provenance::replaced(FillMethod::RigidWithin);
+                        corrected.set(f, m, [4.0, 0.0, 0.0], p);
+                        expected.push((f, m, e));
+                    }
+                    None => corrected.set(f, m, [50.0, 0.0, 0.0], Provenance::MEASURED),
+                }
+            }
+        }
+        corrected.give_expected_errors_mm(expected);
+        let model = MarkerModel::audiomaze32();
+        let s = score(
+            &truth,
+            &obs,
+            &corrected,
+            &jumped,
+            &model,
+            &PipelineOptions::default(),
+        );
+        let got: Vec<(usize, Option<f64>)> =
+            s.jumps.iter().map(|j| (j.frames, j.expected_mm)).collect();
+        assert_eq!(got, vec![(10, Some(4.5)), (5, Some(0.5)), (10, None)]);
+        assert_eq!(s.jumps_judged, 2);
+        assert_eq!(s.jump_calibrated_share, Some(0.5));
     }
 }
