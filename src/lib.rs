@@ -11,6 +11,8 @@
 //!   runs and their cluster phases, validation over files, frames and movies.
 //! - [`demo`]: the synthetic AudioMaze-like demo recording with its ground truth.
 //! - [`app`]: the egui desktop application.
+//! - [`sys`]: what the process costs (peak resident memory), for the reports; below every
+//!   layer, it knows none of them.
 
 pub mod app;
 pub mod demo;
@@ -18,4 +20,5 @@ pub mod engine;
 pub mod io;
 pub mod model;
 pub mod render;
+pub mod sys;
 pub mod workflow;

@@ -93,6 +93,15 @@ fn a_study_is_corrected_reported_and_skipped_when_rerun_unless_its_data_changed(
         ]
     };
     assert_eq!(statuses(&r), want("done"));
+    // The run's peak memory, overall and for each stage (Linux tells it).
+    if cfg!(target_os = "linux") {
+        let total = r.peak_rss_mb.expect("peak memory measured");
+        assert!(!r.stage_s.is_empty());
+        for t in &r.stage_s {
+            let p = t.peak_rss_mb.expect("a stage's peak");
+            assert!(p > 1.0 && p <= total, "{}: {p} of {total} MB", t.stage);
+        }
+    }
     for b in &r.blocks {
         let output = b.output.as_ref().unwrap();
         assert!(output.starts_with(&out), "{}", output.display());

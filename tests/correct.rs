@@ -136,6 +136,23 @@ fn in_place_on_a_set_keeps_the_raw_data_and_a_backup() {
         );
         assert!(z >= a && z > 0.85, "{}: {a} -> {z}", b["name"]);
     }
+    // Each stage's time and the process's peak memory while it ran (Linux tells it): a
+    // 20 s block of 32 markers is held several times over, so tens of MB, not zero.
+    assert!(
+        r["timing_s"]["within"].as_f64().unwrap() > 0.0,
+        "{}",
+        r["timing_s"]
+    );
+    if cfg!(target_os = "linux") {
+        let peak = &r["peak_rss_mb"];
+        let (within, expected, total) = (
+            peak["within"].as_f64().unwrap(),
+            peak["expected_error"].as_f64().unwrap(),
+            peak["total"].as_f64().unwrap(),
+        );
+        assert!(within > 10.0, "{peak}");
+        assert!(total >= within.max(expected), "{peak}");
+    }
 }
 
 #[test]

@@ -23,6 +23,8 @@ pub struct Step {
     pub report: Option<(Arc<RunReport>, BlockAt)>,
     pub coverage: Arc<Vec<Coverage>>,
     pub seconds: f64,
+    /// The process's peak resident memory while the stage ran, bytes (None: not measured).
+    pub peak_rss_bytes: Option<u64>,
 }
 
 impl Step {
@@ -41,6 +43,21 @@ impl Step {
             report,
             coverage,
             seconds,
+            peak_rss_bytes: None,
+        }
+    }
+
+    /// The step with the peak memory of the stage that made it.
+    pub fn with_peak(mut self, peak_rss_bytes: Option<u64>) -> Step {
+        self.peak_rss_bytes = peak_rss_bytes;
+        self
+    }
+
+    /// "1.23 s", with ", peak 0.45 GB" where the memory was measured.
+    pub fn cost(&self) -> String {
+        match self.peak_rss_bytes {
+            Some(b) => format!("{:.2} s, peak {:.2} GB", self.seconds, b as f64 / 1e9),
+            None => format!("{:.2} s", self.seconds),
         }
     }
 }

@@ -796,16 +796,22 @@ impl MocapApp {
                 let report =
                     crate::engine::expected::run_estimated(&mut recs, &model, &[stage], &share)
                         .map_err(|e| format!("{}: {e}", stage.name))?;
-                let seconds = report.timing.iter().map(|(_, t)| t).sum();
+                // The stage and its expected-error pass, which is part of running it.
+                let seconds = report.timing.iter().map(|c| c.seconds).sum::<f64>()
+                    + report.expected.as_ref().map_or(0.0, |e| e.seconds);
+                let peak = crate::workflow::report::StudyReport::stages_peak_rss_bytes(&report);
                 let report = std::sync::Arc::new(report);
                 for (d, &a) in at.iter().enumerate() {
-                    steps[d].push(Step::new(
-                        stage.name.to_owned(),
-                        Some(stage),
-                        recs[a.subject][a.block].clone(),
-                        Some((report.clone(), a)),
-                        seconds,
-                    ));
+                    steps[d].push(
+                        Step::new(
+                            stage.name.to_owned(),
+                            Some(stage),
+                            recs[a.subject][a.block].clone(),
+                            Some((report.clone(), a)),
+                            seconds,
+                        )
+                        .with_peak(peak.bytes()),
+                    );
                 }
             }
             p.set(1.0, "done");
@@ -933,7 +939,7 @@ impl MocapApp {
                                 .first()
                                 .into_iter()
                                 .flatten()
-                                .map(|s| format!("{} {:.1} s", s.label, s.seconds))
+                                .map(|s| format!("{} ({})", s.label, s.cost()))
                                 .collect();
                             for (doc, steps) in self.docs.iter_mut().zip(steps) {
                                 doc.push(steps);

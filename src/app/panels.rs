@@ -232,7 +232,7 @@ fn report_ui(ui: &mut egui::Ui, doc: &Document) {
         ui.label("run a stage to see what it did");
         return;
     };
-    ui.label(format!("{} ({:.2} s)", step.label, step.seconds));
+    ui.label(format!("{} ({})", step.label, step.cost()));
     stage_report_ui(ui, report, *at);
 }
 

@@ -117,6 +117,7 @@ pub(super) fn run(args: &Args) -> Result<()> {
                     stages_s: 0.0,
                     store_s: 0.0,
                     total_s: t0.elapsed().as_secs_f64(),
+                    peak_rss_mb: None,
                 },
             }
         }
@@ -142,7 +143,7 @@ pub(super) fn run(args: &Args) -> Result<()> {
     let md_path = report_path.with_extension("md");
     io::atomic::write_atomic(&md_path, false, |w| w.write_all(md.as_bytes()))?;
     println!(
-        "{} blocks: {} done, {} skipped, {} failed in {:.1} s (load {:.1} s, stages {:.1} s, store {:.1} s)\nreport: {} and {}",
+        "{} blocks: {} done, {} skipped, {} failed in {:.1} s (load {:.1} s, stages {:.1} s, store {:.1} s)\n{}report: {} and {}",
         report.blocks.len(),
         report.count(BlockStatus::Done),
         report.count(BlockStatus::Skipped),
@@ -151,6 +152,7 @@ pub(super) fn run(args: &Args) -> Result<()> {
         report.load_s,
         report.stages_s,
         report.store_s,
+        mocapfix::workflow::report::memory_line(&report),
         report_path.display(),
         md_path.display()
     );

@@ -494,6 +494,9 @@ pub struct ExpectedReport {
     pub max_mm: Option<f64>,
     pub replace_ratio: f64,
     pub seconds: f64,
+    /// The process's peak resident memory during the pass (its reruns of the plan and the
+    /// PCA candidates), bytes; None where the platform does not tell ([`crate::sys`]).
+    pub peak_rss_bytes: Option<u64>,
     pub blocks: Vec<Vec<BlockExpected>>,
 }
 
@@ -632,6 +635,8 @@ pub fn estimate(
     control: &dyn Control,
 ) -> Result<ExpectedReport, StageError> {
     let t0 = Instant::now();
+    // The reruns' stages reset the peak as they start: it is sampled before each rerun.
+    let mut peak = crate::sys::PeakRss::start();
     let mut pools: Vec<Vec<Pools>> = input
         .iter()
         .map(|s| s.iter().map(|_| Pools::default()).collect())
@@ -697,7 +702,12 @@ pub fn estimate(
             lo: r as f64 / params.reruns as f64,
             width: 1.0 / params.reruns as f64,
         };
-        run(&mut trial, model, plan, &part)?;
+        peak.sample();
+        let rerun = run(&mut trial, model, plan, &part)?;
+        rerun
+            .timing
+            .iter()
+            .for_each(|c| peak.fold(c.peak_rss_bytes));
         for (s, blocks) in input.iter().enumerate() {
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
@@ -733,11 +743,13 @@ pub fn estimate(
         }
         blocks.push(out);
     }
+    peak.sample();
     Ok(ExpectedReport {
         reruns: params.reruns,
         max_mm: params.max_mm,
         replace_ratio: params.replace_ratio,
         seconds: t0.elapsed().as_secs_f64(),
+        peak_rss_bytes: peak.bytes(),
         blocks,
     })
 }

@@ -72,11 +72,22 @@ pub struct Keyed {
     pub reports: Scoped,
 }
 
+/// What one stage of a plan cost.
+#[derive(Clone, Copy, Debug)]
+pub struct StageCost {
+    pub stage: &'static Stage,
+    /// Wall time, s.
+    pub seconds: f64,
+    /// The process's peak resident memory while it ran, bytes (None where the platform
+    /// does not tell: [`crate::sys`]).
+    pub peak_rss_bytes: Option<u64>,
+}
+
 /// What a plan did: each stage's time, and its reports by key.
 #[derive(Debug, Default)]
 pub struct RunReport {
-    /// The stages in the order they ran, with their wall time (s).
-    pub timing: Vec<(&'static Stage, f64)>,
+    /// The stages in the order they ran, with their wall time and peak memory.
+    pub timing: Vec<StageCost>,
     pub keyed: Vec<Keyed>,
     /// The expected errors of the fills, when the plan ran through
     /// [`super::expected::run_estimated`] with the estimate on.
@@ -85,11 +96,12 @@ pub struct RunReport {
 
 impl RunReport {
     pub fn stages(&self) -> Vec<&'static Stage> {
-        self.timing.iter().map(|(s, _)| *s).collect()
+        self.timing.iter().map(|c| c.stage).collect()
     }
 
-    fn add(&mut self, stage: &'static Stage, seconds: f64, reports: Scoped) {
-        self.timing.push((stage, seconds));
+    fn add(&mut self, cost: StageCost, reports: Scoped) {
+        let stage = cost.stage;
+        self.timing.push(cost);
         if let Some(k) = self.keyed.iter_mut().find(|k| k.key == stage.report_key)
             && k.reports.merge(&reports)
         {
@@ -129,7 +141,7 @@ impl RunReport {
             serde_json::Value::Array(
                 self.timing
                     .iter()
-                    .map(|(s, _)| serde_json::Value::String(s.name.into()))
+                    .map(|c| serde_json::Value::String(c.stage.name.into()))
                     .collect(),
             ),
         );
@@ -193,6 +205,7 @@ pub fn run(
             width: 1.0 / plan.len() as f64,
         };
         part.progress(0.0, "starting");
+        crate::sys::reset_peak_rss();
         let t0 = Instant::now();
         let done = AtomicUsize::new(0);
         let one_block = n_blocks == 1;
@@ -317,7 +330,14 @@ pub fn run(
         if !stage.keeps_rigid {
             poses.iter_mut().flatten().for_each(PoseCache::forget);
         }
-        report.add(stage, t0.elapsed().as_secs_f64(), reports);
+        report.add(
+            StageCost {
+                stage,
+                seconds: t0.elapsed().as_secs_f64(),
+                peak_rss_bytes: crate::sys::peak_rss_bytes(),
+            },
+            reports,
+        );
     }
     control.progress(1.0, "done");
     Ok(report)

@@ -159,6 +159,9 @@ fn run_in_pool(
         })
         .collect();
     let load_s = t0.elapsed().as_secs_f64();
+    // The process's peak so far is the load's; the stages then reset it to tell their own.
+    let mut peak = crate::sys::PeakRss::default();
+    peak.sample();
 
     let stage_names: Vec<String> = opts.plan.iter().map(|s| s.name.to_owned()).collect();
     let settings = format!(
@@ -263,6 +266,7 @@ fn run_in_pool(
             Ok(r) => {
                 stage_report = serde_json::Value::Object(r.to_json());
                 stage_s = StudyReport::stage_times(&r);
+                peak.fold(StudyReport::stages_peak_rss_bytes(&r).bytes());
                 for (ids, recs) in subjects.iter().zip(grouped) {
                     for (&i, rec) in ids.iter().zip(recs) {
                         corrected[i] = Some(rec);
@@ -273,6 +277,8 @@ fn run_in_pool(
         }
     }
     let stages_s = t1.elapsed().as_secs_f64();
+    peak.sample();
+    crate::sys::reset_peak_rss();
 
     // Store the unfinished blocks, in parallel, each atomically; then its state file.
     let t2 = Instant::now();
@@ -344,6 +350,10 @@ fn run_in_pool(
         stages_s,
         store_s: t2.elapsed().as_secs_f64(),
         total_s: t0.elapsed().as_secs_f64(),
+        peak_rss_mb: {
+            peak.sample();
+            peak.bytes().map(crate::sys::mb)
+        },
     })
 }
 

@@ -107,11 +107,15 @@ impl BlockResult {
     }
 }
 
-/// A stage's wall time in a run.
+/// A stage's wall time in a run, and the process's peak resident memory while it ran.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct StageTime {
     pub stage: String,
     pub seconds: f64,
+    /// MB (10^6 bytes); None where the platform does not tell (and in reports written before
+    /// it was measured).
+    #[serde(default)]
+    pub peak_rss_mb: Option<f64>,
 }
 
 /// The report of a correction or batch run (written as JSON by `batch`).
@@ -136,6 +140,10 @@ pub struct StudyReport {
     pub stages_s: f64,
     pub store_s: f64,
     pub total_s: f64,
+    /// The process's peak resident memory over the run (load, stages, store), MB; None where
+    /// the platform does not tell.
+    #[serde(default)]
+    pub peak_rss_mb: Option<f64>,
 }
 
 impl StudyReport {
@@ -154,15 +162,27 @@ impl StudyReport {
     pub fn stage_times(run: &RunReport) -> Vec<StageTime> {
         run.timing
             .iter()
-            .map(|(s, t)| StageTime {
-                stage: s.name.into(),
-                seconds: *t,
+            .map(|c| StageTime {
+                stage: c.stage.name.into(),
+                seconds: c.seconds,
+                peak_rss_mb: c.peak_rss_bytes.map(crate::sys::mb),
             })
             .chain(run.expected.iter().map(|e| StageTime {
                 stage: "expected_error".into(),
                 seconds: e.seconds,
+                peak_rss_mb: e.peak_rss_bytes.map(crate::sys::mb),
             }))
             .collect()
+    }
+
+    /// The peak of a run's stages (and its expected-error pass), bytes.
+    pub fn stages_peak_rss_bytes(run: &RunReport) -> crate::sys::PeakRss {
+        let mut peak = crate::sys::PeakRss::default();
+        run.timing.iter().for_each(|c| peak.fold(c.peak_rss_bytes));
+        run.expected
+            .iter()
+            .for_each(|e| peak.fold(e.peak_rss_bytes));
+        peak
     }
 
     /// The failed blocks as one error text (None when none failed).
@@ -248,7 +268,30 @@ pub fn text(report: &StudyReport, run: &RunReport, at: &[BlockAt]) -> String {
         per_stage.join(", "),
         report.store_s
     );
+    out += &memory_line(report);
     out
+}
+
+/// The terminal line of a run's peak resident memory, overall and per stage (empty where the
+/// platform does not tell).
+pub fn memory_line(report: &StudyReport) -> String {
+    let Some(total) = report.peak_rss_mb else {
+        return String::new();
+    };
+    let per_stage: Vec<String> = report
+        .stage_s
+        .iter()
+        .filter_map(|t| Some(format!("{} {}", t.stage, gb(t.peak_rss_mb?))))
+        .collect();
+    if per_stage.is_empty() {
+        return format!("peak memory: {}\n", gb(total));
+    }
+    format!("peak memory: {} ({})\n", gb(total), per_stage.join(", "))
+}
+
+/// MB as the memory line writes them: GB with two decimals.
+fn gb(mb: f64) -> String {
+    format!("{:.2} GB", mb / 1000.0)
 }
 
 /// The JSON report of `mocapfix correct`: `inputs` (per subject, its blocks), `outputs`,
@@ -280,10 +323,13 @@ pub fn correct_json(report: &StudyReport, inputs: &[Vec<String>]) -> serde_json:
     let mut timing = serde_json::json!({
         "load": report.load_s, "stages": report.stages_s, "store": report.store_s
     });
+    let mut peak = serde_json::json!({ "total": report.peak_rss_mb });
     for t in &report.stage_s {
         timing[&t.stage] = serde_json::json!(t.seconds);
+        peak[&t.stage] = serde_json::json!(t.peak_rss_mb);
     }
     m.insert("timing_s".into(), timing);
+    m.insert("peak_rss_mb".into(), peak);
     if let serde_json::Value::Object(stages) = &report.stage_report {
         for (k, v) in stages {
             m.insert(k.clone(), v.clone());
@@ -315,6 +361,9 @@ pub fn markdown(report: &StudyReport, chart: Option<&str>) -> String {
         report.store_s,
         report.total_s
     ));
+    if let Some(mb) = report.peak_rss_mb {
+        w(format!("Peak resident memory {}.", gb(mb)));
+    }
     let bodies = report.body_names();
     if let Some(chart) = chart {
         w(String::new());
