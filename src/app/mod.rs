@@ -810,7 +810,7 @@ impl MocapApp {
                             Some((report.clone(), a)),
                             seconds,
                         )
-                        .with_peak(peak.bytes()),
+                        .with_peak(peak),
                     );
                 }
             }

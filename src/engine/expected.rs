@@ -635,8 +635,7 @@ pub fn estimate(
     control: &dyn Control,
 ) -> Result<ExpectedReport, StageError> {
     let t0 = Instant::now();
-    // The reruns' stages reset the peak as they start: it is sampled before each rerun.
-    let mut peak = crate::sys::PeakRss::start();
+    let memory = crate::sys::PeakSampler::start();
     let mut pools: Vec<Vec<Pools>> = input
         .iter()
         .map(|s| s.iter().map(|_| Pools::default()).collect())
@@ -702,12 +701,7 @@ pub fn estimate(
             lo: r as f64 / params.reruns as f64,
             width: 1.0 / params.reruns as f64,
         };
-        peak.sample();
-        let rerun = run(&mut trial, model, plan, &part)?;
-        rerun
-            .timing
-            .iter()
-            .for_each(|c| peak.fold(c.peak_rss_bytes));
+        run(&mut trial, model, plan, &part)?;
         for (s, blocks) in input.iter().enumerate() {
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
@@ -743,13 +737,12 @@ pub fn estimate(
         }
         blocks.push(out);
     }
-    peak.sample();
     Ok(ExpectedReport {
         reruns: params.reruns,
         max_mm: params.max_mm,
         replace_ratio: params.replace_ratio,
         seconds: t0.elapsed().as_secs_f64(),
-        peak_rss_bytes: peak.bytes(),
+        peak_rss_bytes: memory.finish(),
         blocks,
     })
 }

@@ -205,7 +205,7 @@ pub fn run(
             width: 1.0 / plan.len() as f64,
         };
         part.progress(0.0, "starting");
-        crate::sys::reset_peak_rss();
+        let memory = crate::sys::PeakSampler::start();
         let t0 = Instant::now();
         let done = AtomicUsize::new(0);
         let one_block = n_blocks == 1;
@@ -334,7 +334,7 @@ pub fn run(
             StageCost {
                 stage,
                 seconds: t0.elapsed().as_secs_f64(),
-                peak_rss_bytes: crate::sys::peak_rss_bytes(),
+                peak_rss_bytes: memory.finish(),
             },
             reports,
         );

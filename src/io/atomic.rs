@@ -1,6 +1,12 @@
 //! Atomic file writes: write a temporary file in the target's folder, flush it to disk,
 //! keep a backup of the old file if asked, then rename over the target. A crash or an
 //! error leaves either the old file or the complete new one, never half of either.
+//!
+//! A process killed while writing leaves its temporary file (`.NAME.XXXXXX.tmp`) behind. Each
+//! writer holds an exclusive lock on its temporary file (an advisory `flock`, released by the
+//! kernel when the process dies), and the next write of the same target removes the
+//! temporaries beside it that nobody holds ([`remove_stale`]): those of a dead writer, never
+//! those of one still at work.
 
 use super::IoError;
 use std::fs;
@@ -35,6 +41,7 @@ pub struct AtomicFile {
 
 impl AtomicFile {
     pub fn create(path: &Path) -> Result<AtomicFile, IoError> {
+        remove_stale(path);
         let tmp = tempfile::Builder::new()
             .prefix(&format!(
                 ".{}.",
@@ -43,6 +50,9 @@ impl AtomicFile {
             .suffix(".tmp")
             .tempfile_in(parent_dir(path))
             .map_err(|e| IoError::os(path, e))?;
+        // Held until the file is closed (or the process dies): tells a later writer this
+        // temporary is in use. A file system without locks only loses the cleanup.
+        let _ = tmp.as_file().try_lock();
         Ok(AtomicFile {
             path: path.to_owned(),
             writer: BufWriter::with_capacity(1 << 20, tmp),
@@ -93,10 +103,16 @@ impl AtomicFile {
 pub struct AtomicDir {
     path: PathBuf,
     tmp: tempfile::TempDir,
+    /// The lock file inside the temporary folder, held while it is written.
+    lock: Option<fs::File>,
 }
+
+/// The lock file of a temporary folder (removed before the folder takes its name).
+const DIR_LOCK: &str = ".mocapfix-writing.lock";
 
 impl AtomicDir {
     pub fn create(path: &Path) -> Result<AtomicDir, IoError> {
+        remove_stale(path);
         let tmp = tempfile::Builder::new()
             .prefix(&format!(
                 ".{}.",
@@ -105,9 +121,12 @@ impl AtomicDir {
             .suffix(".tmp")
             .tempdir_in(parent_dir(path))
             .map_err(|e| IoError::os(path, e))?;
+        let lock = fs::File::create(tmp.path().join(DIR_LOCK)).map_err(|e| IoError::os(path, e))?;
+        let _ = lock.try_lock();
         Ok(AtomicDir {
             path: path.to_owned(),
             tmp,
+            lock: Some(lock),
         })
     }
 
@@ -119,7 +138,9 @@ impl AtomicDir {
     /// Renames the folder to its name. An existing folder of that name is moved to
     /// `NAME.bak` if `backup` (an older backup removed), else removed; an existing empty
     /// folder is replaced either way.
-    pub fn commit(self, backup: bool) -> Result<(), IoError> {
+    pub fn commit(mut self, backup: bool) -> Result<(), IoError> {
+        drop(self.lock.take());
+        fs::remove_file(self.tmp.path().join(DIR_LOCK)).map_err(|e| IoError::os(&self.path, e))?;
         let path = self.path;
         if path.exists() {
             let empty = fs::read_dir(&path)
@@ -148,6 +169,54 @@ impl AtomicDir {
             IoError::os(&path, e)
         })
     }
+}
+
+/// Removes the temporary files and folders a killed writer of `path` left beside it
+/// (`.NAME.*.tmp` that no live process holds locked); returns how many. Best effort: what
+/// cannot be listed, opened or removed stays.
+pub fn remove_stale(path: &Path) -> usize {
+    let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return 0;
+    };
+    let prefix = format!(".{name}.");
+    let Ok(entries) = fs::read_dir(parent_dir(path)) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let file_name = entry.file_name().to_string_lossy().into_owned();
+        let Some(middle) = file_name
+            .strip_prefix(&prefix)
+            .and_then(|r| r.strip_suffix(".tmp"))
+        else {
+            continue;
+        };
+        // tempfile's random part: letters and digits, no dots (NAME.bak's own temporaries,
+        // `.NAME.bak.XXXXXX.tmp`, belong to another target).
+        if middle.is_empty() || !middle.chars().all(|c| c.is_ascii_alphanumeric()) {
+            continue;
+        }
+        let stale = entry.path();
+        let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
+        let lock_path = if is_dir {
+            stale.join(DIR_LOCK)
+        } else {
+            stale.clone()
+        };
+        // Nobody holds it: its writer is gone. (A folder without its lock file was being
+        // created, or written by a version without locks: left alone.)
+        let free = fs::File::open(&lock_path).is_ok_and(|f| f.try_lock().is_ok());
+        if !free {
+            continue;
+        }
+        let gone = if is_dir {
+            fs::remove_dir_all(&stale)
+        } else {
+            fs::remove_file(&stale)
+        };
+        removed += usize::from(gone.is_ok());
+    }
+    removed
 }
 
 fn parent_dir(path: &Path) -> PathBuf {
@@ -191,5 +260,66 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
+    }
+
+    #[test]
+    fn a_dead_writers_temporaries_are_removed_by_the_next_write_and_a_live_ones_are_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.set");
+        fs::write(&p, b"old").unwrap();
+        let names = || {
+            let mut v: Vec<String> = fs::read_dir(dir.path())
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            v.sort();
+            v
+        };
+        // Left by a killed writer: nobody holds them.
+        fs::write(dir.path().join(".a.set.Xy12Ab.tmp"), b"half").unwrap();
+        fs::create_dir(dir.path().join(".a.set.Qr34St.tmp")).unwrap();
+        fs::write(dir.path().join(".a.set.Qr34St.tmp").join(DIR_LOCK), b"").unwrap();
+        // One a writer still holds, and files that are not this target's temporaries.
+        let live = dir.path().join(".a.set.Lv56Ng.tmp");
+        fs::write(&live, b"busy").unwrap();
+        let holder = fs::File::open(&live).unwrap();
+        holder.try_lock().unwrap();
+        for other in [".a.set.bak.Zz99Zz.tmp", ".a.set.notes", ".b.set.Xy12Ab.tmp"] {
+            fs::write(dir.path().join(other), b"keep").unwrap();
+        }
+        write_atomic(&p, true, |w| w.write_all(b"new")).unwrap();
+        assert_eq!(fs::read(&p).unwrap(), b"new");
+        assert_eq!(
+            names(),
+            [
+                ".a.set.Lv56Ng.tmp",
+                ".a.set.bak.Zz99Zz.tmp",
+                ".a.set.notes",
+                ".b.set.Xy12Ab.tmp",
+                "a.set",
+                "a.set.bak"
+            ]
+        );
+        // Its writer gone, the next write removes it too.
+        drop(holder);
+        assert_eq!(remove_stale(&p), 1);
+        assert!(!live.exists());
+    }
+
+    #[test]
+    fn a_folder_being_written_is_locked_until_it_takes_its_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("frames");
+        let d = AtomicDir::create(&p).unwrap();
+        fs::write(d.dir().join("0001.png"), b"png").unwrap();
+        // Held by this writer: another write of the target leaves it.
+        assert_eq!(remove_stale(&p), 0);
+        assert!(d.dir().is_dir());
+        d.commit(false).unwrap();
+        let inside: Vec<_> = fs::read_dir(&p)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(inside, ["0001.png"]);
     }
 }

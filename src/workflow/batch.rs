@@ -159,9 +159,6 @@ fn run_in_pool(
         })
         .collect();
     let load_s = t0.elapsed().as_secs_f64();
-    // The process's peak so far is the load's; the stages then reset it to tell their own.
-    let mut peak = crate::sys::PeakRss::default();
-    peak.sample();
 
     let stage_names: Vec<String> = opts.plan.iter().map(|s| s.name.to_owned()).collect();
     let settings = format!(
@@ -266,7 +263,6 @@ fn run_in_pool(
             Ok(r) => {
                 stage_report = serde_json::Value::Object(r.to_json());
                 stage_s = StudyReport::stage_times(&r);
-                peak.fold(StudyReport::stages_peak_rss_bytes(&r).bytes());
                 for (ids, recs) in subjects.iter().zip(grouped) {
                     for (&i, rec) in ids.iter().zip(recs) {
                         corrected[i] = Some(rec);
@@ -277,8 +273,6 @@ fn run_in_pool(
         }
     }
     let stages_s = t1.elapsed().as_secs_f64();
-    peak.sample();
-    crate::sys::reset_peak_rss();
 
     // Store the unfinished blocks, in parallel, each atomically; then its state file.
     let t2 = Instant::now();
@@ -350,10 +344,8 @@ fn run_in_pool(
         stages_s,
         store_s: t2.elapsed().as_secs_f64(),
         total_s: t0.elapsed().as_secs_f64(),
-        peak_rss_mb: {
-            peak.sample();
-            peak.bytes().map(crate::sys::mb)
-        },
+        // The process's, since it started: the load, the stages and the store.
+        peak_rss_mb: crate::sys::peak_rss_bytes().map(crate::sys::mb),
     })
 }
 

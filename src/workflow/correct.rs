@@ -67,9 +67,6 @@ pub fn correct(
         .apply(&mut model)
         .map_err(|e| WorkflowError::Input(e.to_string()))?;
     let load_s = t0.elapsed().as_secs_f64();
-    // The process's peak so far is the load's; the stages then reset it to tell their own.
-    let mut peak = crate::sys::PeakRss::default();
-    peak.sample();
     let mut recordings: Vec<Vec<_>> = blocks
         .iter()
         .map(|s| s.iter().map(|b| b.recording.clone()).collect())
@@ -82,9 +79,6 @@ pub fn correct(
     };
     let stages_s = t1.elapsed().as_secs_f64();
     let info = correction_info(&model, &opts.plan);
-    peak.fold(StudyReport::stages_peak_rss_bytes(&run_report).bytes());
-    peak.sample();
-    crate::sys::reset_peak_rss();
     let t2 = Instant::now();
     let (mut results, mut at, mut notes) = (Vec::new(), Vec::new(), Vec::new());
     for (s, subject) in blocks.iter_mut().enumerate() {
@@ -107,7 +101,6 @@ pub fn correct(
         }
     }
     let store_s = t2.elapsed().as_secs_f64();
-    peak.sample();
     let report = StudyReport {
         study: study
             .subjects
@@ -125,7 +118,8 @@ pub fn correct(
         stages_s,
         store_s,
         total_s: t0.elapsed().as_secs_f64(),
-        peak_rss_mb: peak.bytes().map(crate::sys::mb),
+        // The process's, since it started: the load, the stages and the store.
+        peak_rss_mb: crate::sys::peak_rss_bytes().map(crate::sys::mb),
     };
     Ok(Corrected {
         report,

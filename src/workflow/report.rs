@@ -176,13 +176,13 @@ impl StudyReport {
     }
 
     /// The peak of a run's stages (and its expected-error pass), bytes.
-    pub fn stages_peak_rss_bytes(run: &RunReport) -> crate::sys::PeakRss {
-        let mut peak = crate::sys::PeakRss::default();
-        run.timing.iter().for_each(|c| peak.fold(c.peak_rss_bytes));
-        run.expected
+    pub fn stages_peak_rss_bytes(run: &RunReport) -> Option<u64> {
+        run.timing
             .iter()
-            .for_each(|e| peak.fold(e.peak_rss_bytes));
-        peak
+            .map(|c| c.peak_rss_bytes)
+            .chain(run.expected.iter().map(|e| e.peak_rss_bytes))
+            .flatten()
+            .max()
     }
 
     /// The failed blocks as one error text (None when none failed).
