@@ -36,6 +36,7 @@ pub(super) fn run(args: &Args) -> Result<()> {
         backup: args.backup,
         force: args.force,
         overrides: args.overrides.clone(),
+        cancel: Some(super::interrupt_flag()),
     };
     eprintln!(
         "{}: {} subjects, {} blocks",

@@ -3,7 +3,7 @@
 
 use super::{LoadArgs, print_stdout, write_json};
 use anyhow::Result;
-use mocapfix::engine::stage::{Stage, Unattended};
+use mocapfix::engine::stage::Stage;
 use mocapfix::workflow::correct::{CorrectOptions, Corrected, correct};
 use mocapfix::workflow::report::{correct_json, text};
 use mocapfix::workflow::{Output, study};
@@ -31,7 +31,7 @@ pub(super) fn run(args: &Args) -> Result<()> {
         save_networks: args.save_learned.clone(),
         overrides: args.overrides.clone(),
     };
-    let done = correct(&study, &opts, &Unattended)?;
+    let done = correct(&study, &opts, &super::Interruptible)?;
     for note in &done.notes {
         eprintln!("note: {note}");
     }

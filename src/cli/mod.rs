@@ -382,6 +382,42 @@ impl LoadArgs {
     }
 }
 
+/// Set by the first Ctrl-C (SIGINT); the long commands' stages see it as a cancel.
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The flag Ctrl-C sets, for options that take one.
+pub fn interrupt_flag() -> &'static std::sync::atomic::AtomicBool {
+    &INTERRUPTED
+}
+
+/// Whether the user pressed Ctrl-C.
+pub fn interrupted() -> bool {
+    INTERRUPTED.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Makes Ctrl-C a cancel: the first asks the stages to stop at their next check (every file
+/// written so far is complete: writes are atomic), the second stops at once (still nothing
+/// half-written under a file's name: an unfinished temporary is removed by the next run).
+pub fn catch_interrupt() {
+    let _ = ctrlc::set_handler(|| {
+        if INTERRUPTED.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            eprintln!("\nmocapfix: interrupted again: stopping now");
+            std::process::exit(130);
+        }
+        eprintln!("\nmocapfix: interrupted: stopping at the next check (Ctrl-C again to stop now)");
+    });
+}
+
+/// A [`Control`](mocapfix::engine::stage::Control) that cancels on Ctrl-C and shows nothing.
+pub(crate) struct Interruptible;
+
+impl mocapfix::engine::stage::Control for Interruptible {
+    fn progress(&self, _: f64, _: &str) {}
+    fn cancelled(&self) -> bool {
+        interrupted()
+    }
+}
+
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         None => mocapfix::app::run(Vec::new()),

@@ -668,6 +668,18 @@ pub fn estimate(
             c
         })
     };
+    let content_keys: Vec<Vec<u64>> = input
+        .iter()
+        .map(|blocks| {
+            blocks
+                .iter()
+                .map(|rec| {
+                    let h = rec.content_hash();
+                    u64::from_le_bytes([h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]])
+                })
+                .collect()
+        })
+        .collect();
     for r in 0..params.reruns {
         check(control)?;
         let mut jumped: Vec<Vec<Vec<bool>>> = Vec::new();
@@ -675,11 +687,15 @@ pub fn estimate(
         for (s, blocks) in input.iter().enumerate() {
             let (mut js, mut ts) = (Vec::new(), Vec::new());
             for (b, rec) in blocks.iter().enumerate() {
+                // Seeded by the block's own data, not by where it is in this run: a block
+                // corrected alone (a batch rerun of what a kill left) gets the bytes it gets
+                // among the others.
                 let mut rng = ChaCha8Rng::seed_from_u64(
                     params
                         .seed
                         .wrapping_mul(1_000_003)
-                        .wrapping_add((r * 7919 + s * 104_729 + b) as u64),
+                        .wrapping_add((r * 7919) as u64)
+                        .wrapping_add(content_keys[s][b]),
                 );
                 let frames = rec.frames();
                 let mut obs = rec.clone();
@@ -1563,6 +1579,46 @@ mod tests {
             before[3075 * markers + elbow.0]
         );
         assert!(c.values.iter().filter(|v| v[0].is_finite()).count() == 100);
+    }
+
+    #[test]
+    fn a_blocks_result_does_not_depend_on_the_other_blocks_of_the_run() {
+        // A batch rerun corrects only what a kill left unstored: the block must come out as
+        // it does among the others (the reruns were seeded by the block's place in the run).
+        let block = |seed: u64| {
+            generate(&DemoConfig {
+                seconds: 8.0,
+                seed,
+                ..Default::default()
+            })
+            .recording
+        };
+        let model = MarkerModel::audiomaze32();
+        let plan = [&stages::within::STAGE];
+        let (a, b) = (block(3), block(4));
+        let mut together = vec![vec![a.clone()], vec![b.clone()]];
+        run_estimated(&mut together, &model, &plan, &Unattended).unwrap();
+        let mut alone = vec![vec![b.clone()]];
+        run_estimated(&mut alone, &model, &plan, &Unattended).unwrap();
+        let (x, y) = (&together[1][0], &alone[0][0]);
+        assert!(
+            x.provenance_all()
+                .iter()
+                .any(|p| !p.is_measured() && p.has_value())
+        );
+        assert_eq!(x.provenance_all(), y.provenance_all());
+        let bits = |r: &Recording| -> Vec<u32> {
+            let n = r.frames() * r.markers();
+            (0..n)
+                .flat_map(|i| {
+                    let (f, m) = (i / r.markers(), MarkerIndex(i % r.markers()));
+                    let p = r.position_mm(f, m).unwrap_or([f32::NAN; 3]);
+                    let e = r.expected_error_mm(f, m).unwrap_or(f32::NAN);
+                    [p[0].to_bits(), p[1].to_bits(), p[2].to_bits(), e.to_bits()]
+                })
+                .collect()
+        };
+        assert!(bits(x) == bits(y), "positions or expected errors differ");
     }
 
     #[test]

@@ -708,12 +708,19 @@ impl CorrectionInfo {
     }
 }
 
-/// The current time as `YYYY-MM-DDTHH:MM:SSZ`. (A date string is all that is needed here,
+/// The current time as `YYYY-MM-DDTHH:MM:SSZ`, or that of `SOURCE_DATE_EPOCH` (seconds since
+/// 1970) where it is set, as reproducible builds define it: the same input then gives the same
+/// bytes (the kill-safety tests compare files so). (A date string is all that is needed here,
 /// not worth a date-time crate: days to civil date after Howard Hinnant's algorithm.)
 pub fn utc_now_iso8601() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs() as i64);
+    let fixed = std::env::var("SOURCE_DATE_EPOCH")
+        .ok()
+        .and_then(|s| s.trim().parse::<i64>().ok());
+    let secs = fixed.unwrap_or_else(|| {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs() as i64)
+    });
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
     let z = days + 719_468;
     let era = z.div_euclid(146_097);

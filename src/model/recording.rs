@@ -308,6 +308,33 @@ impl Recording {
         &self.positions_mm
     }
 
+    /// A hash of what was recorded: rate, frame count, labels and every position (NaN where
+    /// missing), not the provenance. The same data gives the same hash wherever it is and
+    /// whatever else is open (batch runs use it to tell a changed block; the expected-error
+    /// pass seeds its reruns with it, so a block's result does not depend on the other blocks
+    /// of the run).
+    pub fn content_hash(&self) -> [u8; 32] {
+        let mut h = blake3::Hasher::new();
+        h.update(&self.rate_hz.to_le_bytes());
+        h.update(&(self.frames() as u64).to_le_bytes());
+        for l in &self.labels {
+            h.update(l.as_bytes());
+            h.update(&[0]);
+        }
+        let mut buf = Vec::with_capacity(1 << 16);
+        for p in &self.positions_mm {
+            for v in p {
+                buf.extend_from_slice(&v.to_le_bytes());
+            }
+            if buf.len() >= 1 << 16 {
+                h.update(&buf);
+                buf.clear();
+            }
+        }
+        h.update(&buf);
+        *h.finalize().as_bytes()
+    }
+
     /// The raw frame-major provenance codes.
     pub fn provenance_all(&self) -> &[Provenance] {
         &self.provenance

@@ -47,6 +47,24 @@ pub struct BatchOptions {
     pub force: bool,
     /// Parameters set over the model's.
     pub overrides: crate::model::ParamOverrides,
+    /// Set to stop (the command line's Ctrl-C): the stages stop at their next check, and no
+    /// further block is stored; those stored are complete, the others are redone next time.
+    pub cancel: Option<&'static std::sync::atomic::AtomicBool>,
+}
+
+impl BatchOptions {
+    fn cancelled(&self) -> bool {
+        self.cancel
+            .is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
+/// The options' cancel as a stage control that shows nothing (the phases' runs).
+impl Control for BatchOptions {
+    fn progress(&self, _: f64, _: &str) {}
+    fn cancelled(&self) -> bool {
+        BatchOptions::cancelled(self)
+    }
 }
 
 /// Progress events for a terminal or a log.
@@ -76,6 +94,7 @@ struct DoneState {
 struct StageEvents<'a> {
     events: &'a (dyn Fn(BatchEvent) + Sync),
     last: Mutex<String>,
+    opts: &'a BatchOptions,
 }
 
 impl Control for StageEvents<'_> {
@@ -90,7 +109,7 @@ impl Control for StageEvents<'_> {
     }
 
     fn cancelled(&self) -> bool {
-        false
+        self.opts.cancelled()
     }
 }
 
@@ -258,6 +277,7 @@ fn run_in_pool(
         let control = StageEvents {
             events,
             last: Mutex::new(String::new()),
+            opts,
         };
         match crate::engine::expected::run_estimated(&mut grouped, &model, &opts.plan, &control) {
             Ok(r) => {
@@ -292,6 +312,9 @@ fn run_in_pool(
                 let block = block.as_mut().map_err(|e| e.clone())?;
                 if let Some(e) = &stage_error {
                     return Err(e.clone());
+                }
+                if opts.cancelled() {
+                    return Err("interrupted before it was stored (the next run does it)".into());
                 }
                 let rec = corrected[i].as_ref().ok_or("not corrected")?;
                 let (written, _) = store_block(block, rec, &outputs[i], &info, opts.backup)
@@ -358,25 +381,9 @@ fn state_path(output: &Path, input: &Path) -> PathBuf {
 
 /// A hash of a recording's content: rate, labels, positions and which samples are valid.
 pub fn recording_hash(rec: &Recording) -> String {
-    let mut h = blake3::Hasher::new();
-    h.update(&rec.rate_hz().to_le_bytes());
-    h.update(&(rec.frames() as u64).to_le_bytes());
-    for l in rec.labels() {
-        h.update(l.as_bytes());
-        h.update(&[0]);
-    }
-    let mut buf = Vec::with_capacity(1 << 16);
-    for p in rec.positions_mm() {
-        for v in p {
-            buf.extend_from_slice(&v.to_le_bytes());
-        }
-        if buf.len() >= 1 << 16 {
-            h.update(&buf);
-            buf.clear();
-        }
-    }
-    h.update(&buf);
-    h.finalize().to_hex().to_string()
+    blake3::Hash::from_bytes(rec.content_hash())
+        .to_hex()
+        .to_string()
 }
 
 /// Writes `value` as JSON at `path` (atomically, creating its folder).
@@ -566,12 +573,7 @@ pub fn run_phase(
                     events(BatchEvent::Loaded(path.to_owned()));
                     let raw_hash = recording_hash(&block.recording);
                     let mut one = vec![vec![block.recording]];
-                    run(
-                        &mut one,
-                        &model,
-                        &opts.plan[..first_grouped],
-                        &crate::engine::stage::Unattended,
-                    )?;
+                    run(&mut one, &model, &opts.plan[..first_grouped], opts)?;
                     let rec = &one[0][0];
                     let mut summaries = BTreeMap::new();
                     for g in &grouped {
@@ -700,7 +702,7 @@ pub fn run_phase(
                             &model,
                             &opts.plan,
                             &grouped_input,
-                            &crate::engine::stage::Unattended,
+                            opts,
                         )?;
                         let target = opts.output.target(path, &subject, true);
                         let (written, _) =

@@ -84,6 +84,8 @@ pub fn correct(
     for (s, subject) in blocks.iter_mut().enumerate() {
         let name = &study.subjects[s].name;
         for (b, block) in subject.iter_mut().enumerate() {
+            // Between files, not inside one: each file stored is complete.
+            crate::engine::stage::check(control)?;
             let started = Instant::now();
             let target = opts.output.target(&block.path, name, study.by_folder);
             let corrected = &recordings[s][b];
