@@ -284,9 +284,23 @@ fn train_member<T>(
     Ok((best_weights, best, epochs))
 }
 
+/// Rows predicted at once (see [`LearnedModel::predict`]).
+const PREDICT_CHUNK: usize = 8192;
+
 impl LearnedModel {
-    /// Predicts target vectors for input rows (flattened input vectors, mm).
+    /// Predicts target vectors for input rows (flattened input vectors, mm), a chunk of
+    /// [`PREDICT_CHUNK`] rows at a time: each row's prediction is its own (the networks are
+    /// row-wise), and all of a long recording's rows at once held every layer's activations
+    /// of every ensemble member for every frame (10 min at 480 Hz: 1 GB more).
     pub fn predict(&self, rows: &[Vec<f32>]) -> Result<Vec<[f64; 3]>, LearnedError> {
+        let mut out = Vec::with_capacity(rows.len());
+        for chunk in rows.chunks(PREDICT_CHUNK) {
+            out.extend(self.predict_chunk(chunk)?);
+        }
+        Ok(out)
+    }
+
+    fn predict_chunk(&self, rows: &[Vec<f32>]) -> Result<Vec<[f64; 3]>, LearnedError> {
         if rows.is_empty() {
             return Ok(Vec::new());
         }
@@ -421,5 +435,60 @@ impl LearnedModel {
             epochs: n.epochs,
             samples: n.samples,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_long_run_of_rows_is_predicted_in_chunks_as_each_row_alone() {
+        // A small linear map to learn; 2 members, as an ensemble averages them.
+        let row = |i: usize| -> Vec<f32> {
+            let t = i as f32 * 0.01;
+            vec![
+                t.sin() * 100.0,
+                t.cos() * 80.0,
+                (2.0 * t).sin() * 50.0,
+                t * 0.5,
+            ]
+        };
+        let target = |r: &[f32]| [r[0] + r[1], r[1] - 0.5 * r[2], r[3] * 2.0];
+        let data: Vec<(usize, Vec<f32>, [f32; 3])> = (0..600)
+            .map(|i| {
+                let r = row(i);
+                let y = target(&r);
+                (i, r, y)
+            })
+            .collect();
+        let model = train(&data, 100.0, 3, 2).unwrap();
+        let n = 2 * PREDICT_CHUNK + 17;
+        let rows: Vec<Vec<f32>> = (0..n).map(row).collect();
+        let all = model.predict(&rows).unwrap();
+        assert_eq!(all.len(), n);
+        for i in [
+            0,
+            PREDICT_CHUNK - 1,
+            PREDICT_CHUNK,
+            2 * PREDICT_CHUNK,
+            n - 1,
+        ] {
+            let alone = model.predict(&rows[i..i + 1]).unwrap();
+            let d = (0..3)
+                .map(|k| (all[i][k] - alone[0][k]).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                d < 1e-3,
+                "row {i}: {:?} in the run, {:?} alone",
+                all[i],
+                alone[0]
+            );
+        }
+        // The predictions follow the rows (a constant would pass the comparison above).
+        let xs: Vec<f64> = all.iter().take(600).map(|p| p[0]).collect();
+        let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+        let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
+        assert!(sd > 10.0, "predictions hardly vary: sd {sd} mm");
     }
 }
