@@ -68,22 +68,24 @@ impl PeakSampler {
 
     /// Stops sampling; the peak seen, bytes (None where the platform does not tell).
     pub fn finish(mut self) -> Option<u64> {
+        self.stop()?;
+        let last = rss_bytes().unwrap_or(0);
+        Some(self.max.load(Ordering::Relaxed).max(last))
+    }
+
+    /// Stops the sampling thread, if it runs (None if there was none).
+    fn stop(&mut self) -> Option<()> {
         let thread = self.thread.take()?;
         self.stop.store(true, Ordering::Relaxed);
         thread.thread().unpark();
         let _ = thread.join();
-        let last = rss_bytes().unwrap_or(0);
-        Some(self.max.load(Ordering::Relaxed).max(last))
+        Some(())
     }
 }
 
 impl Drop for PeakSampler {
     fn drop(&mut self) {
-        if let Some(thread) = self.thread.take() {
-            self.stop.store(true, Ordering::Relaxed);
-            thread.thread().unpark();
-            let _ = thread.join();
-        }
+        self.stop();
     }
 }
 

@@ -92,40 +92,34 @@ fn run_whole(mut cmd: Command) -> Duration {
     t0.elapsed()
 }
 
-/// Starts `cmd` and kills it (SIGKILL) after `delay`; true if it was still running then.
-fn kill_after(mut cmd: Command, delay: Duration) -> bool {
+/// Starts `cmd` and kills it (SIGKILL) after `delay`, counted from the start or, with
+/// `storing_in`, from when a temporary file of an atomic write appears in that folder (the store
+/// has begun). True if the moment came while it ran (it was running, or the store was seen).
+fn kill(mut cmd: Command, storing_in: Option<&Path>, delay: Duration) -> bool {
     let mut child = cmd
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    std::thread::sleep(delay);
-    let running = child.try_wait().unwrap().is_none();
-    let _ = child.kill();
-    child.wait().unwrap();
-    running
-}
-
-/// Starts `cmd`, waits until a temporary file of an atomic write appears in `dir` (the
-/// store has begun), then kills it (SIGKILL) after `delay`; true if the store was seen.
-fn kill_while_storing(mut cmd: Command, dir: &Path, delay: Duration) -> bool {
-    let mut child = cmd
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut seen = false;
-    while child.try_wait().unwrap().is_none() {
-        if !temporaries(dir).is_empty() {
-            seen = true;
+    let came = match storing_in {
+        None => {
             std::thread::sleep(delay);
-            break;
+            child.try_wait().unwrap().is_none()
         }
-        std::thread::sleep(Duration::from_micros(300));
-    }
+        Some(dir) => loop {
+            if child.try_wait().unwrap().is_some() {
+                break false;
+            }
+            if !temporaries(dir).is_empty() {
+                std::thread::sleep(delay);
+                break true;
+            }
+            std::thread::sleep(Duration::from_micros(300));
+        },
+    };
     let _ = child.kill();
     child.wait().unwrap();
-    seen
+    came
 }
 
 /// The kill moments: `n` over `whole`, a third of them in its last fifth and a third in its
@@ -170,62 +164,41 @@ fn correct_in_place_killed_at_any_moment_leaves_the_old_file_or_the_whole_new_on
     let whole = run_whole(correct());
     let new = hash(&target);
     assert_ne!(new, old);
-    let (mut killed, mut kept_old, mut got_new) = (0, 0, 0);
-    for (i, delay) in moments(24, whole, 17).into_iter().enumerate() {
+    // Kills at moments over the run, then while the store writes (a temporary file seen) or
+    // just after it, around the rename.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let trials = moments(24, whole, 17)
+        .into_iter()
+        .map(|d| (false, d))
+        .chain((0..12).map(|_| (true, Duration::from_micros(rng.random_range(0..30_000)))));
+    let (mut killed, mut storing, mut kept_old, mut got_new) = (0, 0, 0, 0);
+    for (i, (while_storing, delay)) in trials.enumerate() {
         fresh();
-        killed += usize::from(kill_after(correct(), delay));
+        let came = kill(correct(), while_storing.then_some(work.as_path()), delay);
+        if while_storing {
+            storing += usize::from(came);
+        } else {
+            killed += usize::from(came);
+        }
+        let at = format!("trial {i} (killed after {delay:?}, storing {while_storing})");
         let now = hash(&target);
         if now == old {
             kept_old += 1;
             // A backup made just before the rename is the old file too.
             if bak.exists() {
-                assert_eq!(
-                    hash(&bak),
-                    old,
-                    "trial {i} (killed after {delay:?}): early backup"
-                );
+                assert_eq!(hash(&bak), old, "{at}: early backup");
             }
         } else {
-            assert_eq!(
-                now, new,
-                "trial {i} (killed after {delay:?}): neither old nor new"
-            );
+            assert_eq!(now, new, "{at}: neither old nor new");
             // A new file only ever appears with its backup beside it.
-            assert_eq!(
-                hash(&bak),
-                old,
-                "trial {i} (killed after {delay:?}): backup"
-            );
+            assert_eq!(hash(&bak), old, "{at}: backup");
             got_new += 1;
         }
         // The next run completes, from the old file, and leaves no temporary behind.
         std::fs::copy(&original, &target).unwrap();
         run_whole(correct());
-        assert_eq!(hash(&target), new, "trial {i}: rerun");
-        assert_eq!(temporaries(&work), Vec::<PathBuf>::new(), "trial {i}");
-    }
-    // Kills while the store writes the temporary file, or just after, around the rename.
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-    let mut storing = 0;
-    for i in 0..12 {
-        fresh();
-        let delay = Duration::from_micros(rng.random_range(0..30_000));
-        storing += usize::from(kill_while_storing(correct(), &work, delay));
-        let now = hash(&target);
-        if now == old {
-            kept_old += 1;
-        } else {
-            assert_eq!(
-                now, new,
-                "store trial {i} (+{delay:?}): neither old nor new"
-            );
-            assert_eq!(hash(&bak), old, "store trial {i} (+{delay:?}): backup");
-            got_new += 1;
-        }
-        std::fs::copy(&original, &target).unwrap();
-        run_whole(correct());
-        assert_eq!(hash(&target), new, "store trial {i}: rerun");
-        assert_eq!(temporaries(&work), Vec::<PathBuf>::new(), "store trial {i}");
+        assert_eq!(hash(&target), new, "{at}: rerun");
+        assert_eq!(temporaries(&work), Vec::<PathBuf>::new(), "{at}");
     }
     eprintln!(
         "correct: {killed} of 24 kills while running, {storing} of 12 while storing; {kept_old} left the old file, {got_new} the new one"
@@ -287,10 +260,11 @@ fn batch_killed_at_any_moment_leaves_each_block_old_or_whole_and_the_next_run_fi
         .chain((0..8).map(|_| (true, Duration::from_micros(rng.random_range(0..20_000)))));
     for (i, (while_storing, delay)) in trials.enumerate() {
         fresh();
+        let came = kill(batch(), while_storing.then_some(study.as_path()), delay);
         if while_storing {
-            storing += usize::from(kill_while_storing(batch(), &study, delay));
+            storing += usize::from(came);
         } else {
-            killed += usize::from(kill_after(batch(), delay));
+            killed += usize::from(came);
         }
         let now = hashes(&study);
         partial += usize::from(now != old && now != new);
