@@ -336,7 +336,10 @@ fn dead_markers_are_filled_between_blocks_and_across_subjects() {
 
 /// The cluster's way (docs/slurm.md), run locally: map per block as array tasks, reduce,
 /// apply per block, report. The stored files are byte for byte those of one `batch` run
-/// without the expected-error estimate, which the phases do not make (and say so).
+/// without the expected-error estimate, which the phases do not make (and say so). Blocks
+/// no reader can read (a subject's only block, and one between two good blocks) fail in map
+/// and apply and are listed by the report, and the others are corrected without them, as one
+/// run does: the numbering of the blocks that take part must not shift.
 #[test]
 fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
     let dir = tempfile::tempdir().unwrap();
@@ -345,6 +348,12 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
     write_dead_block(&study.join("s1/b2.c3d"), 12, &[21]);
     write_dead_block(&study.join("s2/b1.c3d"), 21, &[8, 21]);
     write_dead_block(&study.join("s2/b2.c3d"), 22, &[8, 21]);
+    // Cut inside the first frame: no frame can be read.
+    let cut = std::fs::read(study.join("s1/b2.c3d")).unwrap()[..2000].to_vec();
+    std::fs::create_dir_all(study.join("s0")).unwrap();
+    std::fs::write(study.join("s0/only.c3d"), &cut).unwrap();
+    std::fs::write(study.join("s1/b1x.c3d"), &cut).unwrap();
+    let broken = [0usize, 2];
     let stages = "within,between,across,outlier,posture,pca";
     let (one, phased, work) = (
         dir.path().join("one"),
@@ -360,7 +369,17 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
         stages,
         "--no-expected-error",
     ]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(!r.status.success(), "the broken blocks fail the run");
+    assert_eq!(
+        report(&one.join("batch-report.json"))
+            .blocks
+            .iter()
+            .filter(|b| b.status == BlockStatus::Done)
+            .count(),
+        4,
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
     let phase = |p: &str, index: Option<usize>| {
         let i = index.map(|i| i.to_string());
         let mut args = vec![
@@ -379,7 +398,15 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
         }
         let r = batch(&args);
         let stderr = String::from_utf8_lossy(&r.stderr);
-        assert!(r.status.success(), "phase {p} {index:?}: {stderr}");
+        // A broken block fails its map and apply tasks (naming it), and so the report.
+        let fails = p == "report" || index.is_some_and(|i| broken.contains(&i));
+        assert_eq!(!r.status.success(), fails, "phase {p} {index:?}: {stderr}");
+        if fails {
+            assert!(
+                stderr.contains("blocks failed") && stderr.contains(".c3d: "),
+                "phase {p} {index:?}: {stderr}"
+            );
+        }
         if p == "apply" {
             assert!(stderr.contains("expected error"), "{stderr}");
         }
@@ -403,11 +430,11 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
         "{}",
         String::from_utf8_lossy(&early.stderr)
     );
-    for i in 1..4 {
+    for i in 1..6 {
         phase("map", Some(i));
     }
     phase("reduce", None);
-    for i in 0..4 {
+    for i in 0..6 {
         phase("apply", Some(i));
     }
     phase("report", None);
@@ -426,6 +453,16 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
             .count(),
         4
     );
+    let failed: Vec<String> = rep
+        .failed()
+        .map(|b| b.path.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(failed, ["only.c3d", "b1x.c3d"]);
+    assert!(rep.failed().all(|b| {
+        b.error
+            .as_deref()
+            .is_some_and(|e| e.contains("map phase failed") && e.contains("no frame"))
+    }));
     // The learned stage does not run in phases and says so.
     let r = batch(&[
         s,

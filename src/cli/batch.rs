@@ -21,12 +21,26 @@ pub(super) struct Args {
     pub backup: bool,
     pub force: bool,
     pub phase: Option<(Phase, PathBuf, Option<usize>)>,
+    /// Print the blocks and stop.
+    pub list: bool,
     pub overrides: mocapfix::model::ParamOverrides,
 }
 
 pub(super) fn run(args: &Args) -> Result<()> {
     let study_path = &args.study;
     let study = study::discover(study_path)?;
+    if args.list {
+        // One line per block on stdout, for scripts (docs/slurm/submit_study.sh counts them).
+        for (i, (s, _, path)) in study.blocks().into_iter().enumerate() {
+            let subject = &study.subjects[s].name;
+            println!(
+                "{i}\t{subject}\t{}\t{}",
+                path.display(),
+                args.output.target(path, subject, true).display()
+            );
+        }
+        return Ok(());
+    }
     let opts = BatchOptions {
         model: args.load.model()?,
         load: args.load.options()?,

@@ -190,6 +190,9 @@ pub enum Command {
         /// With map or apply: only this block (0-based, in study order; a job array's task id)
         #[arg(long, requires = "phase")]
         index: Option<usize>,
+        /// Print the study's blocks and stop: per line its number (0-based, as --index), subject, file and output, tab-separated
+        #[arg(long, conflicts_with_all = ["phase", "force", "report"])]
+        list: bool,
         #[command(flatten)]
         expected: ExpectedArgs,
     },
@@ -468,6 +471,7 @@ pub fn run(cli: Cli) -> Result<()> {
             phase,
             work,
             index,
+            list,
             expected,
         }) => batch::run(&batch::Args {
             study,
@@ -479,6 +483,7 @@ pub fn run(cli: Cli) -> Result<()> {
             backup: !output.no_backup,
             force,
             phase: phase.zip(work).map(|(p, w)| (p, w, index)),
+            list,
             overrides: expected.overrides()?,
         }),
         Some(Command::Export {

@@ -117,13 +117,31 @@ impl Control for StageEvents<'_> {
 fn study_model(study: &StudyPaths, opts: &BatchOptions) -> Result<MarkerModel, WorkflowError> {
     let mut model = match &opts.model {
         Some(m) => m.clone(),
+        // The first block that opens decides it (one that cannot be read fails on its own
+        // later, as in a run with the model given); a .set needs no reading: it is the suit's.
         None => {
-            let (_, _, first) = study
-                .blocks()
-                .into_iter()
-                .next()
-                .ok_or_else(|| WorkflowError::Input("no blocks".into()))?;
-            open(first, &opts.load, None)?.model()?.clone()
+            let mut first_error = None;
+            let mut found = None;
+            for (_, _, path) in study.blocks() {
+                if crate::io::Format::from_path(path) == Some(crate::io::Format::EeglabSet) {
+                    found = Some(MarkerModel::audiomaze32());
+                    break;
+                }
+                match open(path, &opts.load, None) {
+                    Ok(b) => {
+                        found = Some(b.model()?.clone());
+                        break;
+                    }
+                    Err(e) => {
+                        first_error.get_or_insert(e);
+                    }
+                }
+            }
+            match (found, first_error) {
+                (Some(m), _) => m,
+                (None, Some(e)) => return Err(e),
+                (None, None) => return Err(WorkflowError::Input("no blocks".into())),
+            }
         }
     };
     opts.overrides
@@ -445,6 +463,10 @@ struct MapOutput {
     raw_hash: String,
     /// Per grouped stage (by name): this block's summary.
     summaries: BTreeMap<String, serde_json::Value>,
+    /// Why the block could not be mapped (not readable, or a stage before the first grouped
+    /// stage failed): the study goes on without it, as one `batch` run does.
+    #[serde(default)]
+    failed: Option<String>,
 }
 
 /// A grouped stage's reduction: one per subject, or one for the study.
@@ -460,6 +482,39 @@ struct ReduceOutput {
     settings_hash: String,
     /// Per grouped stage (by name).
     reduced: BTreeMap<String, Reduced>,
+    /// The blocks the map phase failed on (0-based study order) and why: left out of the
+    /// reductions, reported failed by apply.
+    #[serde(default)]
+    failed: BTreeMap<usize, String>,
+}
+
+/// Each block's place among the blocks that take part (those not in `failed`): its subject
+/// among the subjects with such a block, and its number among that subject's, as one `batch`
+/// run numbers them (it leaves blocks it cannot read out of their groups). None for a failed
+/// block.
+fn places(
+    list: &[(usize, usize, &Path)],
+    failed: &BTreeMap<usize, String>,
+) -> Vec<Option<BlockAt>> {
+    let mut out = Vec::with_capacity(list.len());
+    let (mut subject, mut block, mut last) = (0, 0, None);
+    for (i, &(s, _, _)) in list.iter().enumerate() {
+        if failed.contains_key(&i) {
+            out.push(None);
+            continue;
+        }
+        match last {
+            Some(l) if l == s => block += 1,
+            Some(_) => {
+                subject += 1;
+                block = 0;
+            }
+            None => {}
+        }
+        last = Some(s);
+        out.push(Some(BlockAt::new(subject, block)));
+    }
+    out
 }
 
 /// The plan split for the phases: the stages the map phase runs before summarising, and the
@@ -565,44 +620,81 @@ pub fn run_phase(
             })
             .collect(),
         Phase::Map => {
-            chosen
+            // A block that cannot be mapped is recorded as failed (and returned, so the task
+            // fails visibly): reduce goes on without it, apply and report list it.
+            let results = chosen
                 .par_iter()
                 .map(|&i| {
+                    let started = Instant::now();
                     let (s, _, path) = list[i];
-                    let block = open(path, &opts.load, Some(&model))?;
-                    events(BatchEvent::Loaded(path.to_owned()));
-                    let raw_hash = recording_hash(&block.recording);
-                    let mut one = vec![vec![block.recording]];
-                    run(&mut one, &model, &opts.plan[..first_grouped], opts)?;
-                    let rec = &one[0][0];
-                    let mut summaries = BTreeMap::new();
-                    for g in &grouped {
-                        if let Run::Grouped(gs) = g.run {
-                            summaries.insert(
-                                g.name.to_owned(),
-                                gs.summary_to_json(&gs.summarise(rec, &model))?,
-                            );
+                    let subject = study.subjects[s].name.clone();
+                    let mapped = (|| -> Result<_, WorkflowError> {
+                        let block = open(path, &opts.load, Some(&model))?;
+                        events(BatchEvent::Loaded(path.to_owned()));
+                        let raw_hash = recording_hash(&block.recording);
+                        let mut one = vec![vec![block.recording]];
+                        run(&mut one, &model, &opts.plan[..first_grouped], opts)?;
+                        let rec = &one[0][0];
+                        let mut summaries = BTreeMap::new();
+                        for g in &grouped {
+                            if let Run::Grouped(gs) = g.run {
+                                summaries.insert(
+                                    g.name.to_owned(),
+                                    gs.summary_to_json(&gs.summarise(rec, &model))?,
+                                );
+                            }
                         }
+                        Ok((raw_hash, summaries))
+                    })();
+                    if opts.cancelled() {
+                        return Err(WorkflowError::Input("interrupted".into()));
                     }
+                    let (raw_hash, summaries, failed) = match mapped {
+                        Ok((h, m)) => (h, m, None),
+                        Err(e) => {
+                            events(BatchEvent::Failed(path.to_owned(), e.to_string()));
+                            (String::new(), BTreeMap::new(), Some(e.to_string()))
+                        }
+                    };
                     write_json(
                         &map_file(i),
                         &MapOutput {
-                            subject: study.subjects[s].name.clone(),
+                            subject: subject.clone(),
                             path: path.to_owned(),
                             raw_hash,
                             summaries,
+                            failed: failed.clone(),
                         },
                     )?;
                     events(BatchEvent::Stored(map_file(i)));
-                    Ok(())
+                    Ok(failed.map(|e| {
+                        BlockResult::failed(
+                            subject,
+                            path.to_owned(),
+                            e,
+                            started.elapsed().as_secs_f64(),
+                        )
+                    }))
                 })
-                .collect::<Result<Vec<()>, WorkflowError>>()?;
-            Ok(Vec::new())
+                .collect::<Result<Vec<_>, WorkflowError>>()?;
+            Ok(results.into_iter().flatten().collect())
         }
         Phase::Reduce => {
             let maps = (0..list.len())
                 .map(read_map)
                 .collect::<Result<Vec<_>, _>>()?;
+            let failed: BTreeMap<usize, String> = maps
+                .iter()
+                .enumerate()
+                .filter_map(|(i, m)| m.failed.clone().map(|e| (i, e)))
+                .collect();
+            let at = places(&list, &failed);
+            let subjects = at
+                .iter()
+                .flatten()
+                .map(|a| a.subject + 1)
+                .max()
+                .unwrap_or(0);
             let mut reduced = BTreeMap::new();
             for g in &grouped {
                 let Run::Grouped(gs) = g.run else { continue };
@@ -616,10 +708,12 @@ pub fn run_phase(
                     })?;
                     Ok(gs.summary_from_json(v)?)
                 };
-                let mut by_subject: Vec<Vec<_>> =
-                    study.subjects.iter().map(|_| Vec::new()).collect();
-                for (i, &(s, _, _)) in list.iter().enumerate() {
-                    by_subject[s].push(summary(i)?);
+                // By subject, as one run groups them: only the blocks that take part.
+                let mut by_subject: Vec<Vec<_>> = (0..subjects).map(|_| Vec::new()).collect();
+                for (i, a) in at.iter().enumerate() {
+                    if let Some(a) = a {
+                        by_subject[a.subject].push(summary(i)?);
+                    }
                 }
                 let refs: Vec<Vec<_>> = by_subject.iter().map(|v| v.iter().collect()).collect();
                 let r = match gs.scope() {
@@ -641,6 +735,7 @@ pub fn run_phase(
                 &ReduceOutput {
                     settings_hash: settings.clone(),
                     reduced,
+                    failed,
                 },
             )?;
             Ok(Vec::new())
@@ -655,13 +750,20 @@ pub fn run_phase(
                 )));
             }
             let info = correction_info(&model, &opts.plan);
+            let places = places(&list, &reduced.failed);
             let results: Vec<(BlockResult, Result<(), WorkflowError>)> = chosen
                 .par_iter()
                 .map(|&i| {
                     let started = Instant::now();
-                    let (s, b, path) = list[i];
+                    let (s, _, path) = list[i];
                     let subject = study.subjects[s].name.clone();
                     let r: Result<BlockResult, WorkflowError> = (|| {
+                        let at = places[i].ok_or_else(|| {
+                            WorkflowError::Input(format!(
+                                "the map phase failed on it: {}",
+                                reduced.failed.get(&i).map_or("?", |e| e.as_str())
+                            ))
+                        })?;
                         let map = if grouped.is_empty() {
                             None
                         } else {
@@ -687,7 +789,7 @@ pub fn run_phase(
                             let red = match reduced.reduced.get(stage.name) {
                                 Some(Reduced::Study(v)) => v.clone(),
                                 Some(Reduced::PerSubject(v)) => v
-                                    .get(s)
+                                    .get(at.subject)
                                     .cloned()
                                     .ok_or_else(|| missing("subject reduction"))?,
                                 None => return Err(missing("reduction")),
@@ -696,14 +798,7 @@ pub fn run_phase(
                         };
                         let mut block = open(path, &opts.load, Some(&model))?;
                         let mut rec = block.recording.clone();
-                        apply_block(
-                            &mut rec,
-                            BlockAt::new(s, b),
-                            &model,
-                            &opts.plan,
-                            &grouped_input,
-                            opts,
-                        )?;
+                        apply_block(&mut rec, at, &model, &opts.plan, &grouped_input, opts)?;
                         let target = opts.output.target(path, &subject, true);
                         let (written, _) =
                             store_block(&mut block, &rec, &target, &info, opts.backup)?;
@@ -744,6 +839,49 @@ pub fn run_phase(
 mod tests {
     use super::*;
     use crate::engine::stages::{self, CATALOGUE};
+
+    #[test]
+    fn the_blocks_that_take_part_are_numbered_as_one_run_numbers_them() {
+        let p = Path::new("x");
+        // Subjects 0 (one block), 1 (three), 2 (two).
+        let list = [
+            (0, 0, p),
+            (1, 0, p),
+            (1, 1, p),
+            (1, 2, p),
+            (2, 0, p),
+            (2, 1, p),
+        ];
+        let at = |failed: &[usize]| {
+            let f: BTreeMap<usize, String> = failed.iter().map(|&i| (i, String::new())).collect();
+            places(&list, &f)
+                .into_iter()
+                .map(|a| a.map(|a| (a.subject, a.block)))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(
+            at(&[]),
+            [0, 1, 1, 1, 2, 2]
+                .iter()
+                .zip([0, 0, 1, 2, 0, 1])
+                .map(|(&s, b)| Some((s, b)))
+                .collect::<Vec<_>>()
+        );
+        // Subject 0 has no block left: the others move up; a failed block in the middle of
+        // subject 1 shifts the blocks after it.
+        assert_eq!(
+            at(&[0, 2]),
+            [
+                None,
+                Some((0, 0)),
+                None,
+                Some((0, 1)),
+                Some((1, 0)),
+                Some((1, 1))
+            ]
+        );
+        assert_eq!(at(&[0, 1, 2, 3, 4, 5]), [None; 6]);
+    }
 
     #[test]
     fn the_phases_split_at_grouped_stages_and_refuse_what_they_cannot_do() {
