@@ -26,7 +26,7 @@
 //! the real ones: the estimate leans to the pessimistic side (docs/validation.md measures
 //! how far).
 
-use super::gpca::{Candidates, GpcaOptions, candidates};
+use super::gpca::{Candidates, GpcaOptions, candidates, candidates_where};
 use super::run::{RunReport, run};
 use super::stage::{BlockAt, Control, Section, Share, Stage, StageError, Table, check};
 use super::validate::pipeline::{OcclusionMask, add_jumps, hide};
@@ -659,9 +659,18 @@ pub fn estimate(
         .iter()
         .any(|st| st.name == super::stages::clamp::STAGE.name)
         && model.params.clamp.enabled;
-    let candidates_of = |rec: &Recording, out: &Recording| {
+    // `scored`: where the candidate is looked at (None: everywhere, the real run; a rerun
+    // scores it only at the samples it hid or jumped, so the other gaps are not computed).
+    let candidates_of = |rec: &Recording, out: &Recording, scored: Option<&[bool]>| {
         gpca.as_ref().map_or_else(Candidates::default, |o| {
-            let mut c = candidates(&unmeasured_hidden(rec, out), o);
+            let markers = rec.markers();
+            let hidden = unmeasured_hidden(rec, out);
+            let mut c = match scored {
+                None => candidates(&hidden, o),
+                Some(scored) => candidates_where(&hidden, o, &|m, (a, b)| {
+                    (a..b).any(|f| scored[f * markers + m])
+                }),
+            };
             if clamped {
                 clamp_candidates(&mut c, out, model);
             }
@@ -721,7 +730,8 @@ pub fn estimate(
         for (s, blocks) in input.iter().enumerate() {
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
-                let offered = candidates_of(&observed[s][b], &trial[s][b]);
+                let scored = scored_samples(rec, &corrected[s][b], &observed[s][b], &jumped[s][b]);
+                let offered = candidates_of(&observed[s][b], &trial[s][b], Some(&scored));
                 trial_samples[s][b] += score_trial(
                     &mut pools[s][b],
                     model,
@@ -739,7 +749,7 @@ pub fn estimate(
     for (s, subject) in input.iter().enumerate() {
         let mut out = Vec::new();
         for (b, rec) in subject.iter().enumerate() {
-            let offered = candidates_of(rec, &corrected[s][b]);
+            let offered = candidates_of(rec, &corrected[s][b], None);
             let mut be = assign(
                 &mut pools[s][b],
                 model,
@@ -797,6 +807,41 @@ fn unmeasured_hidden(rec: &Recording, out: &Recording) -> Recording {
     h
 }
 
+/// Per sample (frame-major), whether a rerun scores it: measured in the input and kept by the
+/// real run (its truth), and hidden or jumped in the rerun's observation. The one rule
+/// [`score_trial`] scores by.
+fn scored_samples(
+    input: &Recording,
+    corrected: &Recording,
+    observed: &Recording,
+    jumped: &[bool],
+) -> Vec<bool> {
+    let markers = input.markers();
+    let mut out = vec![false; input.frames() * markers];
+    for f in 0..input.frames() {
+        for m in 0..markers {
+            out[f * markers + m] = is_scored(input, corrected, observed, jumped, f, m);
+        }
+    }
+    out
+}
+
+/// See [`scored_samples`].
+fn is_scored(
+    input: &Recording,
+    corrected: &Recording,
+    observed: &Recording,
+    jumped: &[bool],
+    f: usize,
+    m: usize,
+) -> bool {
+    let mi = MarkerIndex(m);
+    let truth_kept =
+        input.provenance(f, mi).is_measured() && corrected.provenance(f, mi).is_measured();
+    let tried = !observed.is_valid(f, mi) || jumped[f * input.markers() + m];
+    truth_kept && tried
+}
+
 /// Adds the errors of one rerun on one block to `pools` (the plan's fills, and the PCA
 /// candidates `offered` for the observation, frame-major, empty for none); returns how many
 /// samples it scored.
@@ -843,10 +888,7 @@ fn score_trial(
                 f = g;
             }
             for f in a..a + len {
-                let truth_kept = input.provenance(f, mi).is_measured()
-                    && corrected.provenance(f, mi).is_measured();
-                let tried = !observed.is_valid(f, mi) || jumped[f * markers + m];
-                if !(truth_kept && tried) {
+                if !is_scored(input, corrected, observed, jumped, f, m) {
                     continue;
                 }
                 let mut candidate = None;

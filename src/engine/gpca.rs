@@ -94,6 +94,17 @@ impl Candidates {
 
 /// Candidate values for every sample of `rec` that has none.
 pub fn candidates(rec: &Recording, opts: &GpcaOptions<'_>) -> Candidates {
+    candidates_where(rec, opts, &|_, _| true)
+}
+
+/// [`candidates`] for the gaps `wanted(m, (a, b))` asks for only (marker m missing in frames
+/// a..b): each gap's values depend on the recording and the gap alone, so those of the gaps
+/// asked for are the same as in [`candidates`], and the others are NaN.
+pub fn candidates_where(
+    rec: &Recording,
+    opts: &GpcaOptions<'_>,
+    wanted: &(dyn Fn(usize, (usize, usize)) -> bool + Sync),
+) -> Candidates {
     use rayon::prelude::*;
     let (frames, markers) = (rec.frames(), rec.markers());
     let n = opts.markers.min(markers);
@@ -103,7 +114,10 @@ pub fn candidates(rec: &Recording, opts: &GpcaOptions<'_>) -> Candidates {
             let mut out = Vec::new();
             for (a, b) in runs_of(rec, MarkerIndex(m)) {
                 let len = b - a;
-                if (len as f64) < opts.min_gap_s * rec.rate_hz() || len == frames {
+                if (len as f64) < opts.min_gap_s * rec.rate_hz()
+                    || len == frames
+                    || !wanted(m, (a, b))
+                {
                     continue;
                 }
                 if let Some((fill, held)) = fill_gap(rec, m, (a, b), opts) {
@@ -834,6 +848,52 @@ mod tests {
         }
         let c = candidates(&bare, &opts);
         assert!(c.at(a, m.0, 32).is_none());
+    }
+
+    #[test]
+    fn the_gaps_asked_for_get_the_values_they_get_among_all() {
+        let truth = &demo20();
+        let mut obs = truth.clone();
+        // Gaps of three markers, some overlapping.
+        for (m, a, b) in [
+            (12, 4800, 5280),
+            (12, 7000, 7400),
+            (3, 5000, 5600),
+            (20, 2000, 2500),
+        ] {
+            for f in a..b {
+                obs.set_missing(f, MarkerIndex(m));
+            }
+        }
+        let opts = GpcaOptions {
+            window_s: 5.0,
+            min_gap_s: 0.1,
+            markers: 32,
+            bodies: &[],
+            local_frames: true,
+        };
+        let all = candidates(&obs, &opts);
+        let wanted = |m: usize, (a, _): (usize, usize)| (m == 12 && a == 7000) || m == 3;
+        let some = candidates_where(&obs, &opts, &wanted);
+        let mut offered = 0;
+        for f in 0..obs.frames() {
+            for m in 0..32 {
+                let i = f * 32 + m;
+                let asked = (m == 12 && (7000..7400).contains(&f)) || m == 3;
+                if asked {
+                    assert_eq!(
+                        all.values[i].map(f32::to_bits),
+                        some.values[i].map(f32::to_bits)
+                    );
+                    assert_eq!(all.held_out_mm[i].to_bits(), some.held_out_mm[i].to_bits());
+                    offered += usize::from(some.at(f, m, 32).is_some());
+                } else {
+                    assert!(some.at(f, m, 32).is_none(), "{f} {m}");
+                }
+            }
+        }
+        assert_eq!(offered, 400 + 600, "both gaps asked for have values");
+        assert!(all.at(4900, 12, 32).is_some() && all.at(2100, 20, 32).is_some());
     }
 
     #[test]
