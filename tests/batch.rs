@@ -411,6 +411,21 @@ fn the_map_reduce_apply_phases_give_the_same_files_as_one_run() {
             assert!(stderr.contains("expected error"), "{stderr}");
         }
     };
+    // The blocks as the phases number them (what submit_study.sh counts).
+    let r = batch(&[
+        s,
+        "--output-dir",
+        phased.to_str().unwrap(),
+        "--stages",
+        stages,
+        "--list",
+    ]);
+    assert!(r.status.success());
+    let listed = String::from_utf8_lossy(&r.stdout).into_owned();
+    let rows: Vec<Vec<&str>> = listed.lines().map(|l| l.split('\t').collect()).collect();
+    assert_eq!(rows.len(), 6, "{listed}");
+    assert_eq!(rows[2][..2], ["2", "s1"]);
+    assert!(rows[2][2].ends_with("b1x.c3d") && rows[2][3].ends_with("phased/s1/b1x.c3d"));
     // Reduce before every map task has run is refused, naming the missing block.
     phase("map", Some(0));
     let early = batch(&[
