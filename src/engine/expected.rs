@@ -588,6 +588,23 @@ pub fn run_estimated(
         return run(study, model, plan, control);
     }
     let input: Vec<Vec<Recording>> = study.to_vec();
+    let input: Vec<Vec<&Recording>> = input.iter().map(|s| s.iter().collect()).collect();
+    run_estimated_from(&input, study, model, plan, control)
+}
+
+/// [`run_estimated`] where the caller holds the recordings as they were before the plan
+/// (`input`, equal to `study` on entry): no copy of them is made here.
+pub fn run_estimated_from(
+    input: &[Vec<&Recording>],
+    study: &mut [Vec<Recording>],
+    model: &MarkerModel,
+    plan: &[&'static Stage],
+    control: &dyn Control,
+) -> Result<RunReport, StageError> {
+    let params = &model.params.expected;
+    if !params.enabled || plan.is_empty() {
+        return run(study, model, plan, control);
+    }
     let share = 1.0 / (1.0 + params.reruns as f64);
     let mut report = run(
         study,
@@ -601,7 +618,7 @@ pub fn run_estimated(
         },
     )?;
     let expected = estimate(
-        &input,
+        input,
         study,
         model,
         plan,
@@ -627,7 +644,7 @@ const CANDIDATE_MIN_GAP_S: f64 = 0.04;
 /// Estimates the expected errors of what the plan did to `input` (giving `corrected`), and
 /// takes the decisions, on `corrected` in place.
 pub fn estimate(
-    input: &[Vec<Recording>],
+    input: &[Vec<&Recording>],
     corrected: &mut [Vec<Recording>],
     model: &MarkerModel,
     plan: &[&'static Stage],
@@ -661,13 +678,13 @@ pub fn estimate(
         && model.params.clamp.enabled;
     // `scored`: where the candidate is looked at (None: everywhere, the real run; a rerun
     // scores it only at the samples it hid or jumped, so the other gaps are not computed).
-    let candidates_of = |rec: &Recording, out: &Recording, scored: Option<&[bool]>| {
+    // `hidden`: what the plan's run `out` kept measured, the rest missing.
+    let candidates_of = |hidden: &Recording, out: &Recording, scored: Option<&[bool]>| {
         gpca.as_ref().map_or_else(Candidates::default, |o| {
-            let markers = rec.markers();
-            let hidden = unmeasured_hidden(rec, out);
+            let markers = hidden.markers();
             let mut c = match scored {
-                None => candidates(&hidden, o),
-                Some(scored) => candidates_where(&hidden, o, &|m, (a, b)| {
+                None => candidates(hidden, o),
+                Some(scored) => candidates_where(hidden, o, &|m, (a, b)| {
                     (a..b).any(|f| scored[f * markers + m])
                 }),
             };
@@ -707,7 +724,7 @@ pub fn estimate(
                         .wrapping_add(content_keys[s][b]),
                 );
                 let frames = rec.frames();
-                let mut obs = rec.clone();
+                let mut obs = Recording::clone(rec);
                 // A shift between a quarter and three quarters of the recording, so that the
                 // pattern falls on other frames than its own.
                 let start = frames / 4 + rng.random_range(0..(frames / 2).max(1));
@@ -719,7 +736,12 @@ pub fn estimate(
             jumped.push(js);
             trial.push(ts);
         }
-        let observed = trial.clone();
+        // What the rerun saw: only which samples were there is needed later (the values it
+        // kept measured are in the trial copy, unchanged).
+        let observed: Vec<Vec<Vec<bool>>> = trial
+            .iter()
+            .map(|blocks| blocks.iter().map(valid_mask).collect())
+            .collect();
         let part = Share {
             outer: control,
             prefix: "",
@@ -731,7 +753,8 @@ pub fn estimate(
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
                 let scored = scored_samples(rec, &corrected[s][b], &observed[s][b], &jumped[s][b]);
-                let offered = candidates_of(&observed[s][b], &trial[s][b], Some(&scored));
+                let offered =
+                    candidates_of(&measured_only(&trial[s][b]), &trial[s][b], Some(&scored));
                 trial_samples[s][b] += score_trial(
                     &mut pools[s][b],
                     model,
@@ -749,7 +772,8 @@ pub fn estimate(
     for (s, subject) in input.iter().enumerate() {
         let mut out = Vec::new();
         for (b, rec) in subject.iter().enumerate() {
-            let offered = candidates_of(rec, &corrected[s][b], None);
+            let hidden = unmeasured_hidden(rec, &corrected[s][b]);
+            let offered = candidates_of(&hidden, &corrected[s][b], None);
             let mut be = assign(
                 &mut pools[s][b],
                 model,
@@ -807,13 +831,37 @@ fn unmeasured_hidden(rec: &Recording, out: &Recording) -> Recording {
     h
 }
 
+/// Per sample (frame-major), whether `rec` has a value there.
+fn valid_mask(rec: &Recording) -> Vec<bool> {
+    let markers = rec.markers();
+    (0..rec.frames() * markers)
+        .map(|i| rec.is_valid(i / markers, MarkerIndex(i % markers)))
+        .collect()
+}
+
+/// `out` with every sample missing that is not measured: a plan's run keeps a measured
+/// sample's value as it found it, so this is [`unmeasured_hidden`] of what it was given
+/// without keeping that (`a_runs_measured_samples_are_those_it_was_given`).
+fn measured_only(out: &Recording) -> Recording {
+    let mut h = out.clone();
+    for f in 0..out.frames() {
+        for m in 0..out.markers() {
+            let mi = MarkerIndex(m);
+            if out.is_valid(f, mi) && !out.provenance(f, mi).is_measured() {
+                h.set_missing(f, mi);
+            }
+        }
+    }
+    h
+}
+
 /// Per sample (frame-major), whether a rerun scores it: measured in the input and kept by the
 /// real run (its truth), and hidden or jumped in the rerun's observation. The one rule
 /// [`score_trial`] scores by.
 fn scored_samples(
     input: &Recording,
     corrected: &Recording,
-    observed: &Recording,
+    observed: &[bool],
     jumped: &[bool],
 ) -> Vec<bool> {
     let markers = input.markers();
@@ -830,16 +878,16 @@ fn scored_samples(
 fn is_scored(
     input: &Recording,
     corrected: &Recording,
-    observed: &Recording,
+    observed: &[bool],
     jumped: &[bool],
     f: usize,
     m: usize,
 ) -> bool {
     let mi = MarkerIndex(m);
+    let i = f * input.markers() + m;
     let truth_kept =
         input.provenance(f, mi).is_measured() && corrected.provenance(f, mi).is_measured();
-    let tried = !observed.is_valid(f, mi) || jumped[f * input.markers() + m];
-    truth_kept && tried
+    truth_kept && (!observed[i] || jumped[i])
 }
 
 /// Adds the errors of one rerun on one block to `pools` (the plan's fills, and the PCA
@@ -851,7 +899,7 @@ fn score_trial(
     model: &MarkerModel,
     input: &Recording,
     corrected: &Recording,
-    observed: &Recording,
+    observed: &[bool],
     trial: &Recording,
     jumped: &[bool],
     offered: &Candidates,
@@ -1661,6 +1709,45 @@ mod tests {
                 .collect()
         };
         assert!(bits(x) == bits(y), "positions or expected errors differ");
+    }
+
+    /// The reruns take the values a plan kept measured from its output ([`measured_only`]):
+    /// every stage, with LED jumps and occlusions to correct, must leave a measured sample's
+    /// value as it was given.
+    #[test]
+    fn a_runs_measured_samples_are_those_it_was_given() {
+        let demo = generate(&DemoConfig {
+            seconds: 20.0,
+            seed: 9,
+            ..Default::default()
+        });
+        let model = MarkerModel::audiomaze32();
+        let mut given = demo.recording.clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        add_jumps(&mut given, 40, JUMP_MM, &mut rng);
+        let mut study = vec![vec![given.clone()]];
+        run(&mut study, &model, stages::CATALOGUE, &Unattended).unwrap();
+        let out = &study[0][0];
+        let mut measured = 0;
+        for f in 0..out.frames() {
+            for m in 0..out.markers() {
+                let mi = MarkerIndex(m);
+                if out.provenance(f, mi).is_measured() {
+                    measured += 1;
+                    let bits = |r: &Recording| r.position_mm(f, mi).map(|p| p.map(f32::to_bits));
+                    assert_eq!(bits(out), bits(&given), "frame {f} marker {}", m + 1);
+                }
+            }
+        }
+        assert!(measured > out.frames() * 25, "{measured}");
+        // And so the candidates' input is the same either way.
+        let (a, b) = (measured_only(out), unmeasured_hidden(&given, out));
+        assert_eq!(valid_mask(&a), valid_mask(&b));
+        assert!((0..a.frames() * a.markers()).all(|i| {
+            let (f, mi) = (i / 32, MarkerIndex(i % 32));
+            a.position_mm(f, mi).map(|p| p.map(f32::to_bits))
+                == b.position_mm(f, mi).map(|p| p.map(f32::to_bits))
+        }));
     }
 
     #[test]

@@ -297,7 +297,22 @@ fn run_in_pool(
             last: Mutex::new(String::new()),
             opts,
         };
-        match crate::engine::expected::run_estimated(&mut grouped, &model, &opts.plan, &control) {
+        // The loaded blocks hold the recordings as read: the estimate compares with them.
+        let input: Vec<Vec<&Recording>> = subjects
+            .iter()
+            .map(|ids| {
+                ids.iter()
+                    .filter_map(|&i| loaded[i].as_ref().ok().map(|b| &b.recording))
+                    .collect()
+            })
+            .collect();
+        match crate::engine::expected::run_estimated_from(
+            &input,
+            &mut grouped,
+            &model,
+            &opts.plan,
+            &control,
+        ) {
             Ok(r) => {
                 stage_report = serde_json::Value::Object(r.to_json());
                 stage_s = StudyReport::stage_times(&r);

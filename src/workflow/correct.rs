@@ -6,11 +6,11 @@ use super::open::open_study;
 use super::report::{BlockResult, StudyReport};
 use super::store::{Output, correction_info, save_artefacts, store_block};
 use super::study::StudyPaths;
-use crate::engine::expected::run_estimated;
+use crate::engine::expected::run_estimated_from;
 use crate::engine::run::RunReport;
 use crate::engine::stage::{BlockAt, Control, Stage};
 use crate::io::{IoError, LoadOptions};
-use crate::model::{MarkerModel, ParamOverrides};
+use crate::model::{MarkerModel, ParamOverrides, Recording};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -72,7 +72,13 @@ pub fn correct(
         .map(|s| s.iter().map(|b| b.recording.clone()).collect())
         .collect();
     let t1 = Instant::now();
-    let run_report = run_estimated(&mut recordings, &model, &opts.plan, control)?;
+    // The blocks hold the recordings as read: the estimate compares with them, no copy.
+    let input: Vec<Vec<&Recording>> = blocks
+        .iter()
+        .map(|s| s.iter().map(|b| &b.recording).collect())
+        .collect();
+    let run_report = run_estimated_from(&input, &mut recordings, &model, &opts.plan, control)?;
+    drop(input);
     let networks = match &opts.save_networks {
         Some(dir) => save_artefacts(&run_report, study, dir)?,
         None => Vec::new(),
