@@ -51,6 +51,47 @@ fn measured_share(path: &Path, m: usize) -> f64 {
         / rec.frames() as f64
 }
 
+/// A C3D holds no raw copy: correcting it in place twice must not put the first result in
+/// place of the original backup.
+#[test]
+fn in_place_twice_on_a_c3d_keeps_the_original_as_its_backup() {
+    let dir = tempfile::tempdir().unwrap();
+    let c3d = dir.path().join("block.c3d");
+    demo(&c3d, 10, 4);
+    let original = std::fs::read(&c3d).unwrap();
+    let correct = |stages: &str| {
+        mocapfix()
+            .args([
+                "correct",
+                "--in-place",
+                "--no-expected-error",
+                "--stages",
+                stages,
+            ])
+            .arg(&c3d)
+            .assert()
+            .success();
+        std::fs::read(&c3d).unwrap()
+    };
+    let first = correct("within");
+    assert_ne!(first, original);
+    let second = correct("within,outlier,pca");
+    assert_ne!(second, first);
+    let (bak, prev) = (
+        dir.path().join("block.c3d.bak"),
+        dir.path().join("block.c3d.prev.bak"),
+    );
+    assert_eq!(
+        std::fs::read(&bak).unwrap(),
+        original,
+        "the original is gone"
+    );
+    assert_eq!(std::fs::read(&prev).unwrap(), first);
+    // Neither backup is taken for a block of the study.
+    let found = mocapfix::workflow::study::discover(dir.path()).unwrap();
+    assert_eq!(found.block_count(), 1);
+}
+
 #[test]
 fn in_place_on_a_set_keeps_the_raw_data_and_a_backup() {
     let dir = tempfile::tempdir().unwrap();

@@ -2,6 +2,14 @@
 //! keep a backup of the old file if asked, then rename over the target. A crash or an
 //! error leaves either the old file or the complete new one, never half of either.
 //!
+//! Backups never lose the original: `NAME.bak` is the file as it was before the first write
+//! over it and is not replaced by later ones (a second `--in-place` correction of a C3D, or a
+//! batch rerun of a block a kill left stored but unrecorded, would otherwise put a corrected
+//! file there and the recording would be gone). `NAME.prev.bak` is the file as it was before
+//! the latest write (when `NAME.bak` was there already), so a file put in NAME's place
+//! between two writes is kept too. Both are hard links where the file system allows (no
+//! copy). A user who wants the next write's backup to start afresh removes `NAME.bak`.
+//!
 //! A process killed while writing leaves its temporary file (`.NAME.XXXXXX.tmp`) behind. Each
 //! writer holds an exclusive lock on its temporary file (an advisory `flock`, released by the
 //! kernel when the process dies), and the next write of the same target removes the
@@ -13,11 +21,28 @@ use std::fs;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-/// The backup name of a file: `NAME.EXT.bak`.
+/// The backup name of a file: `NAME.EXT.bak` (the oldest; see the module notes).
 pub fn backup_path(path: &Path) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
     name.push(".bak");
     path.with_file_name(name)
+}
+
+/// The name of the backup of a file as it was before its latest write: `NAME.EXT.prev.bak`.
+pub fn previous_backup_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(".prev.bak");
+    path.with_file_name(name)
+}
+
+/// Keeps `path`'s current contents under `bak` (replacing what is there): a hard link, or a
+/// copy where the file system refuses links.
+fn keep_as(path: &Path, bak: &Path) -> Result<(), IoError> {
+    let _ = fs::remove_file(bak);
+    if fs::hard_link(path, bak).is_err() {
+        fs::copy(path, bak).map_err(|e| IoError::os(bak, e))?;
+    }
+    Ok(())
 }
 
 /// Writes `path` atomically with the bytes `fill` produces.
@@ -83,12 +108,12 @@ impl AtomicFile {
         }
         tmp.as_file().sync_all().map_err(os)?;
         if backup && path.exists() {
+            // The oldest backup stays; the file as it is now becomes the previous one.
             let bak = backup_path(&path);
-            let _ = fs::remove_file(&bak);
-            // A hard link keeps the old contents under the backup name at no cost; where the
-            // file system refuses links, copy.
-            if fs::hard_link(&path, &bak).is_err() {
-                fs::copy(&path, &bak).map_err(|e| IoError::os(&bak, e))?;
+            if bak.exists() {
+                keep_as(&path, &previous_backup_path(&path))?;
+            } else {
+                keep_as(&path, &bak)?;
             }
         }
         tmp.persist(&path)
@@ -240,7 +265,22 @@ mod tests {
         write_atomic(&p, true, |w| w.write_all(b"two")).unwrap();
         assert_eq!(fs::read(&p).unwrap(), b"two");
         assert_eq!(fs::read(backup_path(&p)).unwrap(), b"one");
+        assert!(!previous_backup_path(&p).exists());
         write_atomic(&p, false, |w| w.write_all(b"three")).unwrap();
+        assert_eq!(fs::read(backup_path(&p)).unwrap(), b"one");
+        // The oldest backup is never replaced; the file before the latest write is kept too.
+        write_atomic(&p, true, |w| w.write_all(b"four")).unwrap();
+        assert_eq!(fs::read(backup_path(&p)).unwrap(), b"one");
+        assert_eq!(fs::read(previous_backup_path(&p)).unwrap(), b"three");
+        fs::write(&p, b"a new recording put in its place").unwrap();
+        write_atomic(&p, true, |w| w.write_all(b"five")).unwrap();
+        assert_eq!(fs::read(&p).unwrap(), b"five");
+        assert_eq!(fs::read(backup_path(&p)).unwrap(), b"one");
+        assert_eq!(
+            fs::read(previous_backup_path(&p)).unwrap(),
+            b"a new recording put in its place"
+        );
+        // Backups are links to the old contents, not the files written after them.
         assert_eq!(fs::read(backup_path(&p)).unwrap(), b"one");
     }
 
