@@ -285,7 +285,7 @@ fn train_member<T>(
 }
 
 /// Rows predicted at once (see [`LearnedModel::predict`]).
-const PREDICT_CHUNK: usize = 8192;
+pub(crate) const PREDICT_CHUNK: usize = 8192;
 
 impl LearnedModel {
     /// Predicts target vectors for input rows (flattened input vectors, mm), a chunk of

@@ -5,7 +5,7 @@
 use super::LearnedError;
 use super::LearnedReport;
 use super::mirror::{Geometry, Side, reflect, samples};
-use super::network::{LearnedModel, train};
+use super::network::{LearnedModel, PREDICT_CHUNK, train};
 use crate::engine::bodies::BodyPoses;
 use crate::model::marker_model::MirrorMap;
 use crate::model::stats::median;
@@ -118,32 +118,41 @@ pub fn recover_parts(
     // Inputs on the target side, mirrored into the training side's frame when mirroring.
     let predict_at =
         |geo: &Geometry, fs: &[usize]| -> Result<Vec<Option<Vector3<f64>>>, LearnedError> {
-            let rows: Vec<(usize, Vec<f32>)> = fs
-                .iter()
-                .enumerate()
-                .filter_map(|(i, &f)| {
-                    let x = geo.inputs(f, Side::Target)?;
-                    let x: Vec<Vector3<f64>> = match mirror {
-                        Some(n) => x.into_iter().map(|v| reflect(v, n)).collect(),
-                        None => x,
-                    };
-                    Some((
-                        i,
-                        x.iter()
-                            .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
-                            .collect(),
-                    ))
-                })
-                .collect();
-            let preds = net.predict(&rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>())?;
+            // The rows are built and predicted a chunk at a time (the network's own chunks:
+            // the same rows together, so the same bits), not all of a recording's at once.
             let mut out = vec![None; fs.len()];
-            for ((i, _), p) in rows.iter().zip(preds) {
-                let v = Vector3::new(p[0], p[1], p[2]);
-                out[*i] = Some(match mirror {
-                    Some(n) => reflect(v, n),
-                    None => v,
-                });
+            let (mut at, mut rows): (Vec<usize>, Vec<Vec<f32>>) = (Vec::new(), Vec::new());
+            let mut flush =
+                |at: &mut Vec<usize>, rows: &mut Vec<Vec<f32>>| -> Result<(), LearnedError> {
+                    for (i, p) in at.drain(..).zip(net.predict(rows)?) {
+                        let v = Vector3::new(p[0], p[1], p[2]);
+                        out[i] = Some(match mirror {
+                            Some(n) => reflect(v, n),
+                            None => v,
+                        });
+                    }
+                    rows.clear();
+                    Ok(())
+                };
+            for (i, &f) in fs.iter().enumerate() {
+                let Some(x) = geo.inputs(f, Side::Target) else {
+                    continue;
+                };
+                let x: Vec<Vector3<f64>> = match mirror {
+                    Some(n) => x.into_iter().map(|v| reflect(v, n)).collect(),
+                    None => x,
+                };
+                at.push(i);
+                rows.push(
+                    x.iter()
+                        .flat_map(|v| [v.x as f32, v.y as f32, v.z as f32])
+                        .collect(),
+                );
+                if rows.len() == PREDICT_CHUNK {
+                    flush(&mut at, &mut rows)?;
+                }
             }
+            flush(&mut at, &mut rows)?;
             Ok(out)
         };
     // Calibration: the median offset measured - predicted where the target is visible.

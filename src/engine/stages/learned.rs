@@ -48,13 +48,17 @@ impl WholeStage for Learned {
     ) -> Result<Vec<Box<dyn Report>>, StageError> {
         check(cx.control)?;
         cx.control.progress(0.0, "training");
-        let (out, reports) =
-            correct_learned_study(study, cx.model).map_err(|e| StageError::Failed {
+        // The fills are worked out on the blocks as they are, then written into them: no
+        // copy of the study.
+        let (edits, reports) =
+            learned_study_edits(study, cx.model).map_err(|e| StageError::Failed {
                 stage: "learned",
                 problem: e.to_string(),
             })?;
-        for (s, blocks) in out.into_iter().enumerate() {
-            study[s] = blocks;
+        for (blocks, edits) in study.iter_mut().zip(&edits) {
+            for (rec, edits) in blocks.iter_mut().zip(edits) {
+                apply_edits(rec, edits);
+            }
         }
         Ok(reports
             .into_iter()
@@ -117,7 +121,41 @@ pub fn correct_learned(
     blocks: &[Recording],
     model: &MarkerModel,
 ) -> Result<(Vec<Recording>, Vec<LearnedReport>), LearnedError> {
+    let (edits, reports) = learned_edits(blocks, model)?;
     let mut out = blocks.to_vec();
+    for (rec, edits) in out.iter_mut().zip(&edits) {
+        apply_edits(rec, edits);
+    }
+    Ok((out, reports))
+}
+
+/// A change the learned stage makes to a block, applied in order by [`apply_edits`].
+#[derive(Clone, Debug)]
+enum Edit {
+    /// A learned fill of marker m at frame f.
+    Fill(usize, MarkerIndex, [f32; 3]),
+    /// Nothing could be learned for marker m at frame f.
+    Missing(usize, MarkerIndex),
+    /// Marker m's learned fills get this expected error (see [`give_expected_error`]).
+    Expected(MarkerIndex, f64),
+}
+
+fn apply_edits(rec: &mut Recording, edits: &[Edit]) {
+    for e in edits {
+        match *e {
+            Edit::Fill(f, m, p) => rec.set(f, m, p, Provenance::filled(FillMethod::Learned)),
+            Edit::Missing(f, m) => rec.set_missing(f, m),
+            Edit::Expected(m, x) => give_expected_error(rec, m, Some(x)),
+        }
+    }
+}
+
+/// [`correct_learned`]'s changes to each block, worked out on `blocks` as they are.
+fn learned_edits(
+    blocks: &[Recording],
+    model: &MarkerModel,
+) -> Result<(Vec<Vec<Edit>>, Vec<LearnedReport>), LearnedError> {
+    let mut out: Vec<Vec<Edit>> = vec![Vec::new(); blocks.len()];
     let mut reports = Vec::new();
     if model.mirrors.is_empty() {
         return Ok((out, reports));
@@ -155,16 +193,17 @@ pub fn correct_learned(
         for (i, est) in est.into_iter().enumerate() {
             for (&f, p) in missing[i].iter().zip(est) {
                 if let Some(p) = p {
-                    out[i].set(
+                    out[i].push(Edit::Fill(
                         f,
                         map.target.1,
                         [p.x as f32, p.y as f32, p.z as f32],
-                        Provenance::filled(FillMethod::Learned),
-                    );
+                    ));
                     report.filled += 1;
                 }
             }
-            give_expected_error(&mut out[i], map.target.1, report.validation_median_mm);
+            if let Some(e) = report.validation_median_mm {
+                out[i].push(Edit::Expected(map.target.1, e));
+            }
         }
         report.network = Some(std::sync::Arc::new(net.to_data(model)?));
         reports.push(report);
@@ -183,6 +222,23 @@ pub fn correct_learned_study(
     subjects: &[Vec<Recording>],
     model: &MarkerModel,
 ) -> Result<StudyResult, LearnedError> {
+    let (edits, reports) = learned_study_edits(subjects, model)?;
+    let mut out = subjects.to_vec();
+    for (blocks, edits) in out.iter_mut().zip(&edits) {
+        for (rec, edits) in blocks.iter_mut().zip(edits) {
+            apply_edits(rec, edits);
+        }
+    }
+    Ok((out, reports))
+}
+
+/// Per subject and block, [`correct_learned_study`]'s changes, worked out on `subjects` as
+/// they are (every subject's before any is changed: they are each other's donors).
+#[allow(clippy::type_complexity)]
+fn learned_study_edits(
+    subjects: &[Vec<Recording>],
+    model: &MarkerModel,
+) -> Result<(Vec<Vec<Vec<Edit>>>, Vec<Vec<LearnedReport>>), LearnedError> {
     let mut out = Vec::with_capacity(subjects.len());
     let mut reports = Vec::with_capacity(subjects.len());
     let seen_in = |blocks: &[Recording], m: MarkerIndex| {
@@ -212,7 +268,7 @@ pub fn correct_learned_study(
         let mut own = model.clone();
         own.mirrors
             .retain(|m| !from_others.iter().any(|(o, _)| o.name == m.name));
-        let (mut recs, mut rs) = correct_learned(blocks, &own)?;
+        let (mut recs, mut rs) = learned_edits(blocks, &own)?;
         for (map, donors) in from_others {
             let target = map.target.1;
             let donors = Donors::new(donors, model);
@@ -243,18 +299,15 @@ pub fn correct_learned_study(
                 for (&f, p) in fs.iter().zip(est) {
                     match p {
                         Some(p) => {
-                            rec.set(
-                                f,
-                                target,
-                                [p.x as f32, p.y as f32, p.z as f32],
-                                Provenance::filled(FillMethod::Learned),
-                            );
+                            rec.push(Edit::Fill(f, target, [p.x as f32, p.y as f32, p.z as f32]));
                             report.filled += 1;
                         }
-                        None => rec.set_missing(f, target),
+                        None => rec.push(Edit::Missing(f, target)),
                     }
                 }
-                give_expected_error(rec, target, report.validation_median_mm);
+                if let Some(e) = report.validation_median_mm {
+                    rec.push(Edit::Expected(target, e));
+                }
             }
             rs.push(report);
         }
