@@ -9,19 +9,20 @@
 #
 # Usage: benches/scale.sh [SECONDS ...]   (default: 600; the issue's lengths are 600 3600 14400)
 # Env:   MOCAPFIX (default target/release/mocapfix), WORK (default a temporary folder),
-#        STAGES (default all).
+#        STAGES (default all), EXTRA (more options for correct, e.g. --no-expected-error).
 # Needs GNU time (/usr/bin/time, Debian package `time`) and python3.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 bin=${MOCAPFIX:-$here/target/release/mocapfix}
 stages=${STAGES:-all}
+read -r -a extra <<< "${EXTRA:-}"
 [ -x "$bin" ] || { echo "no $bin: run cargo build --release first" >&2; exit 1; }
 [ -x /usr/bin/time ] || { echo "needs GNU time at /usr/bin/time (apt-get install time)" >&2; exit 1; }
 work=${WORK:-$(mktemp -d)}
 mkdir -p "$work"
 lengths=("$@")
 [ ${#lengths[@]} -gt 0 ] || lengths=(600)
-echo "mocapfix $("$bin" --version | awk '{print $2}'), $(nproc) cores, stages $stages, in $work"
+echo "mocapfix $("$bin" --version | awk '{print $2}'), $(nproc) cores, stages $stages ${EXTRA:-}, in $work"
 for s in "${lengths[@]}"; do
   set_file="$work/demo_$s.set"
   "$bin" demo "$set_file" --seconds "$s" --seed 5 > /dev/null 2>&1 || { echo "demo $s s failed" >&2; exit 1; }
@@ -31,7 +32,7 @@ for s in "${lengths[@]}"; do
   out="$work/out_$s"
   rm -rf "$out"
   /usr/bin/time -v -o "$work/time_$s.txt" "$bin" correct "$set_file" --stages "$stages" \
-    --output-dir "$out" --report "$work/report_$s.json" > "$work/correct_$s.txt"
+    --output-dir "$out" --report "$work/report_$s.json" "${extra[@]}" > "$work/correct_$s.txt"
   python3 - "$s" "$set_file" "$t_cat" "$t_info" "$work/time_$s.txt" "$work/report_$s.json" <<'EOF'
 import json, os, sys
 s, path, t_cat, t_info, time_file, report = sys.argv[1:]
