@@ -34,6 +34,7 @@ pub struct Block {
     pub(super) file: FileData,
     /// For each marker of `recording`, its column in the file.
     pub(super) columns: Vec<MarkerIndex>,
+    pub(super) file_recording: FileRecording,
 }
 
 /// A file as read, for storing back into it.
@@ -45,12 +46,32 @@ pub(super) enum FileData {
 }
 
 impl FileData {
+    /// The file's recording: all its markers in file order, or without any frames when the
+    /// block's recording holds them all in that order ([`FileRecording::Bound`]).
     pub(super) fn recording(&self) -> &Recording {
         match self {
             FileData::Set(_, mocap) => &mocap.recording,
             FileData::Other(r) => r,
         }
     }
+
+    fn recording_mut(&mut self) -> &mut Recording {
+        match self {
+            FileData::Set(_, mocap) => &mut mocap.recording,
+            FileData::Other(r) => r,
+        }
+    }
+}
+
+/// Where the file's own recording is kept.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum FileRecording {
+    /// In [`FileData`], all its markers (the model keeps some, or reorders them).
+    Kept,
+    /// The block's recording is the file's, every marker in file order: the file data keeps
+    /// only its labels and source (no second copy of an hour's samples); storing takes the
+    /// samples from the corrected recording.
+    Bound,
 }
 
 impl Block {
@@ -91,6 +112,7 @@ pub fn open(
         FileData::Other(Box::new(io::load(path, &opts)?))
     };
     let read = file.recording();
+    let read_markers = read.markers();
     let (model, source) = match model {
         Some(m) => (Some(m), source),
         None => match io::auto_model(read) {
@@ -102,6 +124,18 @@ pub fn open(
         path: path.to_owned(),
         err,
     })?;
+    let mut file = file;
+    let file_recording = if bound.columns.len() == read_markers
+        && bound.columns.iter().enumerate().all(|(i, c)| c.0 == i)
+    {
+        let r = file.recording_mut();
+        let shell = Recording::new_missing(r.rate_hz(), r.labels().to_vec(), 0, r.source.clone())
+            .map_err(|e| crate::io::IoError::format(path, e.to_string()))?;
+        *r = shell;
+        FileRecording::Bound
+    } else {
+        FileRecording::Kept
+    };
     Ok(Block {
         path: path.to_owned(),
         recording: bound.recording,
@@ -110,6 +144,7 @@ pub fn open(
         file_markers: bound.file_markers,
         file,
         columns: bound.columns,
+        file_recording,
     })
 }
 

@@ -4,7 +4,7 @@
 //! the recordings (trained networks).
 
 use super::WorkflowError;
-use super::open::{Block, FileData};
+use super::open::{Block, FileData, FileRecording};
 use super::study::StudyPaths;
 use crate::engine::run::{RunReport, Scoped};
 use crate::engine::stage::{Artefact, Stage};
@@ -59,9 +59,24 @@ pub fn store_block(
     if let Some(dir) = target.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| IoError::os(dir, e))?;
     }
-    let mut full = block.file.recording().clone();
-    full.put_markers(corrected, &block.columns)
-        .map_err(|e| IoError::format(&block.path, e.to_string()))?;
+    // The file's recording with the corrected markers in their columns.
+    let full = match block.file_recording {
+        FileRecording::Kept => {
+            let mut full = block.file.recording().clone();
+            full.put_markers(corrected, &block.columns)
+                .map_err(|e| IoError::format(&block.path, e.to_string()))?;
+            full
+        }
+        // Every column is the corrected recording's: only the file's labels and source are
+        // its own.
+        FileRecording::Bound => {
+            let file = block.file.recording();
+            let mut full = corrected.clone();
+            full.set_labels(file.labels().to_vec());
+            full.source = file.source.clone();
+            full
+        }
+    };
     match &mut block.file {
         FileData::Set(set, mocap) => {
             set.store_corrected(mocap, &full, info)?;
