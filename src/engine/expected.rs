@@ -583,13 +583,17 @@ pub fn run_estimated(
     plan: &[&'static Stage],
     control: &dyn Control,
 ) -> Result<RunReport, StageError> {
-    let params = &model.params.expected;
-    if !params.enabled || plan.is_empty() {
+    if !estimates(model, plan) {
         return run(study, model, plan, control);
     }
     let input: Vec<Vec<Recording>> = study.to_vec();
     let input: Vec<Vec<&Recording>> = input.iter().map(|s| s.iter().collect()).collect();
     run_estimated_from(&input, study, model, plan, control)
+}
+
+/// Whether [`run_estimated`] estimates anything (else it is [`run`]).
+fn estimates(model: &MarkerModel, plan: &[&'static Stage]) -> bool {
+    model.params.expected.enabled && !plan.is_empty()
 }
 
 /// [`run_estimated`] where the caller holds the recordings as they were before the plan
@@ -601,10 +605,10 @@ pub fn run_estimated_from(
     plan: &[&'static Stage],
     control: &dyn Control,
 ) -> Result<RunReport, StageError> {
-    let params = &model.params.expected;
-    if !params.enabled || plan.is_empty() {
+    if !estimates(model, plan) {
         return run(study, model, plan, control);
     }
+    let params = &model.params.expected;
     let share = 1.0 / (1.0 + params.reruns as f64);
     let mut report = run(
         study,
@@ -753,16 +757,15 @@ pub fn estimate(
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
                 let scored = scored_samples(rec, &corrected[s][b], &observed[s][b], &jumped[s][b]);
-                let offered =
-                    candidates_of(&measured_only(&trial[s][b]), &trial[s][b], Some(&scored));
+                // What the rerun kept measured is in its output, as it saw it.
+                let hidden = unmeasured_hidden(&trial[s][b], &trial[s][b]);
+                let offered = candidates_of(&hidden, &trial[s][b], Some(&scored));
                 trial_samples[s][b] += score_trial(
                     &mut pools[s][b],
                     model,
                     rec,
-                    &corrected[s][b],
-                    &observed[s][b],
+                    &scored,
                     &trial[s][b],
-                    &jumped[s][b],
                     &offered,
                 );
             }
@@ -839,22 +842,6 @@ fn valid_mask(rec: &Recording) -> Vec<bool> {
         .collect()
 }
 
-/// `out` with every sample missing that is not measured: a plan's run keeps a measured
-/// sample's value as it found it, so this is [`unmeasured_hidden`] of what it was given
-/// without keeping that (`a_runs_measured_samples_are_those_it_was_given`).
-fn measured_only(out: &Recording) -> Recording {
-    let mut h = out.clone();
-    for f in 0..out.frames() {
-        for m in 0..out.markers() {
-            let mi = MarkerIndex(m);
-            if out.is_valid(f, mi) && !out.provenance(f, mi).is_measured() {
-                h.set_missing(f, mi);
-            }
-        }
-    }
-    h
-}
-
 /// Per sample (frame-major), whether a rerun scores it: measured in the input and kept by the
 /// real run (its truth), and hidden or jumped in the rerun's observation. The one rule
 /// [`score_trial`] scores by.
@@ -865,29 +852,14 @@ fn scored_samples(
     jumped: &[bool],
 ) -> Vec<bool> {
     let markers = input.markers();
-    let mut out = vec![false; input.frames() * markers];
-    for f in 0..input.frames() {
-        for m in 0..markers {
-            out[f * markers + m] = is_scored(input, corrected, observed, jumped, f, m);
-        }
-    }
-    out
-}
-
-/// See [`scored_samples`].
-fn is_scored(
-    input: &Recording,
-    corrected: &Recording,
-    observed: &[bool],
-    jumped: &[bool],
-    f: usize,
-    m: usize,
-) -> bool {
-    let mi = MarkerIndex(m);
-    let i = f * input.markers() + m;
-    let truth_kept =
-        input.provenance(f, mi).is_measured() && corrected.provenance(f, mi).is_measured();
-    truth_kept && (!observed[i] || jumped[i])
+    (0..input.frames() * markers)
+        .map(|i| {
+            let (f, mi) = (i / markers, MarkerIndex(i % markers));
+            let truth_kept =
+                input.provenance(f, mi).is_measured() && corrected.provenance(f, mi).is_measured();
+            truth_kept && (!observed[i] || jumped[i])
+        })
+        .collect()
 }
 
 /// Adds the errors of one rerun on one block to `pools` (the plan's fills, and the PCA
@@ -898,10 +870,8 @@ fn score_trial(
     pools: &mut Pools,
     model: &MarkerModel,
     input: &Recording,
-    corrected: &Recording,
-    observed: &[bool],
+    scored: &[bool],
     trial: &Recording,
-    jumped: &[bool],
     offered: &Candidates,
 ) -> usize {
     let markers = input.markers();
@@ -936,7 +906,7 @@ fn score_trial(
                 f = g;
             }
             for f in a..a + len {
-                if !is_scored(input, corrected, observed, jumped, f, m) {
+                if !scored[f * markers + m] {
                     continue;
                 }
                 let mut candidate = None;
@@ -1711,7 +1681,8 @@ mod tests {
         assert!(bits(x) == bits(y), "positions or expected errors differ");
     }
 
-    /// The reruns take the values a plan kept measured from its output ([`measured_only`]):
+    /// The reruns take the values a plan kept measured from its output
+    /// (`unmeasured_hidden(trial, trial)`, not of the observation they no longer keep):
     /// every stage, with LED jumps and occlusions to correct, must leave a measured sample's
     /// value as it was given.
     #[test]
@@ -1741,7 +1712,7 @@ mod tests {
         }
         assert!(measured > out.frames() * 25, "{measured}");
         // And so the candidates' input is the same either way.
-        let (a, b) = (measured_only(out), unmeasured_hidden(&given, out));
+        let (a, b) = (unmeasured_hidden(out, out), unmeasured_hidden(&given, out));
         assert_eq!(valid_mask(&a), valid_mask(&b));
         assert!((0..a.frames() * a.markers()).all(|i| {
             let (f, mi) = (i / 32, MarkerIndex(i % 32));

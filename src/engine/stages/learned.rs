@@ -55,11 +55,7 @@ impl WholeStage for Learned {
                 stage: "learned",
                 problem: e.to_string(),
             })?;
-        for (blocks, edits) in study.iter_mut().zip(&edits) {
-            for (rec, edits) in blocks.iter_mut().zip(edits) {
-                apply_edits(rec, edits);
-            }
-        }
+        apply_study_edits(study, &edits);
         Ok(reports
             .into_iter()
             .map(|r| Box::new(LearnedReports(r)) as Box<dyn Report>)
@@ -145,7 +141,16 @@ fn apply_edits(rec: &mut Recording, edits: &[Edit]) {
         match *e {
             Edit::Fill(f, m, p) => rec.set(f, m, p, Provenance::filled(FillMethod::Learned)),
             Edit::Missing(f, m) => rec.set_missing(f, m),
-            Edit::Expected(m, x) => give_expected_error(rec, m, Some(x)),
+            Edit::Expected(m, x) => give_expected_error(rec, m, x),
+        }
+    }
+}
+
+/// [`apply_edits`] per subject and block.
+fn apply_study_edits(study: &mut [Vec<Recording>], edits: &[Vec<Vec<Edit>>]) {
+    for (blocks, edits) in study.iter_mut().zip(edits) {
+        for (rec, edits) in blocks.iter_mut().zip(edits) {
+            apply_edits(rec, edits);
         }
     }
 }
@@ -224,11 +229,7 @@ pub fn correct_learned_study(
 ) -> Result<StudyResult, LearnedError> {
     let (edits, reports) = learned_study_edits(subjects, model)?;
     let mut out = subjects.to_vec();
-    for (blocks, edits) in out.iter_mut().zip(&edits) {
-        for (rec, edits) in blocks.iter_mut().zip(edits) {
-            apply_edits(rec, edits);
-        }
-    }
+    apply_study_edits(&mut out, &edits);
     Ok((out, reports))
 }
 
@@ -321,10 +322,7 @@ fn learned_study_edits(
 /// error on its validation blocks (no rerun can hide a marker that is dead throughout, so the
 /// expected-error pass takes the stage's own estimate for them). A lower bound for a
 /// mirrored fill, which adds the body's asymmetry; docs/validation.md measures how far.
-fn give_expected_error(rec: &mut Recording, m: MarkerIndex, error_mm: Option<f64>) {
-    let Some(e) = error_mm else {
-        return;
-    };
+fn give_expected_error(rec: &mut Recording, m: MarkerIndex, e: f64) {
     let filled: Vec<usize> = (0..rec.frames())
         .filter(|&f| rec.provenance(f, m) == Provenance::filled(FillMethod::Learned))
         .collect();
