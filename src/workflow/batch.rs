@@ -123,8 +123,8 @@ fn study_model(study: &StudyPaths, opts: &BatchOptions) -> Result<MarkerModel, W
             let mut first_error = None;
             let mut found = None;
             for (_, _, path) in study.blocks() {
-                if crate::io::Format::from_path(path) == Some(crate::io::Format::EeglabSet) {
-                    found = Some(MarkerModel::audiomaze32());
+                if let Some(m) = super::open::default_model_by_name(path) {
+                    found = Some(m);
                     break;
                 }
                 match open(path, &opts.load, None) {

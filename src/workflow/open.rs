@@ -86,6 +86,12 @@ impl Block {
     }
 }
 
+/// The model a file takes without one given, decided by its name alone: for a .set the
+/// `audiomaze32` suit (else the labels decide once the file is read).
+pub(super) fn default_model_by_name(path: &Path) -> Option<MarkerModel> {
+    (Format::from_path(path) == Some(Format::EeglabSet)).then(MarkerModel::audiomaze32)
+}
+
 /// Opens `path` with `model`, or without one the file's default (see the module notes).
 pub fn open(
     path: &Path,
@@ -93,10 +99,10 @@ pub fn open(
     model: Option<&MarkerModel>,
 ) -> Result<Block, WorkflowError> {
     let is_set = Format::from_path(path) == Some(Format::EeglabSet);
-    let (model, source) = match model {
-        Some(m) => (Some(m.clone()), ModelSource::Given),
-        None if is_set => (Some(MarkerModel::audiomaze32()), ModelSource::SetDefault),
-        None => (None, ModelSource::None),
+    let (model, source) = match (model, default_model_by_name(path)) {
+        (Some(m), _) => (Some(m.clone()), ModelSource::Given),
+        (None, Some(m)) => (Some(m), ModelSource::SetDefault),
+        (None, None) => (None, ModelSource::None),
     };
     let mut opts = opts.clone();
     if opts.markers.is_none() {
