@@ -123,10 +123,16 @@ ln -s "$bin" "$tmp/bin/mocapfix"
 export PATH="$tmp/bin:$PATH"
 export MOCAPFIX_SBATCH_ARGS="--cpus-per-task=1 --mem=2G --time=00:10:00"
 cd "$tmp"
-out="$(bash "$repo/docs/slurm/submit_study.sh" "$study" "$tmp/slurm-out" "$tmp/work" "$stages")"
-echo "$out"
-ids="$(echo "$out" | sed -n 's/.*map \([0-9]*\), reduce \([0-9]*\), apply \([0-9]*\), report \([0-9]*\)$/\1,\2,\3,\4/p')"
-[ -n "$ids" ] || { echo "submit_study.sh printed no job ids" >&2; exit 1; }
+# Submits the study to OUTPUT with WORK; prints the job ids (map,reduce,apply,report).
+submit_study() {
+  local out ids
+  out="$(bash "$repo/docs/slurm/submit_study.sh" "$study" "$1" "$2" "$stages")"
+  echo "$out" >&2
+  ids="$(echo "$out" | sed -n 's/.*map \([0-9]*\), reduce \([0-9]*\), apply \([0-9]*\), report \([0-9]*\)$/\1,\2,\3,\4/p')"
+  [ -n "$ids" ] || { echo "submit_study.sh printed no job ids" >&2; return 1; }
+  echo "$ids"
+}
+ids="$(submit_study "$tmp/slurm-out" "$tmp/work")"
 
 # Waits for jobs to leave the queue (at most 10 minutes).
 wait_for() {
@@ -179,9 +185,8 @@ case " \$* " in *" --phase map "*" --index 1 "*) echo "killed (stand-in)" >&2; e
 exec "$bin" "\$@"
 SHIM
 chmod +x "$tmp/shim/mocapfix"
-out="$(PATH="$tmp/shim:$PATH" bash "$repo/docs/slurm/submit_study.sh" "$study" "$tmp/slurm-dead" "$tmp/work-dead" "$stages")"
-ids="$(echo "$out" | sed -n 's/.*map \([0-9]*\), reduce \([0-9]*\), apply \([0-9]*\), report \([0-9]*\)$/\1,\2,\3,\4/p')"
-PATH="$tmp/shim:$PATH" wait_for "$ids"
+ids="$(PATH="$tmp/shim:$PATH" submit_study "$tmp/slurm-dead" "$tmp/work-dead")"
+wait_for "$ids"
 IFS=, read -r map reduce apply report <<< "$ids"
 echo "map: $(state "$map"); reduce: $(state "$reduce"); apply: $(state "$apply"); report: $(state "$report")"
 expect map "$map" "3 COMPLETED 2 FAILED"
