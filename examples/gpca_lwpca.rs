@@ -70,8 +70,10 @@ fn main() -> Result<()> {
             let (mut sum, mut n) = (0.0, 0usize);
             for &h in &hidden {
                 for f in a..a + 370 {
-                    let (p, Some(q)) = (c.values[f * m + h], truth.position_mm(f, MarkerIndex(h)))
-                    else {
+                    let (p, Some(q)) = (
+                        c.at(f, h).map_or([f32::NAN; 3], |x| x.0),
+                        truth.position_mm(f, MarkerIndex(h)),
+                    ) else {
                         continue;
                     };
                     if p[0].is_nan() {
@@ -133,7 +135,7 @@ fn score_mask(truth_path: &str, mask_path: &str) -> Result<()> {
                 continue;
             };
             hidden += 1;
-            let p = c.values[f * m + h];
+            let p = c.at(f, h).map_or([f32::NAN; 3], |x| x.0);
             if p[0].is_nan() {
                 continue;
             }

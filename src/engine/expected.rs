@@ -26,7 +26,7 @@
 //! the real ones: the estimate leans to the pessimistic side (docs/validation.md measures
 //! how far).
 
-use super::gpca::{Candidates, GpcaOptions, candidates, candidates_where};
+use super::gpca::{Candidates, GpcaOptions, candidates_where};
 use super::run::{RunReport, run};
 use super::stage::{BlockAt, Control, Section, Share, Stage, StageError, Table, check};
 use super::validate::pipeline::{OcclusionMask, add_jumps, hide};
@@ -682,22 +682,19 @@ pub fn estimate(
         && model.params.clamp.enabled;
     // `scored`: where the candidate is looked at (None: everywhere, the real run; a rerun
     // scores it only at the samples it hid or jumped, so the other gaps are not computed).
-    // `hidden`: what the plan's run `out` kept measured, the rest missing.
-    let candidates_of = |hidden: &Recording, out: &Recording, scored: Option<&[bool]>| {
-        gpca.as_ref().map_or_else(Candidates::default, |o| {
-            let markers = hidden.markers();
-            let mut c = match scored {
-                None => candidates(hidden, o),
-                Some(scored) => candidates_where(hidden, o, &|m, (a, b)| {
-                    (a..b).any(|f| scored[f * markers + m])
-                }),
-            };
-            if clamped {
-                clamp_candidates(&mut c, out, model);
-            }
-            c
-        })
-    };
+    // `out`: the plan's run, whose measured samples alone the candidate sees (it is offered
+    // for what the plan replaced or removed too, and is not fitted to a measurement the plan
+    // took for an LED jump).
+    let candidates_of =
+        |out: &mut Recording, wanted: &(dyn Fn(usize, (usize, usize)) -> bool + Sync)| {
+            gpca.as_ref().map_or_else(Candidates::default, |o| {
+                let mut c = out.with_measured_only(|hidden| candidates_where(hidden, o, wanted));
+                if clamped {
+                    clamp_candidates(&mut c, out, model);
+                }
+                c
+            })
+        };
     let content_keys: Vec<Vec<u64>> = input
         .iter()
         .map(|blocks| {
@@ -758,8 +755,10 @@ pub fn estimate(
                 check(control)?;
                 let scored = scored_samples(rec, &corrected[s][b], &observed[s][b], &jumped[s][b]);
                 // What the rerun kept measured is in its output, as it saw it.
-                let hidden = unmeasured_hidden(&trial[s][b], &trial[s][b]);
-                let offered = candidates_of(&hidden, &trial[s][b], Some(&scored));
+                let markers = rec.markers();
+                let offered = candidates_of(&mut trial[s][b], &|m, (a, b)| {
+                    (a..b).any(|f| scored[f * markers + m])
+                });
                 trial_samples[s][b] += score_trial(
                     &mut pools[s][b],
                     model,
@@ -775,8 +774,26 @@ pub fn estimate(
     for (s, subject) in input.iter().enumerate() {
         let mut out = Vec::new();
         for (b, rec) in subject.iter().enumerate() {
-            let hidden = unmeasured_hidden(rec, &corrected[s][b]);
-            let offered = candidates_of(&hidden, &corrected[s][b], None);
+            // Only for the gaps where `assign` could take it (most of an LED suit's rigid
+            // fills it does not beat, by the reruns' paired differences): the others' values
+            // would never be read.
+            let pairs = pools[s][b].pair_medians();
+            let done = &corrected[s][b];
+            let wanted: Vec<Vec<usize>> = (0..done.markers())
+                .map(|m| {
+                    gaps(done, MarkerIndex(m))
+                        .into_iter()
+                        .filter(|&(a, len)| {
+                            could_take_candidate(&pairs, model, rec, done, m, (a, a + len))
+                        })
+                        .map(|(a, _)| a)
+                        .collect()
+                })
+                .collect();
+            // The measured samples the plan kept are the input's, unchanged.
+            let offered = candidates_of(&mut corrected[s][b], &|m, (a, _)| {
+                wanted[m].binary_search(&a).is_ok()
+            });
             let mut be = assign(
                 &mut pools[s][b],
                 model,
@@ -784,6 +801,7 @@ pub fn estimate(
                 &mut corrected[s][b],
                 params,
                 &offered,
+                &pairs,
             );
             be.trial_samples = trial_samples[s][b];
             out.push(be);
@@ -807,8 +825,7 @@ fn clamp_candidates(c: &mut Candidates, out: &Recording, model: &MarkerModel) {
     let markers = out.markers();
     let n = model.marker_count.min(markers);
     let bounds = stable_bounds(out, n, &model.params.clamp);
-    for (i, v) in c.values.iter_mut().enumerate() {
-        let (f, m) = (i / markers, i % markers);
+    for (f, m, v) in c.values_mut() {
         if m >= n || !v[0].is_finite() {
             continue;
         }
@@ -816,22 +833,6 @@ fn clamp_candidates(c: &mut Candidates, out: &Recording, model: &MarkerModel) {
             *v = y;
         }
     }
-}
-
-/// `rec` with every sample missing that the plan did not keep as measured in `out` (the
-/// samples it replaced or removed): the PCA candidate is offered for those too, and is not
-/// fitted to a measurement the plan took for an LED jump.
-fn unmeasured_hidden(rec: &Recording, out: &Recording) -> Recording {
-    let mut h = rec.clone();
-    for f in 0..rec.frames() {
-        for m in 0..rec.markers().min(out.markers()) {
-            let mi = MarkerIndex(m);
-            if rec.is_valid(f, mi) && !out.provenance(f, mi).is_measured() {
-                h.set_missing(f, mi);
-            }
-        }
-    }
-    h
 }
 
 /// Per sample (frame-major), whether `rec` has a value there.
@@ -910,9 +911,7 @@ fn score_trial(
                     continue;
                 }
                 let mut candidate = None;
-                if let (Some((c, held)), Some(t)) =
-                    (offered.at(f, m, markers), input.position_mm(f, mi))
-                {
+                if let (Some((c, held)), Some(t)) = (offered.at(f, m), input.position_mm(f, mi)) {
                     let e = distance_mm(c, t);
                     candidate = Some(e);
                     if held > 0.0 {
@@ -999,6 +998,51 @@ fn score_trial(
     n
 }
 
+/// Whether [`assign`] could give any of marker `m`'s gap `a..b` (a run of samples `corrected`
+/// did not keep measured) the PCA candidate, decided without the candidate's values: false
+/// only where it takes it nowhere whatever they are, so the candidate need not be computed
+/// there. Looser than `assign` where that is simpler (the stretches split by provenance
+/// alone, so a stretch left missing counts if any of it was a real gap; no margin).
+fn could_take_candidate(
+    pairs: &HashMap<Key, (f32, bool)>,
+    model: &MarkerModel,
+    input: &Recording,
+    corrected: &Recording,
+    m: usize,
+    (a, b): (usize, usize),
+) -> bool {
+    if m >= model.marker_count {
+        return false;
+    }
+    let mi = MarkerIndex(m);
+    let class = class_of(b - a, corrected.rate_hz());
+    let mut f = a;
+    while f < b {
+        let p = corrected.provenance(f, mi);
+        let mut g = f + 1;
+        while g < b && corrected.provenance(g, mi) == p {
+            g += 1;
+        }
+        let gap_fill = matches!(
+            p.kind(),
+            ProvenanceKind::Filled(_) | ProvenanceKind::Replaced(_)
+        ) || (!p.has_value()
+            && (f..g).any(|k| !input.provenance(k, mi).has_value()));
+        // Decided gap by gap against the stage's own estimate (a spline, a self-tested
+        // stage), or by the paired differences, or taken where the stage left nothing.
+        let method = method_of(p);
+        let per_gap = method.is_some_and(|x| x == FillMethod::Spline || SELF_TESTED.contains(&x));
+        if gap_fill
+            && (per_gap
+                || method.is_none_or(|x| candidate_wins(pairs, model, m, x, Cell::any(class), 0.0)))
+        {
+            return true;
+        }
+        f = g;
+    }
+    false
+}
+
 /// Gives every sample the plan filled or replaced in `corrected` its expected error, and
 /// takes the decisions (revert, leave missing).
 fn assign(
@@ -1008,9 +1052,9 @@ fn assign(
     corrected: &mut Recording,
     params: &ExpectedParams,
     offered: &Candidates,
+    pairs: &HashMap<Key, (f32, bool)>,
 ) -> BlockExpected {
     let medians = pools.medians();
-    let pairs = pools.pair_medians();
     let ratios = pools.ratio_medians();
     let mut report = BlockExpected::default();
     let mut rows: Vec<PoolRow> = pools
@@ -1099,7 +1143,7 @@ fn assign(
                     && (f..g).all(|k| !input.provenance(k, mi).has_value()));
                 let offer_here = gap_fill
                     && m < model.marker_count
-                    && (f..g).all(|k| offered.at(k, m, markers).is_some());
+                    && (f..g).all(|k| offered.at(k, m).is_some());
                 // A spline's expected error: how hard a spline finds the stretch (its
                 // partners bridged the same way) times what the reruns say a spline errs
                 // per mm of that.
@@ -1126,7 +1170,7 @@ fn assign(
                     .then(|| {
                         let plain =
                             lookup(&medians, model, m, FillMethod::GlobalPca, Cell::any(class))?;
-                        let held = offered.at(f, m, markers).map_or(f32::NAN, |(_, h)| h);
+                        let held = offered.at(f, m).map_or(f32::NAN, |(_, h)| h);
                         Some(
                             match lookup(&ratios, model, m, FillMethod::GlobalPca, Cell::any(class))
                             {
@@ -1158,7 +1202,7 @@ fn assign(
                 let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (own_gap, per_gap) {
                     (Some((es, _)), true) if decides => eg < es,
                     _ => method_of(p).is_none_or(|x| {
-                        candidate_wins(&pairs, model, m, x, Cell::any(class), margin_mm)
+                        candidate_wins(pairs, model, m, x, Cell::any(class), margin_mm)
                     }),
                 };
                 if let Some(((eg, lg), _)) = candidate.filter(|&c| wins(c)) {
@@ -1169,7 +1213,7 @@ fn assign(
                         Provenance::filled(FillMethod::GlobalPca)
                     };
                     for k in f..g {
-                        if let Some((v, _)) = offered.at(k, m, markers) {
+                        if let Some((v, _)) = offered.at(k, m) {
                             corrected.set(k, mi, v, pca);
                         }
                     }
@@ -1354,6 +1398,79 @@ mod tests {
             SourceInfo::new("t", crate::model::LengthUnit::Millimetres),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn the_candidate_is_computed_only_where_assign_could_take_it() {
+        let model = MarkerModel::audiomaze32();
+        let input = crate::demo::truth(2.0, 1);
+        let (head, elbow) = (MarkerIndex(0), MarkerIndex(11));
+        let mut out = input.clone();
+        let fill = |out: &mut Recording, m: MarkerIndex, frames: std::ops::Range<usize>, p| {
+            for f in frames {
+                let v = out.position_mm(f, m).unwrap();
+                out.set(f, m, v, p);
+            }
+        };
+        // A rigid fill of the head (the reruns say the candidate errs 2 mm more there), a
+        // posture fill of the elbow (1 mm less), a spline of the head (decided gap by gap).
+        fill(
+            &mut out,
+            head,
+            100..150,
+            Provenance::filled(FillMethod::RigidWithin),
+        );
+        fill(
+            &mut out,
+            elbow,
+            100..150,
+            Provenance::filled(FillMethod::SamePosture),
+        );
+        fill(
+            &mut out,
+            head,
+            300..320,
+            Provenance::filled(FillMethod::Spline),
+        );
+        // A real gap left missing, and a measurement removed and left missing.
+        let mut real = input.clone();
+        for f in 500..540 {
+            real.set_missing(f, head);
+            out.set_missing(f, head);
+        }
+        for f in 700..740 {
+            out.set_missing(f, elbow);
+        }
+        let class = class_of(50, input.rate_hz());
+        let mut pairs = HashMap::new();
+        pairs.insert(
+            Key::Method(FillMethod::RigidWithin, Cell::any(class)),
+            (2.0, true),
+        );
+        pairs.insert(
+            Key::Method(FillMethod::SamePosture, Cell::any(class)),
+            (-1.0, true),
+        );
+        let could = |input: &Recording, m: MarkerIndex, gap| {
+            could_take_candidate(&pairs, &model, input, &out, m.0, gap)
+        };
+        assert!(!could(&input, head, (100, 150)));
+        assert!(could(&input, elbow, (100, 150)));
+        assert!(could(&input, head, (300, 320)));
+        assert!(could(&real, head, (500, 540)));
+        assert!(
+            !could(&input, elbow, (700, 740)),
+            "a removed measurement left missing"
+        );
+        // What assign would do agrees: the rigid fill keeps its place against any candidate.
+        assert!(!candidate_wins(
+            &pairs,
+            &model,
+            head.0,
+            FillMethod::RigidWithin,
+            Cell::any(class),
+            0.0
+        ));
     }
 
     #[test]
@@ -1598,47 +1715,44 @@ mod tests {
         for f in 3000..3100 {
             out.set_missing(f, elbow);
         }
-        let mut c = Candidates {
-            values: vec![[f32::NAN; 3]; truth.frames() * markers],
-            held_out_mm: vec![f32::NAN; truth.frames() * markers],
-        };
-        for f in 3000..3100 {
-            let t = truth.position_mm(f, elbow).unwrap();
-            let mut away = [0.0f32; 3];
-            for b in &bounds[elbow.0] {
-                let p = truth.position_mm(f, b.partner).unwrap();
-                for k in 0..3 {
-                    away[k] += t[k] - p[k];
+        let values: Vec<[f32; 3]> = (3000..3100)
+            .map(|f| {
+                let t = truth.position_mm(f, elbow).unwrap();
+                let mut away = [0.0f32; 3];
+                for b in &bounds[elbow.0] {
+                    let p = truth.position_mm(f, b.partner).unwrap();
+                    for k in 0..3 {
+                        away[k] += t[k] - p[k];
+                    }
                 }
-            }
-            let n = away.iter().map(|x| x * x).sum::<f32>().sqrt();
-            let off = if f < 3050 { 90.0 } else { 1.0 };
-            c.values[f * markers + elbow.0] = [0, 1, 2].map(|k| t[k] + off * away[k] / n);
-            c.held_out_mm[f * markers + elbow.0] = 5.0;
-        }
-        let before = c.values.clone();
+                let n = away.iter().map(|x| x * x).sum::<f32>().sqrt();
+                let off = if f < 3050 { 90.0 } else { 1.0 };
+                [0, 1, 2].map(|k| t[k] + off * away[k] / n)
+            })
+            .collect();
+        let mut c = Candidates::one_gap(elbow.0, 3000, values, 5.0);
+        let before = c.clone();
         clamp_candidates(&mut c, &out, &model);
         let error = |v: [f32; 3], f: usize| distance_mm(v, truth.position_mm(f, elbow).unwrap());
-        let far: Vec<f32> = (3000..3050)
-            .map(|f| error(c.values[f * markers + elbow.0], f))
-            .collect();
+        let value = |c: &Candidates, f: usize| c.at(f, elbow.0).unwrap().0;
+        let far: Vec<f32> = (3000..3050).map(|f| error(value(&c, f), f)).collect();
         assert!(
             far.iter().filter(|&&e| e < 60.0).count() > 40,
             "the far candidates stayed: {far:?}"
         );
         for f in 3000..3100 {
-            let i = f * markers + elbow.0;
             assert!(
-                error(c.values[i], f) <= error(before[i], f) + 1e-3,
+                error(value(&c, f), f) <= error(value(&before, f), f) + 1e-3,
                 "frame {f}"
             );
         }
         // Within its bounds, a candidate stays where it was; nothing else is offered.
-        assert_eq!(
-            c.values[3075 * markers + elbow.0],
-            before[3075 * markers + elbow.0]
-        );
-        assert!(c.values.iter().filter(|v| v[0].is_finite()).count() == 100);
+        assert_eq!(value(&c, 3075), value(&before, 3075));
+        let offered = (0..truth.frames())
+            .flat_map(|f| (0..markers).map(move |m| (f, m)))
+            .filter(|&(f, m)| c.at(f, m).is_some())
+            .count();
+        assert_eq!(offered, 100);
     }
 
     #[test]
@@ -1711,14 +1825,22 @@ mod tests {
             }
         }
         assert!(measured > out.frames() * 25, "{measured}");
-        // And so the candidates' input is the same either way.
-        let (a, b) = (unmeasured_hidden(out, out), unmeasured_hidden(&given, out));
-        assert_eq!(valid_mask(&a), valid_mask(&b));
-        assert!((0..a.frames() * a.markers()).all(|i| {
-            let (f, mi) = (i / 32, MarkerIndex(i % 32));
-            a.position_mm(f, mi).map(|p| p.map(f32::to_bits))
-                == b.position_mm(f, mi).map(|p| p.map(f32::to_bits))
-        }));
+        // And so the candidates' input, the run's measured samples alone, is the input's
+        // restricted to what the run kept measured.
+        let mut view = out.clone();
+        view.with_measured_only(|v| {
+            for i in 0..v.frames() * v.markers() {
+                let (f, mi) = (i / 32, MarkerIndex(i % 32));
+                let kept = given.is_valid(f, mi) && out.provenance(f, mi).is_measured();
+                assert_eq!(v.is_valid(f, mi), kept);
+                if kept {
+                    assert_eq!(
+                        v.position_mm(f, mi).map(|p| p.map(f32::to_bits)),
+                        given.position_mm(f, mi).map(|p| p.map(f32::to_bits))
+                    );
+                }
+            }
+        });
     }
 
     #[test]

@@ -71,24 +71,61 @@ const TARGET_WEIGHT: f64 = 0.02;
 /// 5.3 / 14.3 mm without, 5.2 / 11.8 with).
 const EDGE_FRAMES: usize = 5;
 
-/// The estimator's values for the samples of a recording that have none.
+/// The estimator's values for the samples of a recording that have none: per marker, the
+/// gaps it offered values for (an hour's gaps, not an hour's samples: a dense frames x
+/// markers array held 16 bytes per sample, 0.9 GB for an hour of the suit).
 #[derive(Clone, Debug, Default)]
 pub struct Candidates {
-    /// Frame-major, NaN where the estimator had nothing to offer (or the recording a value).
-    pub values: Vec<[f32; 3]>,
-    /// Per sample, how well the gap's model predicted the marker on the training frames
-    /// nearest the gap that it learned without (mean distance, mm): the gap's own measure
-    /// of difficulty, which the expected-error pass scales to an expected error. NaN where
-    /// no value is offered.
-    pub held_out_mm: Vec<f32>,
+    /// Per marker, its gaps' values in frame order.
+    runs: Vec<Vec<CandidateRun>>,
+}
+
+/// One gap's values.
+#[derive(Clone, Debug)]
+struct CandidateRun {
+    /// The gap's first frame.
+    start: usize,
+    /// How well the gap's model predicted the marker on the training frames nearest the gap
+    /// that it learned without (mean distance, mm): the gap's own measure of difficulty,
+    /// which the expected-error pass scales to an expected error.
+    held_out_mm: f32,
+    /// One value per frame of the gap.
+    values: Vec<[f32; 3]>,
 }
 
 impl Candidates {
-    /// The value offered for marker `m` at frame `f`, if any.
-    pub fn at(&self, f: usize, m: usize, markers: usize) -> Option<([f32; 3], f32)> {
-        let i = f * markers + m;
-        let v = *self.values.get(i)?;
-        v[0].is_finite().then(|| (v, self.held_out_mm[i]))
+    /// The value offered for marker `m` at frame `f` and its gap's held-out error, if any.
+    pub fn at(&self, f: usize, m: usize) -> Option<([f32; 3], f32)> {
+        let runs = self.runs.get(m)?;
+        let i = runs.partition_point(|r| r.start <= f).checked_sub(1)?;
+        let r = &runs[i];
+        let v = *r.values.get(f - r.start)?;
+        v[0].is_finite().then_some((v, r.held_out_mm))
+    }
+
+    /// Candidates of one gap only: `values` for marker `m` from frame `start` (for tests).
+    #[cfg(test)]
+    pub(crate) fn one_gap(m: usize, start: usize, values: Vec<[f32; 3]>, held_out_mm: f32) -> Self {
+        let mut runs = vec![Vec::new(); m + 1];
+        runs[m].push(CandidateRun {
+            start,
+            held_out_mm,
+            values,
+        });
+        Candidates { runs }
+    }
+
+    /// Every value offered, with its frame and marker, to change in place.
+    pub fn values_mut(&mut self) -> impl Iterator<Item = (usize, usize, &mut [f32; 3])> {
+        self.runs.iter_mut().enumerate().flat_map(|(m, runs)| {
+            runs.iter_mut().flat_map(move |r| {
+                let start = r.start;
+                r.values
+                    .iter_mut()
+                    .enumerate()
+                    .map(move |(i, v)| (start + i, m, v))
+            })
+        })
     }
 }
 
@@ -99,16 +136,16 @@ pub fn candidates(rec: &Recording, opts: &GpcaOptions<'_>) -> Candidates {
 
 /// [`candidates`] for the gaps `wanted(m, (a, b))` asks for only (marker m missing in frames
 /// a..b): each gap's values depend on the recording and the gap alone, so those of the gaps
-/// asked for are the same as in [`candidates`], and the others are NaN.
+/// asked for are the same as in [`candidates`], and the others have none.
 pub fn candidates_where(
     rec: &Recording,
     opts: &GpcaOptions<'_>,
     wanted: &(dyn Fn(usize, (usize, usize)) -> bool + Sync),
 ) -> Candidates {
     use rayon::prelude::*;
-    let (frames, markers) = (rec.frames(), rec.markers());
-    let n = opts.markers.min(markers);
-    let per_marker: Vec<Vec<(usize, [f32; 3], f32)>> = (0..n)
+    let frames = rec.frames();
+    let n = opts.markers.min(rec.markers());
+    let runs: Vec<Vec<CandidateRun>> = (0..n)
         .into_par_iter()
         .map(|m| {
             let mut out = Vec::new();
@@ -120,28 +157,18 @@ pub fn candidates_where(
                 {
                     continue;
                 }
-                if let Some((fill, held)) = fill_gap(rec, m, (a, b), opts) {
-                    out.extend(
-                        fill.into_iter()
-                            .enumerate()
-                            .map(|(i, p)| (a + i, p, held as f32)),
-                    );
+                if let Some((values, held)) = fill_gap(rec, m, (a, b), opts) {
+                    out.push(CandidateRun {
+                        start: a,
+                        held_out_mm: held as f32,
+                        values,
+                    });
                 }
             }
             out
         })
         .collect();
-    let mut all = Candidates {
-        values: vec![[f32::NAN; 3]; frames * markers],
-        held_out_mm: vec![f32::NAN; frames * markers],
-    };
-    for (m, fills) in per_marker.into_iter().enumerate() {
-        for (f, p, h) in fills {
-            all.values[f * markers + m] = p;
-            all.held_out_mm[f * markers + m] = h;
-        }
-    }
-    all
+    Candidates { runs }
 }
 
 /// The model's values of marker `m` over `gap` and its mean error on the held-out training
@@ -345,10 +372,12 @@ impl Learned {
             let nearest_rows = pick(&nearest, true);
             let (fit_sums, held_sums) = (Sums::of(&fit_rows, cols), Sums::of(&held_rows, cols));
             let probe = Model::fit(&fit_sums, &weight, known)?;
-            let error_sum = |with: &Prediction, rows: &[&Vec<f64>]| -> f64 {
+            // Each row's predictors standardised once, for every count tried.
+            let error_sum = |with: &Prediction, rows: &[&Vec<f64>], z: &[Vec<f64>]| -> f64 {
                 rows.iter()
-                    .map(|r| {
-                        let q = with.predict(&probe, r);
+                    .zip(z)
+                    .map(|(r, z)| {
+                        let q = with.predict_standardised(&probe, z);
                         (0..3)
                             .map(|i| (q[i] - r[known + i]).powi(2))
                             .sum::<f64>()
@@ -356,16 +385,23 @@ impl Learned {
                     })
                     .sum()
             };
+            let standardised = |rows: &[&Vec<f64>]| -> Vec<Vec<f64>> {
+                rows.iter().map(|r| probe.standardise(r)).collect()
+            };
+            let held_z = standardised(&held_rows);
             let (best, held_sum) = probe
                 .counts()
                 .into_iter()
                 .filter_map(|n| {
-                    let e = error_sum(&probe.with(n)?, &held_rows);
+                    let e = error_sum(&probe.with(n)?, &held_rows, &held_z);
                     e.is_finite().then_some((n, e))
                 })
                 .min_by(|x, y| x.1.total_cmp(&y.1))?;
-            let held_out_mm =
-                error_sum(&probe.with(best)?, &nearest_rows) / nearest_rows.len().max(1) as f64;
+            let held_out_mm = error_sum(
+                &probe.with(best)?,
+                &nearest_rows,
+                &standardised(&nearest_rows),
+            ) / nearest_rows.len().max(1) as f64;
             Some((
                 held_sum,
                 anchor,
@@ -714,6 +750,15 @@ impl Model {
         })
     }
 
+    /// A row's predictors standardised and weighted, as the components see them.
+    fn standardise(&self, row: &[f64]) -> Vec<f64> {
+        row[..self.known]
+            .iter()
+            .enumerate()
+            .map(|(j, x)| (x - self.mean[j]) / self.sd[j] * self.weight[j])
+            .collect()
+    }
+
     /// The component counts worth trying: those that reach these shares of the variance.
     fn counts(&self) -> Vec<usize> {
         let total: f64 = self.values.iter().sum();
@@ -758,10 +803,15 @@ struct Prediction {
 impl Prediction {
     /// The target's coordinates (in the model's frame) from a row's predictors.
     fn predict(&self, m: &Model, row: &[f64]) -> [f64; 3] {
+        self.predict_standardised(m, &m.standardise(row))
+    }
+
+    /// [`Prediction::predict`] from the row's predictors as [`Model::standardise`] gives
+    /// them (once for a row that every component count predicts).
+    fn predict_standardised(&self, m: &Model, z: &[f64]) -> [f64; 3] {
         let k = m.known;
         let mut zm = [0.0; 3];
-        for (j, x) in row[..k].iter().enumerate() {
-            let z = (x - m.mean[j]) / m.sd[j] * m.weight[j];
+        for (j, z) in z[..k].iter().enumerate() {
             for (i, out) in zm.iter_mut().enumerate() {
                 *out += self.map[(i, j)] * z;
             }
@@ -789,13 +839,10 @@ mod tests {
         truth: &Recording,
         m: MarkerIndex,
         frames: std::ops::Range<usize>,
-        markers: usize,
     ) -> Vec<f64> {
         let mut e: Vec<f64> = frames
             .map(|f| {
-                let (p, _) = c
-                    .at(f, m.0, markers)
-                    .expect("a value in every frame of the gap");
+                let (p, _) = c.at(f, m.0).expect("a value in every frame of the gap");
                 let t = truth.position_mm(f, m).unwrap();
                 (0..3)
                     .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
@@ -833,11 +880,11 @@ mod tests {
             local_frames: true,
         };
         let c = candidates(&obs, &opts);
-        let e = sorted_errors_mm(&c, truth, m, a..b, 32);
+        let e = sorted_errors_mm(&c, truth, m, a..b);
         // (5.2 mm median, 8.5 mm p90 here.)
         assert!(e[e.len() / 2] < 10.0, "median {} mm", e[e.len() / 2]);
         // Blended onto the measurement at the gap's ends.
-        let p = c.at(a, m.0, 32).unwrap().0;
+        let p = c.at(a, m.0).unwrap().0;
         let t = truth.position_mm(a - 1, m).unwrap();
         let d = (0..3).map(|i| (p[i] - t[i]).powi(2)).sum::<f32>().sqrt();
         assert!(d < 15.0, "{d} mm from the last measurement");
@@ -847,7 +894,7 @@ mod tests {
             bare.set_missing(5000, MarkerIndex(k));
         }
         let c = candidates(&bare, &opts);
-        assert!(c.at(a, m.0, 32).is_none());
+        assert!(c.at(a, m.0).is_none());
     }
 
     #[test]
@@ -878,22 +925,20 @@ mod tests {
         let mut offered = 0;
         for f in 0..obs.frames() {
             for m in 0..32 {
-                let i = f * 32 + m;
                 let asked = (m == 12 && (7000..7400).contains(&f)) || m == 3;
                 if asked {
-                    assert_eq!(
-                        all.values[i].map(f32::to_bits),
-                        some.values[i].map(f32::to_bits)
-                    );
-                    assert_eq!(all.held_out_mm[i].to_bits(), some.held_out_mm[i].to_bits());
-                    offered += usize::from(some.at(f, m, 32).is_some());
+                    let bits = |c: &Candidates| {
+                        c.at(f, m).map(|(v, h)| (v.map(f32::to_bits), h.to_bits()))
+                    };
+                    assert_eq!(bits(&all), bits(&some));
+                    offered += usize::from(some.at(f, m).is_some());
                 } else {
-                    assert!(some.at(f, m, 32).is_none(), "{f} {m}");
+                    assert!(some.at(f, m).is_none(), "{f} {m}");
                 }
             }
         }
         assert_eq!(offered, 400 + 600, "both gaps asked for have values");
-        assert!(all.at(4900, 12, 32).is_some() && all.at(2100, 20, 32).is_some());
+        assert!(all.at(4900, 12).is_some() && all.at(2100, 20).is_some());
     }
 
     #[test]
@@ -914,12 +959,12 @@ mod tests {
             local_frames: true,
         };
         let c = candidates(&obs, &opts);
-        let e = sorted_errors_mm(&c, truth, m, a..b, 32);
+        let e = sorted_errors_mm(&c, truth, m, a..b);
         assert!(e[e.len() / 2] < 20.0, "median {} mm", e[e.len() / 2]);
         // The model's offset at the gap's ends is blended in: the fill meets the measurement
         // there (0.1 mm here; the model alone is 2.0-2.6 mm off at these frames).
         for f in [a, b - 1] {
-            let p = c.values[f * 32 + m.0];
+            let p = c.at(f, m.0).unwrap().0;
             let t = truth.position_mm(f, m).unwrap();
             let d = (0..3)
                 .map(|i| (p[i] as f64 - t[i] as f64).powi(2))
@@ -931,9 +976,9 @@ mod tests {
             );
         }
         // Nothing is offered where the recording has a value.
-        assert!(c.at(100, 0, 32).is_none());
+        assert!(c.at(100, 0).is_none());
         // Every offered value has its gap's held-out error, a few mm here.
-        let (_, held) = c.at(a, m.0, 32).unwrap();
+        let (_, held) = c.at(a, m.0).unwrap();
         assert!(held > 0.0 && held < 20.0, "held-out {held} mm");
     }
 
@@ -999,7 +1044,7 @@ mod tests {
                 local_frames,
             };
             let c = candidates(&obs, &opts);
-            let e = sorted_errors_mm(&c, truth, m, a..b, 8);
+            let e = sorted_errors_mm(&c, truth, m, a..b);
             (e[e.len() / 2], e[e.len() * 9 / 10])
         };
         let body = [vec![0, 1, 2, 3]];

@@ -340,6 +340,39 @@ impl Recording {
         &self.provenance
     }
 
+    /// Runs `f` on this recording as if it held its measured samples only (every filled or
+    /// replaced sample missing), then puts those samples back as they were (values,
+    /// provenance, expected errors): what a copy with them removed would give, without
+    /// holding a second copy of an hour's samples.
+    pub fn with_measured_only<R>(&mut self, f: impl FnOnce(&Recording) -> R) -> R {
+        /// Puts the samples back even if `f` panics.
+        struct Restore<'a> {
+            rec: &'a mut Recording,
+            saved: Vec<(usize, [f32; 3], Provenance)>,
+        }
+        impl Drop for Restore<'_> {
+            fn drop(&mut self) {
+                for &(i, p, q) in &self.saved {
+                    self.rec.positions_mm[i] = p;
+                    self.rec.provenance[i] = q;
+                }
+            }
+        }
+        let saved: Vec<(usize, [f32; 3], Provenance)> = self
+            .provenance
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p.has_value() && !p.is_measured())
+            .map(|(i, &p)| (i, self.positions_mm[i], p))
+            .collect();
+        for &(i, _, _) in &saved {
+            self.positions_mm[i] = [f32::NAN; 3];
+            self.provenance[i] = Provenance::MISSING;
+        }
+        let guard = Restore { rec: self, saved };
+        f(guard.rec)
+    }
+
     /// Copies every marker `i` of `src` (same frame count) into this recording's marker
     /// `columns[i]`, values and provenance: the inverse of [`Recording::select_markers`].
     pub fn put_markers(
@@ -511,6 +544,53 @@ mod tests {
         );
         assert!(!r.is_valid(0, MarkerIndex(1)));
         assert!(r.frame_mm(0)[1][0].is_nan());
+    }
+
+    #[test]
+    fn measured_only_hides_fills_and_replacements_then_puts_them_back() {
+        use super::super::FillMethod;
+        let mut r = rec();
+        r.set(
+            0,
+            MarkerIndex(1),
+            [1.0, 1.0, 1.0],
+            Provenance::filled(FillMethod::Spline),
+        );
+        r.set(
+            1,
+            MarkerIndex(0),
+            [2.0, 2.0, 2.0],
+            Provenance::replaced(FillMethod::RigidWithin),
+        );
+        r.set_expected_errors_mm(Some(vec![f32::NAN, 3.0, 4.0, f32::NAN]))
+            .unwrap();
+        let before = r.clone();
+        let seen = r.with_measured_only(|v| {
+            let valid: Vec<bool> = (0..4)
+                .map(|i| v.is_valid(i / 2, MarkerIndex(i % 2)))
+                .collect();
+            assert!(v.frame_mm(0)[1][0].is_nan() && v.frame_mm(1)[0][0].is_nan());
+            (
+                valid,
+                v.position_mm(0, MarkerIndex(0)),
+                v.position_mm(1, MarkerIndex(1)),
+            )
+        });
+        assert_eq!(seen.0, [true, false, false, true]);
+        assert_eq!(seen.1, Some([1.0, 2.0, 3.0]));
+        assert_eq!(seen.2, Some([7.0, 8.0, 9.0]));
+        assert_eq!(r.provenance_all(), before.provenance_all());
+        assert_eq!(r.content_hash(), before.content_hash());
+        let bits = |x: &Recording| {
+            (0..4)
+                .map(|i| {
+                    x.expected_error_mm(i / 2, MarkerIndex(i % 2))
+                        .map(f32::to_bits)
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&r), bits(&before));
+        assert_eq!(r.position_mm(0, MarkerIndex(1)), Some([1.0, 1.0, 1.0]));
     }
 
     #[test]
