@@ -220,6 +220,12 @@ pub fn run(
         };
         let quiet = Quiet(control);
         let inner: &dyn Control = if one_block { &part } else { &quiet };
+        // A stage over the whole study is given no cache: the poses are let go while it
+        // runs (an hour's are 0.5 GB; the learned stage fits its own) and fitted again if a
+        // later stage asks.
+        if matches!(stage.run, Run::Whole(_)) {
+            poses.iter_mut().flatten().for_each(PoseCache::forget);
+        }
         let reports = match stage.run {
             Run::Block(b) => {
                 let results: Vec<Vec<Result<Box<dyn Report>, StageError>>> = study

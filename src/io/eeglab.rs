@@ -222,7 +222,18 @@ const INFO_NAME: &str = "phaseSpaceCorrectionInfo";
 
 impl SetFile {
     pub fn read(path: &Path) -> Result<SetFile, IoError> {
+        Ok(Self::read_hashed(path)?.0)
+    }
+
+    /// [`SetFile::read`], and the BLAKE3 hash of the bytes read (what tells, when a
+    /// correction is stored later, whether the file is still the one that was opened).
+    pub fn read_hashed(path: &Path) -> Result<(SetFile, [u8; 32]), IoError> {
         let bytes = super::read_bytes(path)?;
+        let hash = *blake3::hash(&bytes).as_bytes();
+        Ok((Self::parse(path, bytes)?, hash))
+    }
+
+    fn parse(path: &Path, bytes: Vec<u8>) -> Result<SetFile, IoError> {
         let mat = MatFile::parse_owned(bytes).map_err(|e| IoError::format(path, e.to_string()))?;
         let layout = if mat
             .get("EEG")

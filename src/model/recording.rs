@@ -104,6 +104,19 @@ impl Recording {
         })
     }
 
+    /// This recording's rate, labels and source, without frames (what a file's recording
+    /// keeps of itself where another holds its samples).
+    pub fn without_frames(&self) -> Self {
+        Recording {
+            rate_hz: self.rate_hz,
+            labels: self.labels.clone(),
+            positions_mm: Vec::new(),
+            provenance: Vec::new(),
+            expected_error_mm: None,
+            source: self.source.clone(),
+        }
+    }
+
     /// Builds a recording from frame-major positions in millimetres; non-finite samples
     /// become missing, all others measured.
     pub fn from_positions_mm(

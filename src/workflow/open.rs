@@ -39,38 +39,54 @@ pub struct Block {
 
 /// A file as read, for storing back into it.
 pub(super) enum FileData {
-    /// The parsed .set file and its mocap array (which holds the file's recording).
-    Set(Box<SetFile>, Box<Mocap>),
+    /// A .set: what identifies it and how its motion capture was read. It is read again
+    /// when a correction is stored (it must still be the file opened: [`SetRead::hash`]), so
+    /// an hour's file (0.9 GB) is not held while the stages run.
+    Set(Box<SetRead>),
     /// Any other format: its recording (all its markers, in file order).
     Other(Box<Recording>),
 }
 
-impl FileData {
-    /// The file's recording: all its markers in file order, or without any frames when the
-    /// block's recording holds them all in that order ([`FileRecording::Bound`]).
-    pub(super) fn recording(&self) -> &Recording {
-        match self {
-            FileData::Set(_, mocap) => &mocap.recording,
-            FileData::Other(r) => r,
-        }
-    }
-
-    fn recording_mut(&mut self) -> &mut Recording {
-        match self {
-            FileData::Set(_, mocap) => &mut mocap.recording,
-            FileData::Other(r) => r,
-        }
-    }
+/// A .set as opened.
+pub(super) struct SetRead {
+    /// The BLAKE3 hash of its bytes when opened (or last stored in place).
+    pub(super) hash: [u8; 32],
+    /// How its phaseSpaceData was read (the same reading gives the same columns).
+    pub(super) opts: LoadOptions,
 }
 
-/// Where the file's own recording is kept.
+/// Whether a block's markers are all of the file's, in file order.
+fn is_identity(columns: &[MarkerIndex], file_markers: usize) -> bool {
+    columns.len() == file_markers && columns.iter().enumerate().all(|(i, c)| c.0 == i)
+}
+
+/// Reads the .set `path` again for storing into it: it must be the file opened (`hash`).
+/// Returns the file, its motion capture read as when it was opened, and the hash.
+pub(super) fn reread_set(
+    path: &Path,
+    read: &SetRead,
+) -> Result<(SetFile, Mocap, [u8; 32]), WorkflowError> {
+    let (set, hash) = SetFile::read_hashed(path)?;
+    if hash != read.hash {
+        return Err(WorkflowError::Input(format!(
+            "{}: the file changed on disk since it was opened; nothing was stored (open it again to correct what it holds now)",
+            path.display()
+        )));
+    }
+    let mut mocap = set.mocap(&read.opts)?;
+    mocap.recording.source.path = Some(path.to_owned());
+    Ok((set, mocap, hash))
+}
+
+/// How the block's recording stands to the file's.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum FileRecording {
-    /// In [`FileData`], all its markers (the model keeps some, or reorders them).
+    /// The model keeps some of the file's markers, or reorders them: storing puts the
+    /// corrected ones into the file's recording (kept in [`FileData`], or for a .set read
+    /// again).
     Kept,
-    /// The block's recording is the file's, every marker in file order: the file data keeps
-    /// only its labels and source (no second copy of an hour's samples); storing takes the
-    /// samples from the corrected recording.
+    /// The block's recording is the file's, every marker in file order: storing takes the
+    /// samples from the corrected recording, the labels and source from the file.
     Bound,
 }
 
@@ -108,36 +124,51 @@ pub fn open(
     if opts.markers.is_none() {
         opts.markers = model.as_ref().map(|m| m.marker_count);
     }
-    let file = if is_set {
-        let set = SetFile::read(path)?;
+    // A .set's recording is read, bound, then let go with the file's bytes (see `SetRead`).
+    let (read, set_read) = if is_set {
+        let (set, hash) = SetFile::read_hashed(path)?;
         let mut mocap = set.mocap(&opts)?;
         mocap.recording.source.path = Some(path.to_owned());
         io::require_frames(&mocap.recording, path)?;
-        FileData::Set(Box::new(set), Box::new(mocap))
+        (
+            mocap.recording,
+            Some(SetRead {
+                hash,
+                opts: opts.clone(),
+            }),
+        )
     } else {
-        FileData::Other(Box::new(io::load(path, &opts)?))
+        (io::load(path, &opts)?, None)
     };
-    let read = file.recording();
     let read_markers = read.markers();
     let (model, source) = match model {
         Some(m) => (Some(m), source),
-        None => match io::auto_model(read) {
+        None => match io::auto_model(&read) {
             Some(m) => (Some(m), ModelSource::MatchedLabels),
             None => (None, ModelSource::None),
         },
     };
-    let bound = io::bind(read.clone(), model.clone()).map_err(|err| WorkflowError::Model {
-        path: path.to_owned(),
-        err,
-    })?;
-    let mut file = file;
-    let file_recording = if bound.columns.len() == read_markers
-        && bound.columns.iter().enumerate().all(|(i, c)| c.0 == i)
-    {
-        let r = file.recording_mut();
-        let shell = Recording::new_missing(r.rate_hz(), r.labels().to_vec(), 0, r.source.clone())
-            .map_err(|e| crate::io::IoError::format(path, e.to_string()))?;
-        *r = shell;
+    let bind = |read: Recording| {
+        io::bind(read, model.clone()).map_err(|err| WorkflowError::Model {
+            path: path.to_owned(),
+            err,
+        })
+    };
+    // A .set's recording goes into the block's (storing reads the file again); another
+    // file's is kept beside it unless the block's is all of it in file order.
+    let (bound, file) = match set_read {
+        Some(r) => (bind(read)?, FileData::Set(Box::new(r))),
+        None => {
+            let bound = bind(read.clone())?;
+            let file = if is_identity(&bound.columns, read_markers) {
+                read.without_frames()
+            } else {
+                read
+            };
+            (bound, FileData::Other(Box::new(file)))
+        }
+    };
+    let file_recording = if is_identity(&bound.columns, read_markers) {
         FileRecording::Bound
     } else {
         FileRecording::Kept

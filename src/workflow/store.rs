@@ -4,7 +4,7 @@
 //! the recordings (trained networks).
 
 use super::WorkflowError;
-use super::open::{Block, FileData, FileRecording};
+use super::open::{Block, FileData, FileRecording, reread_set};
 use super::study::StudyPaths;
 use crate::engine::run::{RunReport, Scoped};
 use crate::engine::stage::{Artefact, Stage};
@@ -59,28 +59,45 @@ pub fn store_block(
     if let Some(dir) = target.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| IoError::os(dir, e))?;
     }
-    // The file's recording with the corrected markers in their columns.
-    let full = match block.file_recording {
-        FileRecording::Kept => {
-            let mut full = block.file.recording().clone();
-            full.put_markers(corrected, &block.columns)
-                .map_err(|e| IoError::format(&block.path, e.to_string()))?;
-            full
-        }
-        // Every column is the corrected recording's: only the file's labels and source are
-        // its own.
-        FileRecording::Bound => {
-            let file = block.file.recording();
-            let mut full = corrected.clone();
-            full.set_labels(file.labels().to_vec());
-            full.source = file.source.clone();
-            full
+    // The file's recording with the corrected markers in their columns (the file's own
+    // taken, not copied, where it was read for this).
+    let full_of = |file: std::borrow::Cow<'_, Recording>| -> Result<Recording, WorkflowError> {
+        match block.file_recording {
+            FileRecording::Kept => {
+                let mut full = file.into_owned();
+                full.put_markers(corrected, &block.columns)
+                    .map_err(|e| IoError::format(&block.path, e.to_string()))?;
+                Ok(full)
+            }
+            // Every column is the corrected recording's: only the file's labels and source
+            // are its own.
+            FileRecording::Bound => {
+                let (labels, source) = (file.labels().to_vec(), file.source.clone());
+                drop(file);
+                let mut full = corrected.clone();
+                full.set_labels(labels);
+                full.source = source;
+                Ok(full)
+            }
         }
     };
-    match &mut block.file {
-        FileData::Set(set, mocap) => {
-            set.store_corrected(mocap, &full, info)?;
+    match &block.file {
+        FileData::Set(read) => {
+            let (mut set, mut mocap, _) = reread_set(&block.path, read)?;
+            let shell = mocap.recording.without_frames();
+            let file = std::mem::replace(&mut mocap.recording, shell);
+            let full = full_of(std::borrow::Cow::Owned(file))?;
+            set.store_corrected(&mocap, &full, info)?;
+            drop(full);
             let written = set.write(target, backup)?;
+            drop(set);
+            if written == block.path {
+                // Stored in place: the file opened is now the one written.
+                let hash = *blake3::hash(&io::read_bytes(&written)?).as_bytes();
+                if let FileData::Set(read) = &mut block.file {
+                    read.hash = hash;
+                }
+            }
             let note = (written != target).then(|| {
                 format!(
                     "{} is MAT v7.3 (HDF5), which mocapfix reads but does not write: the result went to {} as MAT v7",
@@ -90,7 +107,8 @@ pub fn store_block(
             });
             Ok((written, note))
         }
-        FileData::Other(_) => {
+        FileData::Other(file) => {
+            let full = full_of(std::borrow::Cow::Borrowed(file))?;
             io::save(
                 &full,
                 target,
@@ -153,4 +171,92 @@ pub fn save_artefacts(
         }
     }
     Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::demo::{DemoConfig, generate, write};
+    use crate::io::eeglab::SetLayout;
+    use crate::model::{MarkerIndex, Provenance};
+
+    fn demo_set(dir: &Path) -> PathBuf {
+        let demo = generate(&DemoConfig {
+            seconds: 2.0,
+            seed: 4,
+            ..Default::default()
+        });
+        let path = dir.join("walk.set");
+        write(&demo, &path, SetLayout::EegVariable).unwrap();
+        path
+    }
+
+    /// The block's recording with one missing sample filled.
+    fn corrected_of(block: &Block) -> Recording {
+        let mut rec = block.recording.clone();
+        let (f, m) = (0..rec.frames())
+            .flat_map(|f| (0..rec.markers()).map(move |m| (f, MarkerIndex(m))))
+            .find(|&(f, m)| !rec.is_valid(f, m))
+            .unwrap();
+        rec.set(
+            f,
+            m,
+            [1.0, 2.0, 3.0],
+            Provenance::filled(crate::model::FillMethod::Spline),
+        );
+        rec
+    }
+
+    #[test]
+    fn a_set_changed_on_disk_since_it_was_opened_is_not_stored_into() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = demo_set(dir.path());
+        let mut block = super::super::open::open(&path, &Default::default(), None).unwrap();
+        let corrected = corrected_of(&block);
+        let info = correction_info(block.model().unwrap(), &[]);
+        // Another program saves the dataset meanwhile (here: one byte of its header text).
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[10] ^= 0x01;
+        std::fs::write(&path, &bytes).unwrap();
+        let err = store_block(&mut block, &corrected, &path, &info, true).unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("walk.set") && msg.contains("changed on disk since it was opened"),
+            "{msg}"
+        );
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            bytes,
+            "the file is left as it is"
+        );
+        assert!(
+            !path.with_extension("set.bak").exists() && !dir.path().join("walk.set.bak").exists()
+        );
+    }
+
+    #[test]
+    fn a_set_stored_in_place_can_be_stored_into_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = demo_set(dir.path());
+        let original = std::fs::read(&path).unwrap();
+        let mut block = super::super::open::open(&path, &Default::default(), None).unwrap();
+        let corrected = corrected_of(&block);
+        let info = correction_info(block.model().unwrap(), &[]);
+        store_block(&mut block, &corrected, &path, &info, true).unwrap();
+        let first = std::fs::read(&path).unwrap();
+        assert_ne!(first, original);
+        // The app stores a second correction of the same open file.
+        store_block(&mut block, &corrected, &path, &info, true).unwrap();
+        assert_eq!(
+            std::fs::read(dir.path().join("walk.set.bak")).unwrap(),
+            original
+        );
+        assert_eq!(
+            std::fs::read(dir.path().join("walk.set.prev.bak")).unwrap(),
+            first
+        );
+        // And what is stored reads back as the correction.
+        let set = crate::io::eeglab::SetFile::read(&path).unwrap();
+        assert!(set.audiomaze("phaseSpaceCorrected").is_some());
+    }
 }
