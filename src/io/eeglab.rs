@@ -424,6 +424,8 @@ impl SetFile {
 
     /// Stores a corrected recording and its provenance as `etc.audiomaze.phaseSpaceCorrected`
     /// (same layout, class and units as the input) and `etc.audiomaze.phaseSpaceCorrectionInfo`.
+    /// Of `corrected` only the samples, their provenance and expected errors are stored (in
+    /// the file's marker order; its labels and source are not read).
     pub fn store_corrected(
         &mut self,
         mocap: &Mocap,

@@ -95,16 +95,23 @@ pub fn correct(
             let started = Instant::now();
             let target = opts.output.target(&block.path, name, study.by_folder);
             let corrected = &recordings[s][b];
-            let (written, note) = store_block(block, corrected, &target, &info, opts.backup)?;
-            notes.extend(note);
-            results.push(BlockResult::done(
+            let mut result = BlockResult::done(
                 name.clone(),
                 block.path.clone(),
-                written,
+                target.clone(),
                 &model,
                 (&block.recording, corrected),
-                started.elapsed().as_secs_f64(),
-            ));
+                0.0,
+            );
+            // The block's recording as read is not needed any more (storing takes the
+            // corrected one and the file's own read again): its samples go before the store
+            // needs room.
+            block.recording = block.recording.without_frames();
+            let (written, note) = store_block(block, corrected, &target, &info, opts.backup)?;
+            notes.extend(note);
+            result.output = Some(written);
+            result.seconds = started.elapsed().as_secs_f64();
+            results.push(result);
             at.push(BlockAt::new(s, b));
         }
     }

@@ -86,9 +86,18 @@ pub fn store_block(
             let (mut set, mut mocap, _) = reread_set(&block.path, read)?;
             let shell = mocap.recording.without_frames();
             let file = std::mem::replace(&mut mocap.recording, shell);
-            let full = full_of(std::borrow::Cow::Owned(file))?;
-            set.store_corrected(&mocap, &full, info)?;
-            drop(full);
+            match block.file_recording {
+                // What is stored of a recording is its samples, provenance and expected
+                // errors (the labels are the file's): the corrected one as it is, no copy.
+                FileRecording::Bound => {
+                    drop(file);
+                    set.store_corrected(&mocap, corrected, info)?;
+                }
+                FileRecording::Kept => {
+                    let full = full_of(std::borrow::Cow::Owned(file))?;
+                    set.store_corrected(&mocap, &full, info)?;
+                }
+            }
             let written = set.write(target, backup)?;
             drop(set);
             if written == block.path {

@@ -821,13 +821,6 @@ fn write_fields(
 }
 
 /// Encodes one array as a complete miMATRIX element (tag included).
-pub(crate) fn encode_matrix(a: &Array, e: Endian) -> Result<Vec<u8>, MatError> {
-    let mut out = Vec::with_capacity(matrix_len(a));
-    write_matrix(&mut out, a, e)?;
-    debug_assert_eq!(out.len(), matrix_len(a));
-    Ok(out)
-}
-
 pub(crate) fn write_file(
     file: &MatFile,
     compression: Compression,
@@ -860,9 +853,10 @@ pub(crate) fn write_file(
             continue;
         }
         if compress {
-            let m = encode_matrix(&v.array, file.endian)?;
+            // Encoded straight into the compressor: the variable's uncompressed bytes (an
+            // hour's EEG struct, most of the file) are never held whole.
             let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
-            z.write_all(&m).map_err(io_err)?;
+            write_matrix(&mut z, &v.array, file.endian)?;
             let zbytes = z.finish().map_err(io_err)?;
             w.write_all(&put_u32(MiType::Compressed as u32, file.endian))
                 .map_err(io_err)?;
