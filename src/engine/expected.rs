@@ -203,17 +203,23 @@ struct Pools2(HashMap<Key, Pool>);
 impl Pools {
     fn add_run(
         &mut self,
-        model: &MarkerModel,
         event: (usize, usize),
         m: usize,
         method: FillMethod,
         cell: Cell,
         e: &[f32],
     ) {
-        if e.is_empty() {
-            return;
-        }
-        add_to(&mut self.pools, model, event, m, method, cell, e, true);
+        add_to(&mut self.pools, event, m, method, cell, e);
+    }
+
+    /// Every pool a value counts for ([`keys_of`]), from the marker pools the reruns added
+    /// it to: each broader pool is the union of its markers'. Made once the reruns are done;
+    /// while they run a value is held once, not once per pool (an hour's reruns scored tens
+    /// of millions of samples into seven pools each).
+    fn expand(&mut self, model: &MarkerModel) {
+        self.pools = expanded(std::mem::take(&mut self.pools), model, true);
+        self.pairs.0 = expanded(std::mem::take(&mut self.pairs.0), model, false);
+        self.ratios.0 = expanded(std::mem::take(&mut self.ratios.0), model, false);
     }
 
     /// What each pool of paired differences says (median, qualifies).
@@ -234,25 +240,39 @@ impl Pools {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Adds the errors `e` of one occlusion (`event`) of marker `m` by `method` in `cell` to its
+/// marker pool (see [`Pools::expand`]).
 fn add_to(
     pools: &mut HashMap<Key, Pool>,
-    model: &MarkerModel,
     event: (usize, usize),
     m: usize,
     method: FillMethod,
     cell: Cell,
     e: &[f32],
-    with_class: bool,
 ) {
     if e.is_empty() {
         return;
     }
-    for key in &keys_of(model, m, method, cell, with_class) {
-        let p = pools.entry(*key).or_default();
-        p.errors_mm.extend_from_slice(e);
-        p.events.insert(event);
+    let p = pools.entry(Key::Marker(m, method, cell)).or_default();
+    p.errors_mm.extend_from_slice(e);
+    p.events.insert(event);
+}
+
+/// The pools of [`keys_of`] from the marker pools `fine` (with `with_class`, the class-only
+/// pools too): the same values and events as adding each value to every key of its own.
+fn expanded(fine: HashMap<Key, Pool>, model: &MarkerModel, with_class: bool) -> HashMap<Key, Pool> {
+    let mut out: HashMap<Key, Pool> = HashMap::new();
+    for (k, p) in fine {
+        let Key::Marker(m, method, cell) = k else {
+            continue;
+        };
+        for key in keys_of(model, m, method, cell, with_class) {
+            let q = out.entry(key).or_default();
+            q.errors_mm.extend_from_slice(&p.errors_mm);
+            q.events.extend(p.events.iter().copied());
+        }
     }
+    out
 }
 
 fn medians_of(pools: &mut HashMap<Key, Pool>) -> HashMap<Key, (f32, bool)> {
@@ -774,6 +794,7 @@ pub fn estimate(
     for (s, subject) in input.iter().enumerate() {
         let mut out = Vec::new();
         for (b, rec) in subject.iter().enumerate() {
+            pools[s][b].expand(model);
             // Only for the gaps where `assign` could take it (most of an LED suit's rigid
             // fills it does not beat, by the reruns' paired differences): the others' values
             // would never be read.
@@ -945,53 +966,45 @@ fn score_trial(
             }
             add_to(
                 &mut pools.ratios.0,
-                model,
                 (rerun, a),
                 m,
                 FillMethod::GlobalPca,
                 Cell::any(class),
                 &ratios,
-                false,
             );
             add_to(
                 &mut pools.ratios.0,
-                model,
                 (rerun, a),
                 m,
                 FillMethod::Spline,
                 Cell::any(class),
                 &spline_ratios,
-                false,
             );
             for (method, r) in self_ratios {
                 add_to(
                     &mut pools.ratios.0,
-                    model,
                     (rerun, a),
                     m,
                     method,
                     Cell::any(class),
                     &r,
-                    false,
                 );
             }
             for ((method, seen), d) in by_pair {
                 add_to(
                     &mut pools.pairs.0,
-                    model,
                     (rerun, a),
                     m,
                     method,
                     Cell { class, seen },
                     &d,
-                    false,
                 );
             }
             for ((method, seen), e) in by_method {
                 if method != FillMethod::GlobalPca {
                     n += e.len();
                 }
-                pools.add_run(model, (rerun, a), m, method, Cell { class, seen }, &e);
+                pools.add_run((rerun, a), m, method, Cell { class, seen }, &e);
             }
         }
     }
@@ -1525,6 +1538,10 @@ mod tests {
     #[test]
     fn a_body_markers_fill_is_expected_from_fills_with_as_many_of_its_body_seen() {
         let model = MarkerModel::audiomaze32();
+        let none_of = || Cell {
+            class: 1,
+            seen: Some(0),
+        };
         let m = 0; // a head marker
         let x = FillMethod::PoseInterpolation;
         let mut pools = Pools::default();
@@ -1535,18 +1552,25 @@ mod tests {
                 class: 1,
                 seen: Some(0),
             };
-            pools.add_run(&model, (0, g), m, x, none, &[40.0; 4]);
+            pools.add_run((0, g), m, x, none, &[40.0; 4]);
             let two = Cell {
                 class: 1,
                 seen: Some(2),
             };
-            pools.add_run(&model, (0, 100 + g), m, x, two, &[2.0; 4]);
+            pools.add_run((0, 100 + g), m, x, two, &[2.0; 4]);
         }
         let one = Cell {
             class: 1,
             seen: Some(1),
         };
-        pools.add_run(&model, (0, 200), m, x, one, &[9.0; 4]);
+        pools.add_run((0, 200), m, x, one, &[9.0; 4]);
+        // Another head marker's occlusion, at the frame of one of the first marker's: one
+        // event for the body, whose pool is the union of its markers'.
+        pools.add_run((0, 0), 1, x, none_of(), &[30.0; 4]);
+        pools.expand(&model);
+        let group = &pools.pools[&Key::Group(0, x, Cell::any(1))];
+        assert_eq!((group.errors_mm.len(), group.events.len()), (48, 11));
+        assert_eq!(pools.pools[&Key::Class(1)].errors_mm.len(), 48);
         let medians = pools.medians();
         let at = |seen| lookup(&medians, &model, m, x, Cell { class: 1, seen });
         assert_eq!(at(Some(0)), Some((40.0, Level::Marker)));
