@@ -1011,6 +1011,16 @@ fn score_trial(
     n
 }
 
+/// Whether the PCA candidate may take a stretch the plan left with provenance `p`: the plan
+/// filled or replaced it, or left it missing where the input had nothing either
+/// (`input_empty`, over the stretch as the caller reads it).
+fn open_to_candidate(p: Provenance, input_empty: impl FnOnce() -> bool) -> bool {
+    matches!(
+        p.kind(),
+        ProvenanceKind::Filled(_) | ProvenanceKind::Replaced(_)
+    ) || (!p.has_value() && input_empty())
+}
+
 /// Whether [`assign`] could give any of marker `m`'s gap `a..b` (a run of samples `corrected`
 /// did not keep measured) the PCA candidate, decided without the candidate's values: false
 /// only where it takes it nowhere whatever they are, so the candidate need not be computed
@@ -1036,11 +1046,8 @@ fn could_take_candidate(
         while g < b && corrected.provenance(g, mi) == p {
             g += 1;
         }
-        let gap_fill = matches!(
-            p.kind(),
-            ProvenanceKind::Filled(_) | ProvenanceKind::Replaced(_)
-        ) || (!p.has_value()
-            && (f..g).any(|k| !input.provenance(k, mi).has_value()));
+        let gap_fill =
+            open_to_candidate(p, || (f..g).any(|k| !input.provenance(k, mi).has_value()));
         // Decided gap by gap against the stage's own estimate (a spline, a self-tested
         // stage), or by the paired differences, or taken where the stage left nothing.
         let method = method_of(p);
@@ -1149,11 +1156,8 @@ fn assign(
                 }
                 // The PCA candidate instead of the stage's fill (or of nothing), where the
                 // reruns say it errs less.
-                let gap_fill = matches!(
-                    p.kind(),
-                    ProvenanceKind::Filled(_) | ProvenanceKind::Replaced(_)
-                ) || (!p.has_value()
-                    && (f..g).all(|k| !input.provenance(k, mi).has_value()));
+                let gap_fill =
+                    open_to_candidate(p, || (f..g).all(|k| !input.provenance(k, mi).has_value()));
                 let offer_here = gap_fill
                     && m < model.marker_count
                     && (f..g).all(|k| offered.at(k, m).is_some());

@@ -204,6 +204,14 @@ pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>, IoError> {
     std::fs::read(path).map_err(|e| IoError::os(path, e))
 }
 
+/// The BLAKE3 hash of the file at `path`, read in pieces (not held whole).
+pub(crate) fn hash_file(path: &Path) -> Result<[u8; 32], IoError> {
+    let file = std::fs::File::open(path).map_err(|e| IoError::os(path, e))?;
+    let mut h = blake3::Hasher::new();
+    h.update_reader(file).map_err(|e| IoError::os(path, e))?;
+    Ok(*h.finalize().as_bytes())
+}
+
 /// Reads a marker model: a preset name (`audiomaze32`, `cmu41`) or a path to a TOML file.
 pub fn load_model(arg: &str) -> Result<MarkerModel, IoError> {
     let path = Path::new(arg);

@@ -66,14 +66,20 @@ pub(super) fn reread_set(
     path: &Path,
     read: &SetRead,
 ) -> Result<(SetFile, Mocap, [u8; 32]), WorkflowError> {
-    let (set, hash) = SetFile::read_hashed(path)?;
+    let (set, mocap, hash) = read_set(path, &read.opts)?;
     if hash != read.hash {
         return Err(WorkflowError::Input(format!(
             "{}: the file changed on disk since it was opened; nothing was stored (open it again to correct what it holds now)",
             path.display()
         )));
     }
-    let mut mocap = set.mocap(&read.opts)?;
+    Ok((set, mocap, hash))
+}
+
+/// Reads the .set `path`, its motion capture with `opts`, and the hash of its bytes.
+fn read_set(path: &Path, opts: &LoadOptions) -> Result<(SetFile, Mocap, [u8; 32]), WorkflowError> {
+    let (set, hash) = SetFile::read_hashed(path)?;
+    let mut mocap = set.mocap(opts)?;
     mocap.recording.source.path = Some(path.to_owned());
     Ok((set, mocap, hash))
 }
@@ -126,9 +132,7 @@ pub fn open(
     }
     // A .set's recording is read, bound, then let go with the file's bytes (see `SetRead`).
     let (read, set_read) = if is_set {
-        let (set, hash) = SetFile::read_hashed(path)?;
-        let mut mocap = set.mocap(&opts)?;
-        mocap.recording.source.path = Some(path.to_owned());
+        let (_, mocap, hash) = read_set(path, &opts)?;
         io::require_frames(&mocap.recording, path)?;
         (
             mocap.recording,

@@ -102,7 +102,7 @@ pub fn store_block(
             drop(set);
             if written == block.path {
                 // Stored in place: the file opened is now the one written.
-                let hash = *blake3::hash(&io::read_bytes(&written)?).as_bytes();
+                let hash = io::hash_file(&written)?;
                 if let FileData::Set(read) = &mut block.file {
                     read.hash = hash;
                 }
