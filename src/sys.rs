@@ -21,15 +21,22 @@ use std::time::Duration;
 /// How often a [`PeakSampler`] reads the resident size.
 pub const SAMPLE_EVERY: Duration = Duration::from_millis(20);
 
+/// The largest current size [`rss_bytes`] has read: the kernel updates `VmHWM` from its
+/// per-thread counters a little later than `VmRSS`, so a stage's sampled peak could exceed
+/// the process's by a fraction of a MB (seen in a test: 45.58 against 45.35 MB).
+static SEEN_RSS: AtomicU64 = AtomicU64::new(0);
+
 /// The process's peak resident memory since it started, in bytes (None where the platform
-/// does not tell).
+/// does not tell): the kernel's, or the largest size read since, if that is more.
 pub fn peak_rss_bytes() -> Option<u64> {
-    status_kib("VmHWM:").map(|kib| kib * 1024)
+    status_kib("VmHWM:").map(|kib| (kib * 1024).max(SEEN_RSS.load(Ordering::Relaxed)))
 }
 
 /// The process's current resident memory, in bytes (None where the platform does not tell).
 pub fn rss_bytes() -> Option<u64> {
-    status_kib("VmRSS:").map(|kib| kib * 1024)
+    let b = status_kib("VmRSS:")? * 1024;
+    SEEN_RSS.fetch_max(b, Ordering::Relaxed);
+    Some(b)
 }
 
 /// Bytes as MB (10^6), the unit of the reports' `peak_rss_mb`.
