@@ -55,5 +55,8 @@ print("  |---|---|---|---|")
 for k in r["stages"] + (["expected_error"] if "expected_error" in t else []):
     p = peak.get(k)
     print(f"  | {k} | {t[k]:.2f} | {t[k] / max(load, 0.01):.1f} | {'-' if p is None else f'{p / 1000:.2f}'} |")
+parts = r.get("expected", {}).get("parts_s")
+if parts:
+    print("  expected-error pass: " + ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in parts.items()))
 EOF
 done

@@ -26,7 +26,7 @@
 //! the real ones: the estimate leans to the pessimistic side (docs/validation.md measures
 //! how far).
 
-use super::gpca::{Candidates, GpcaOptions, candidates_where};
+use super::gpca::{Candidates, GpcaOptions, candidates_for, offered_gaps};
 use super::run::{RunReport, run};
 use super::stage::{BlockAt, Control, Section, Share, Stage, StageError, Table, check};
 use super::validate::pipeline::{OcclusionMask, add_jumps, hide};
@@ -507,6 +507,23 @@ pub struct BlockExpected {
     pub chosen_pca: usize,
 }
 
+/// The wall time of the expected-error pass's parts, s.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct ExpectedParts {
+    /// Making the reruns' observations (the pattern hidden, jumps added).
+    pub observe: f64,
+    /// The reruns of the plan.
+    pub reruns: f64,
+    /// The PCA candidates of the reruns' hidden samples.
+    pub rerun_candidates: f64,
+    /// Scoring the reruns.
+    pub scoring: f64,
+    /// The PCA candidates of the real run's gaps where they could be taken.
+    pub candidates: f64,
+    /// Estimating each fill's error and taking the decisions.
+    pub assign: f64,
+}
+
 /// The estimate on every block of a study, `[s][b]`.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct ExpectedReport {
@@ -514,6 +531,8 @@ pub struct ExpectedReport {
     pub max_mm: Option<f64>,
     pub replace_ratio: f64,
     pub seconds: f64,
+    /// Where the pass's time went, s.
+    pub parts_s: ExpectedParts,
     /// The process's peak resident memory during the pass (its reruns of the plan and the
     /// PCA candidates), bytes; None where the platform does not tell ([`crate::sys`]).
     pub peak_rss_bytes: Option<u64>,
@@ -677,6 +696,13 @@ pub fn estimate(
 ) -> Result<ExpectedReport, StageError> {
     let t0 = Instant::now();
     let memory = crate::sys::PeakSampler::start();
+    let mut parts = ExpectedParts::default();
+    let lap = |since: &mut Instant| {
+        let now = Instant::now();
+        let s = (now - *since).as_secs_f64();
+        *since = now;
+        s
+    };
     let mut pools: Vec<Vec<Pools>> = input
         .iter()
         .map(|s| s.iter().map(|_| Pools::default()).collect())
@@ -705,16 +731,21 @@ pub fn estimate(
     // `out`: the plan's run, whose measured samples alone the candidate sees (it is offered
     // for what the plan replaced or removed too, and is not fitted to a measurement the plan
     // took for an LED jump).
-    let candidates_of =
-        |out: &mut Recording, wanted: &(dyn Fn(usize, (usize, usize)) -> bool + Sync)| {
-            gpca.as_ref().map_or_else(Candidates::default, |o| {
-                let mut c = out.with_measured_only(|hidden| candidates_where(hidden, o, wanted));
-                if clamped {
-                    clamp_candidates(&mut c, out, model);
-                }
-                c
-            })
-        };
+    // `cap`: at most this many gaps per marker and length class ([`thinned`]; 0: all).
+    let candidates_of = |out: &mut Recording,
+                         wanted: &(dyn Fn(usize, (usize, usize)) -> bool + Sync),
+                         cap: usize| {
+        gpca.as_ref().map_or_else(Candidates::default, |o| {
+            let mut c = out.with_measured_only(|hidden| {
+                let gaps = thinned(offered_gaps(hidden, o, wanted), hidden.rate_hz(), cap);
+                candidates_for(hidden, o, &gaps)
+            });
+            if clamped {
+                clamp_candidates(&mut c, out, model);
+            }
+            c
+        })
+    };
     let content_keys: Vec<Vec<u64>> = input
         .iter()
         .map(|blocks| {
@@ -729,10 +760,13 @@ pub fn estimate(
         .collect();
     for r in 0..params.reruns {
         check(control)?;
+        let mut t = Instant::now();
         let mut jumped: Vec<Vec<Vec<bool>>> = Vec::new();
         let mut trial: Vec<Vec<Recording>> = Vec::new();
+        // Per block, the frames the rerun covers (all, or an excerpt of a long recording).
+        let mut spans: Vec<Vec<std::ops::Range<usize>>> = Vec::new();
         for (s, blocks) in input.iter().enumerate() {
-            let (mut js, mut ts) = (Vec::new(), Vec::new());
+            let (mut js, mut ts, mut ss) = (Vec::new(), Vec::new(), Vec::new());
             for (b, rec) in blocks.iter().enumerate() {
                 // Seeded by the block's own data, not by where it is in this run: a block
                 // corrected alone (a batch rerun of what a kill left) gets the bytes it gets
@@ -745,17 +779,29 @@ pub fn estimate(
                         .wrapping_add(content_keys[s][b]),
                 );
                 let frames = rec.frames();
-                let mut obs = Recording::clone(rec);
                 // A shift between a quarter and three quarters of the recording, so that the
                 // pattern falls on other frames than its own.
                 let start = frames / 4 + rng.random_range(0..(frames / 2).max(1));
-                hide(&mut obs, &OcclusionMask::of(rec, "own pattern"), start);
-                let n = (params.jumps_per_minute * rec.duration_s() / 60.0).round() as usize;
+                let span = rerun_span(frames, rec.rate_hz(), params.rerun_max_s, &mut rng);
+                let mut obs = if span.len() == frames {
+                    Recording::clone(rec)
+                } else {
+                    rec.slice_frames(span.clone())
+                };
+                // The frames of the excerpt get the pattern of the same frames shifted.
+                hide(
+                    &mut obs,
+                    &OcclusionMask::of(rec, "own pattern"),
+                    (start + span.start) % frames.max(1),
+                );
+                let n = (params.jumps_per_minute * obs.duration_s() / 60.0).round() as usize;
                 js.push(add_jumps(&mut obs, n, JUMP_MM, &mut rng));
                 ts.push(obs);
+                ss.push(span);
             }
             jumped.push(js);
             trial.push(ts);
+            spans.push(ss);
         }
         // What the rerun saw: only which samples were there is needed later (the values it
         // kept measured are in the trial copy, unchanged).
@@ -769,16 +815,34 @@ pub fn estimate(
             lo: r as f64 / params.reruns as f64,
             width: 1.0 / params.reruns as f64,
         };
+        parts.observe += lap(&mut t);
         run(&mut trial, model, plan, &part)?;
+        parts.reruns += lap(&mut t);
         for (s, blocks) in input.iter().enumerate() {
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
-                let scored = scored_samples(rec, &corrected[s][b], &observed[s][b], &jumped[s][b]);
+                // The input and the real run over the frames the rerun covered.
+                let span = spans[s][b].clone();
+                let excerpts = (span.len() < rec.frames()).then(|| {
+                    (
+                        rec.slice_frames(span.clone()),
+                        corrected[s][b].slice_frames(span),
+                    )
+                });
+                let (rec, done) = match &excerpts {
+                    Some((x, y)) => (x, y),
+                    None => (*rec, &corrected[s][b]),
+                };
+                let scored = scored_samples(rec, done, &observed[s][b], &jumped[s][b]);
                 // What the rerun kept measured is in its output, as it saw it.
                 let markers = rec.markers();
-                let offered = candidates_of(&mut trial[s][b], &|m, (a, b)| {
-                    (a..b).any(|f| scored[f * markers + m])
-                });
+                parts.scoring += lap(&mut t);
+                let offered = candidates_of(
+                    &mut trial[s][b],
+                    &|m, (a, b)| (a..b).any(|f| scored[f * markers + m]),
+                    params.rerun_candidate_gaps,
+                );
+                parts.rerun_candidates += lap(&mut t);
                 trial_samples[s][b] += score_trial(
                     &mut pools[s][b],
                     model,
@@ -787,10 +851,12 @@ pub fn estimate(
                     &trial[s][b],
                     &offered,
                 );
+                parts.scoring += lap(&mut t);
             }
         }
     }
     let mut blocks = Vec::new();
+    let mut t = Instant::now();
     for (s, subject) in input.iter().enumerate() {
         let mut out = Vec::new();
         for (b, rec) in subject.iter().enumerate() {
@@ -812,9 +878,13 @@ pub fn estimate(
                 })
                 .collect();
             // The measured samples the plan kept are the input's, unchanged.
-            let offered = candidates_of(&mut corrected[s][b], &|m, (a, _)| {
-                wanted[m].binary_search(&a).is_ok()
-            });
+            parts.assign += lap(&mut t);
+            let offered = candidates_of(
+                &mut corrected[s][b],
+                &|m, (a, _)| wanted[m].binary_search(&a).is_ok(),
+                0,
+            );
+            parts.candidates += lap(&mut t);
             let mut be = assign(
                 &mut pools[s][b],
                 model,
@@ -826,6 +896,7 @@ pub fn estimate(
             );
             be.trial_samples = trial_samples[s][b];
             out.push(be);
+            parts.assign += lap(&mut t);
         }
         blocks.push(out);
     }
@@ -834,9 +905,56 @@ pub fn estimate(
         max_mm: params.max_mm,
         replace_ratio: params.replace_ratio,
         seconds: t0.elapsed().as_secs_f64(),
+        parts_s: parts,
         peak_rss_bytes: memory.finish(),
         blocks,
     })
+}
+
+/// The frames a rerun of a recording of `frames` covers: all of them, or for one longer than
+/// `max_s` (> 0) an excerpt of `max_s` at a place drawn from `rng` (which is then drawn from
+/// once more; a shorter recording's draws are as they were before excerpts).
+fn rerun_span(
+    frames: usize,
+    rate_hz: f64,
+    max_s: f64,
+    rng: &mut ChaCha8Rng,
+) -> std::ops::Range<usize> {
+    let len = (max_s * rate_hz).round() as usize;
+    if max_s <= 0.0 || len == 0 || len >= frames {
+        return 0..frames;
+    }
+    let start = rng.random_range(0..=frames - len);
+    start..start + len
+}
+
+/// Per marker, at most `cap` of its `gaps` (frames a..b, in frame order) of each gap length
+/// class ([`class_of`]), spread evenly over them, in frame order (`cap` 0: all of them).
+fn thinned(gaps: Vec<Vec<(usize, usize)>>, rate_hz: f64, cap: usize) -> Vec<Vec<(usize, usize)>> {
+    if cap == 0 {
+        return gaps;
+    }
+    gaps.into_iter()
+        .map(|gaps| {
+            let mut by_class: Vec<Vec<(usize, usize)>> = vec![Vec::new(); CLASS_NAMES.len()];
+            for g in gaps {
+                by_class[class_of(g.1 - g.0, rate_hz)].push(g);
+            }
+            let mut out: Vec<(usize, usize)> = by_class
+                .into_iter()
+                .flat_map(|c| {
+                    let n = c.len();
+                    if n <= cap {
+                        return c;
+                    }
+                    // The middle one of each of `cap` equal shares.
+                    (0..cap).map(|i| c[(2 * i + 1) * n / (2 * cap)]).collect()
+                })
+                .collect();
+            out.sort_unstable();
+            out
+        })
+        .collect()
 }
 
 /// Moves each of `c`'s values onto the clamp stage's bounds for its marker, with the
@@ -1415,6 +1533,86 @@ mod tests {
             SourceInfo::new("t", crate::model::LengthUnit::Millimetres),
         )
         .unwrap()
+    }
+
+    #[test]
+    fn a_long_recordings_reruns_cover_an_excerpt_and_a_short_ones_all_of_it() {
+        let demo = generate(&DemoConfig {
+            seconds: 24.0,
+            seed: 6,
+            ..Default::default()
+        })
+        .recording;
+        let plan = [&stages::within::STAGE, &stages::body::STAGE];
+        let with_max = |max_s: f64| {
+            let mut model = MarkerModel::audiomaze32();
+            model.params.expected.rerun_max_s = max_s;
+            let mut study = vec![vec![demo.clone()]];
+            let report = run_estimated(&mut study, &model, &plan, &Unattended).unwrap();
+            let e = report.expected.unwrap();
+            let b = e.at(BlockAt::new(0, 0)).unwrap().clone();
+            (study.remove(0).remove(0), b)
+        };
+        let (whole, b_whole) = with_max(0.0);
+        // No longer than the limit: the whole recording, as with none.
+        let (same, b_same) = with_max(24.0);
+        assert_eq!(b_same, b_whole);
+        assert_eq!(same.provenance_all(), whole.provenance_all());
+        let bits = |r: &Recording| -> Vec<u32> {
+            r.expected_errors_mm()
+                .map(|e| e.iter().map(|x| x.to_bits()).collect())
+                .unwrap_or_default()
+        };
+        assert!(!bits(&whole).is_empty());
+        assert!(bits(&same) == bits(&whole), "the expected errors differ");
+        // Longer: each rerun scores an 8 s excerpt, and the fills still get estimates.
+        let (cut, b_cut) = with_max(8.0);
+        assert!(
+            b_cut.trial_samples * 2 < b_whole.trial_samples,
+            "{} of {}",
+            b_cut.trial_samples,
+            b_whole.trial_samples
+        );
+        assert!(b_cut.trial_samples > 0);
+        assert!(b_cut.estimated * 100 >= (b_cut.estimated + b_cut.no_estimate) * 95);
+        // The real run is the same; only its estimates and the decisions on them differ.
+        let filled = |r: &Recording| {
+            r.provenance_all()
+                .iter()
+                .filter(|p| !p.is_measured() && p.has_value())
+                .count()
+        };
+        assert!(filled(&cut) > 0);
+        assert!(filled(&cut).abs_diff(filled(&whole)) * 20 < filled(&whole));
+    }
+
+    #[test]
+    fn thinning_keeps_a_few_gaps_per_class_spread_over_the_recording() {
+        let rate_hz = 100.0;
+        // Marker 0: 50 gaps of 0.2 s (class 1), one every 2 s, and 3 of 1 s (class 2).
+        let short: Vec<(usize, usize)> = (0..50).map(|i| (200 * i + 50, 200 * i + 70)).collect();
+        let long = vec![(10_050, 10_150), (10_250, 10_350), (10_450, 10_550)];
+        let mut m0: Vec<(usize, usize)> = short.iter().chain(&long).copied().collect();
+        m0.sort_unstable();
+        // Marker 1: two gaps only.
+        let m1 = vec![(5, 15), (40, 60)];
+        let gaps = vec![m0.clone(), m1.clone()];
+        assert_eq!(thinned(gaps.clone(), rate_hz, 0), gaps, "0 keeps every gap");
+        let out = thinned(gaps, rate_hz, 10);
+        assert_eq!(out[1], m1, "a class under the cap is kept whole");
+        let kept_short: Vec<(usize, usize)> = out[0]
+            .iter()
+            .copied()
+            .filter(|g| class_of(g.1 - g.0, rate_hz) == 1)
+            .collect();
+        let kept_long = out[0].len() - kept_short.len();
+        assert_eq!(kept_long, 3);
+        assert_eq!(kept_short.len(), 10);
+        assert!(out[0].windows(2).all(|w| w[0] < w[1]), "in frame order");
+        // Spread: one from each fifth of the short gaps, the middle one of each tenth.
+        for (i, g) in kept_short.iter().enumerate() {
+            assert_eq!(*g, short[5 * i + 2]);
+        }
     }
 
     #[test]

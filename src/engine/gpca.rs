@@ -142,30 +142,56 @@ pub fn candidates_where(
     opts: &GpcaOptions<'_>,
     wanted: &(dyn Fn(usize, (usize, usize)) -> bool + Sync),
 ) -> Candidates {
+    candidates_for(rec, opts, &offered_gaps(rec, opts, wanted))
+}
+
+/// The gaps [`candidates_where`] computes values for, per marker (frames a..b, in frame
+/// order): those `wanted` asks for, of `opts.min_gap_s` or more, not the whole recording.
+pub fn offered_gaps(
+    rec: &Recording,
+    opts: &GpcaOptions<'_>,
+    wanted: &(dyn Fn(usize, (usize, usize)) -> bool + Sync),
+) -> Vec<Vec<(usize, usize)>> {
     use rayon::prelude::*;
     let frames = rec.frames();
     let n = opts.markers.min(rec.markers());
-    let runs: Vec<Vec<CandidateRun>> = (0..n)
+    (0..n)
         .into_par_iter()
         .map(|m| {
-            let mut out = Vec::new();
-            for (a, b) in runs_of(rec, MarkerIndex(m)) {
-                let len = b - a;
-                if (len as f64) < opts.min_gap_s * rec.rate_hz()
-                    || len == frames
-                    || !wanted(m, (a, b))
-                {
-                    continue;
-                }
-                if let Some((values, held)) = fill_gap(rec, m, (a, b), opts) {
-                    out.push(CandidateRun {
-                        start: a,
+            runs_of(rec, MarkerIndex(m))
+                .into_iter()
+                .filter(|&(a, b)| {
+                    let len = b - a;
+                    (len as f64) >= opts.min_gap_s * rec.rate_hz()
+                        && len != frames
+                        && wanted(m, (a, b))
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Candidate values for the gaps `gaps` (per marker, as [`offered_gaps`] lists them).
+pub fn candidates_for(
+    rec: &Recording,
+    opts: &GpcaOptions<'_>,
+    gaps: &[Vec<(usize, usize)>],
+) -> Candidates {
+    use rayon::prelude::*;
+    let runs: Vec<Vec<CandidateRun>> = gaps
+        .par_iter()
+        .enumerate()
+        .map(|(m, gaps)| {
+            gaps.iter()
+                .filter_map(|&gap| {
+                    let (values, held) = fill_gap(rec, m, gap, opts)?;
+                    Some(CandidateRun {
+                        start: gap.0,
                         held_out_mm: held as f32,
                         values,
-                    });
-                }
-            }
-            out
+                    })
+                })
+                .collect()
         })
         .collect();
     Candidates { runs }

@@ -387,6 +387,16 @@ pub struct ExpectedParams {
     pub pca_candidate: bool,
     /// Its model learns from this much before and after a gap, s.
     pub pca_window_s: f64,
+    /// In each rerun the candidate is scored on at most this many gaps of one marker and gap
+    /// length class, spread evenly over the recording (0: on all). Its cost grows with the
+    /// gaps, so a long recording's reruns would otherwise cost most of the run (an hour of the
+    /// demo: 1050 of 1430 s) for pools that a few dozen occlusions already fill.
+    pub rerun_candidate_gaps: usize,
+    /// A rerun of a recording longer than this runs on an excerpt this long (a different,
+    /// seeded one in each rerun), s; 0: on the whole recording. The reruns of an hour cost two
+    /// more runs of the plan over the hour and held a third copy of it, for pools that ten
+    /// minutes fill (a 10-minute recording is estimated from two 10-minute reruns).
+    pub rerun_max_s: f64,
 }
 
 impl Default for ExpectedParams {
@@ -400,6 +410,8 @@ impl Default for ExpectedParams {
             max_mm: None,
             pca_candidate: true,
             pca_window_s: 60.0,
+            rerun_candidate_gaps: 20,
+            rerun_max_s: 600.0,
         }
     }
 }
@@ -598,6 +610,12 @@ impl Params {
             positive("expected.max_mm", x)?;
         }
         positive("expected.pca_window_s", self.expected.pca_window_s)?;
+        if !(self.expected.rerun_max_s.is_finite() && self.expected.rerun_max_s >= 0.0) {
+            return bad(
+                "expected.rerun_max_s",
+                "must be >= 0 (0: the whole recording)".into(),
+            );
+        }
         percentile("learned.keep_percentile", self.learned.keep_percentile)?;
         if !(1..=16).contains(&self.learned.ensemble) {
             return bad("learned.ensemble", "must be 1 to 16 networks".into());
