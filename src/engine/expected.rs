@@ -496,6 +496,9 @@ pub struct PoolRow {
 pub struct BlockExpected {
     /// Samples measured and kept that the reruns hid or jumped.
     pub trial_samples: usize,
+    /// Where the block was longer than `rerun_max_s`: how long the excerpt each rerun ran
+    /// on was, s (None: the reruns ran on the whole block).
+    pub rerun_excerpt_s: Option<f64>,
     pub pools: Vec<PoolRow>,
     pub per_marker: Vec<MarkerExpected>,
     /// How many fills took their estimate from each level of pool.
@@ -550,11 +553,15 @@ impl ExpectedReport {
             return Vec::new();
         };
         let mut out = vec![Section::Line(format!(
-            "expected error: {} fills and replacements estimated from {} hidden or jumped samples ({} rerun{}); {} of them by the PCA over all markers, which the reruns found better there; {} without an estimate; {} replacements reverted (moved less than {} x their expected error){}",
+            "expected error: {} fills and replacements estimated from {} hidden or jumped samples ({} rerun{}{}); {} of them by the PCA over all markers, which the reruns found better there; {} without an estimate; {} replacements reverted (moved less than {} x their expected error){}",
             b.estimated,
             b.trial_samples,
             self.reruns,
             if self.reruns == 1 { "" } else { "s" },
+            match b.rerun_excerpt_s {
+                Some(x) => format!(", each on an excerpt of {x:.0} s"),
+                None => String::new(),
+            },
             b.chosen_pca,
             b.no_estimate,
             b.reverted,
@@ -708,6 +715,7 @@ pub fn estimate(
         .map(|s| s.iter().map(|_| Pools::default()).collect())
         .collect();
     let mut trial_samples: Vec<Vec<usize>> = input.iter().map(|s| vec![0; s.len()]).collect();
+    let mut excerpt_s: Vec<Vec<Option<f64>>> = input.iter().map(|s| vec![None; s.len()]).collect();
     // The candidate belongs to the plan's PCA stage: `--stages within` fills nothing else.
     let offers_pca = plan
         .iter()
@@ -797,6 +805,9 @@ pub fn estimate(
                 let n = (params.jumps_per_minute * obs.duration_s() / 60.0).round() as usize;
                 js.push(add_jumps(&mut obs, n, JUMP_MM, &mut rng));
                 ts.push(obs);
+                if span.len() < frames {
+                    excerpt_s[s][b] = Some(span.len() as f64 / rec.rate_hz());
+                }
                 ss.push(span);
             }
             jumped.push(js);
@@ -895,6 +906,7 @@ pub fn estimate(
                 &pairs,
             );
             be.trial_samples = trial_samples[s][b];
+            be.rerun_excerpt_s = excerpt_s[s][b];
             out.push(be);
             parts.assign += lap(&mut t);
         }
@@ -1574,6 +1586,8 @@ mod tests {
             b_whole.trial_samples
         );
         assert!(b_cut.trial_samples > 0);
+        assert_eq!(b_cut.rerun_excerpt_s, Some(8.0));
+        assert_eq!(b_same.rerun_excerpt_s, None);
         assert!(b_cut.estimated * 100 >= (b_cut.estimated + b_cut.no_estimate) * 95);
         // The real run is the same; only its estimates and the decisions on them differ.
         let filled = |r: &Recording| {
