@@ -523,7 +523,8 @@ pub struct ExpectedParts {
     pub scoring: f64,
     /// The PCA candidates of the real run's gaps where they could be taken.
     pub candidates: f64,
-    /// Estimating each fill's error and taking the decisions.
+    /// Pooling the reruns' errors, choosing the gaps the candidate could take, estimating
+    /// each fill's error and taking the decisions.
     pub assign: f64,
 }
 
