@@ -96,6 +96,19 @@ impl Drop for PeakSampler {
     }
 }
 
+/// Hands the memory the allocator keeps free back to the system (glibc's `malloc_trim`;
+/// nothing elsewhere). Between stages: glibc keeps what freed blocks below its mmap threshold
+/// leave in its arenas, one per thread, and a stage's peak then adds to the next one's.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MOCAPFIX_NO_TRIM").is_none() {
+        // SAFETY: malloc_trim only walks the allocator's own free lists.
+        unsafe {
+            libc::malloc_trim(0);
+        }
+    }
+}
+
 fn status_kib(key: &str) -> Option<u64> {
     if !cfg!(target_os = "linux") {
         return None;

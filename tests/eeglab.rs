@@ -195,6 +195,27 @@ fn storing_changes_only_the_audiomaze_struct() {
             }
         }
         assert_eq!(checked, filled);
+        // What the correction does not decide stays the file's: the Conf of every measured
+        // sample and the trigger channel after the markers.
+        let orig = data.to_f64().unwrap();
+        assert_eq!(
+            channels,
+            4 * 32 + 1,
+            "{name}: x, y, z, Conf per marker and a trigger"
+        );
+        let mut kept = 0;
+        for f in 0..c.frames() {
+            for m in 0..32 {
+                if c.provenance(f, MarkerIndex(m)).is_measured() {
+                    let i = f * channels + 4 * m + 3;
+                    assert_eq!(v[i].to_bits(), orig[i].to_bits(), "{name}: Conf at {f},{m}");
+                    kept += 1;
+                }
+            }
+            let i = f * channels + channels - 1;
+            assert_eq!(v[i].to_bits(), orig[i].to_bits(), "{name}: trigger at {f}");
+        }
+        assert!(kept > c.frames() * 20, "{name}: {kept} measured samples");
         // The dead knee stays missing: NaN with Conf -1.
         assert!(v[4 * 21].is_nan() && v[4 * 21 + 3] == -1.0);
         let info = set2.audiomaze("phaseSpaceCorrectionInfo").unwrap();

@@ -891,7 +891,13 @@ impl MocapApp {
             };
             let target = block.path.clone();
             notes.push(
-                match workflow::store::store_block(block, &rec, &target, &info, true) {
+                match workflow::store::store_block(
+                    block,
+                    std::borrow::Cow::Borrowed(&rec),
+                    &target,
+                    &info,
+                    true,
+                ) {
                     Ok((path, note)) => Notification {
                         text: format!(
                             "stored into {} (backup kept){}",

@@ -103,6 +103,7 @@ pub(crate) fn per_marker<S>(
     let markers = model.non_rigid_labels();
     let mut report = NonRigidReport::start(rec, &markers, ran);
     let poses = cx.poses.get(rec, model);
+    let poses = &poses[..];
     if let Some(state) = setup(rec, poses, &mut report) {
         for (i, nr) in model.non_rigid.iter().enumerate() {
             check(cx.control)?;

@@ -336,6 +336,7 @@ pub fn run(
         if !stage.keeps_rigid {
             poses.iter_mut().flatten().for_each(PoseCache::forget);
         }
+        crate::sys::release_free_memory();
         report.add(
             StageCost {
                 stage,

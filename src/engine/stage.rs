@@ -23,7 +23,7 @@ use crate::model::{FillMethod, MarkerModel, Recording};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::any::Any;
-use std::sync::OnceLock;
+use std::sync::{Arc, Mutex};
 
 /// How far a stage looks when it corrects a block: the block, its subject's blocks, or every
 /// block of the study. A block's result depends on the blocks of its stages' widest scope.
@@ -199,17 +199,32 @@ impl PartialEq for Stage {
 }
 
 /// Body poses of one block, fitted once and kept while no stage changes a rigid body's
-/// markers (the runner forgets them after a stage that may).
+/// markers (the runner forgets them after a stage that may). An hour's are 0.55 GB: a stage
+/// that changes them, and after which they are forgotten anyway, takes them rather than
+/// copying them.
 #[derive(Default)]
-pub struct PoseCache(OnceLock<Vec<BodyPoses>>);
+pub struct PoseCache(Mutex<Option<Arc<Vec<BodyPoses>>>>);
 
 impl PoseCache {
-    pub fn get(&self, rec: &Recording, model: &MarkerModel) -> &[BodyPoses] {
-        self.0.get_or_init(|| all_body_poses(rec, model))
+    /// The block's poses, fitted on the first call.
+    pub fn get(&self, rec: &Recording, model: &MarkerModel) -> Arc<Vec<BodyPoses>> {
+        let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        kept.get_or_insert_with(|| Arc::new(all_body_poses(rec, model)))
+            .clone()
+    }
+
+    /// The block's poses to change (fitted if they were not): the cache holds none after,
+    /// and a copy is made only while someone else still holds them.
+    pub fn take(&self, rec: &Recording, model: &MarkerModel) -> Vec<BodyPoses> {
+        let kept = self.0.lock().unwrap_or_else(|e| e.into_inner()).take();
+        match kept {
+            Some(poses) => Arc::try_unwrap(poses).unwrap_or_else(|shared| (*shared).clone()),
+            None => all_body_poses(rec, model),
+        }
     }
 
     pub fn forget(&mut self) {
-        self.0 = OnceLock::new();
+        *self.0.get_mut().unwrap_or_else(|e| e.into_inner()) = None;
     }
 }
 
@@ -471,6 +486,32 @@ impl Table {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_pose_cache_lends_its_poses_and_gives_them_up_once_taken() {
+        let model = MarkerModel::audiomaze32();
+        let rec = crate::demo::truth(2.0, 1);
+        let poses =
+            |p: &[BodyPoses]| -> Vec<_> { p.iter().map(|b| b.world_from_body.clone()).collect() };
+        let cache = PoseCache::default();
+        let lent = cache.get(&rec, &model);
+        assert!(Arc::ptr_eq(&lent, &cache.get(&rec, &model)), "fitted once");
+        // Taken while lent: a copy, equal; the cache then holds none.
+        let taken = cache.take(&rec, &model);
+        assert!(poses(&taken) == poses(&lent));
+        assert!(cache.0.lock().unwrap().is_none());
+        drop(lent);
+        // Fitted again when asked, the same.
+        let again = cache.get(&rec, &model);
+        assert!(poses(&again) == poses(&taken));
+        drop(again);
+        // Taken when nobody else holds them: the very poses, no copy.
+        let held = cache.get(&rec, &model);
+        let buffer = held.as_ptr();
+        drop(held);
+        let taken = cache.take(&rec, &model);
+        assert_eq!(taken.as_ptr(), buffer);
+    }
 
     #[test]
     fn tables_render_aligned_text_and_markdown() {

@@ -14,7 +14,7 @@
 //! from the marker count and the longest axis being time; where that leaves more than one
 //! reading, loading fails and lists them, and `--mocap-layout` picks one.
 
-use super::mat::{Array, Class, Data, Kind, MatFile};
+use super::mat::{Array, Class, Data, Kind, MatFile, MiType};
 use super::{IoError, LoadOptions};
 use crate::model::stats::median_frame_extent;
 use crate::model::{LengthUnit, ProvenanceKind, Recording, SourceInfo};
@@ -207,6 +207,123 @@ pub struct Mocap {
     pub data_field: Option<String>,
 }
 
+/// Whether [`SetFile::mocap_reading`] reads the samples.
+#[derive(Clone, Copy, PartialEq)]
+enum Samples {
+    Read,
+    Skip,
+}
+
+/// What storing a correction must know of a file's phaseSpaceData before reading the file
+/// again: how it is laid out, its class and its number of elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MocapShape {
+    pub layout: MocapLayout,
+    pub class: Option<Class>,
+    pub numel: usize,
+}
+
+impl Mocap {
+    pub fn shape(&self) -> MocapShape {
+        MocapShape {
+            layout: self.layout,
+            class: self.original.class(),
+            numel: self.original.numel(),
+        }
+    }
+}
+
+/// A corrected recording encoded as the file will store it, before the file is read again:
+/// phaseSpaceCorrected's elements (in the class and layout of phaseSpaceData; the elements
+/// the correction does not decide, the Conf of a measured sample and a trigger channel,
+/// are left to [`SetFile::store_encoded`], which copies them from the file) and
+/// phaseSpaceCorrectionInfo. Encoding first lets the corrected recording go before the
+/// file's bytes are read: at an hour that is 0.9 GB less at the store's peak.
+pub struct EncodedCorrection {
+    shape: MocapShape,
+    bytes: Vec<u8>,
+    /// One bit per element: set where `bytes` holds the correction's value.
+    written: Vec<u64>,
+    info: Array,
+}
+
+impl EncodedCorrection {
+    /// Encodes `corrected` (lengths in mm) for a phaseSpaceData of `shape` stored in `units`;
+    /// `path` names the file in errors.
+    pub fn new(
+        path: &Path,
+        shape: MocapShape,
+        units: LengthUnit,
+        corrected: &Recording,
+        info: &CorrectionInfo,
+    ) -> Result<EncodedCorrection, IoError> {
+        let err = |p: String| IoError::format(path, p);
+        let layout = shape.layout;
+        if corrected.frames() != layout.frames || corrected.markers() != layout.markers {
+            return Err(err(format!(
+                "the corrected recording has {} frames of {} markers, phaseSpaceData {} of {}",
+                corrected.frames(),
+                corrected.markers(),
+                layout.frames,
+                layout.markers
+            )));
+        }
+        let width = match shape.class {
+            Some(Class::Double) => 8,
+            Some(Class::Single) => 4,
+            other => {
+                return Err(err(format!(
+                    "phaseSpaceData is {}; only single and double arrays can be stored",
+                    other.map_or("unknown", |c| c.name())
+                )));
+            }
+        };
+        let per_unit = 1.0 / units.mm_per_unit();
+        let mut bytes = vec![0u8; shape.numel * width];
+        let mut written = vec![0u64; shape.numel.div_ceil(64)];
+        let mut put = |i: usize, v: f64| {
+            let at = &mut bytes[i * width..(i + 1) * width];
+            if width == 8 {
+                at.copy_from_slice(&v.to_le_bytes());
+            } else {
+                at.copy_from_slice(&(v as f32).to_le_bytes());
+            }
+            written[i / 64] |= 1 << (i % 64);
+        };
+        for t in 0..layout.frames {
+            let pos = corrected.frame_mm(t);
+            let prov = corrected.frame_provenance(t);
+            for m in 0..layout.markers {
+                let pr = prov[m];
+                for (k, &v) in pos[m].iter().enumerate() {
+                    put(
+                        layout.index(t, m, k),
+                        if pr.has_value() {
+                            v as f64 * per_unit
+                        } else {
+                            f64::NAN
+                        },
+                    );
+                }
+                if layout.per_marker == 4 {
+                    // Conf: measured samples keep theirs; filled ones say 1, missing ones -1.
+                    match pr.kind() {
+                        ProvenanceKind::Measured => {}
+                        _ if pr.has_value() => put(layout.index(t, m, 3), 1.0),
+                        _ => put(layout.index(t, m, 3), -1.0),
+                    }
+                }
+            }
+        }
+        Ok(EncodedCorrection {
+            shape,
+            bytes,
+            written,
+            info: info.to_array(corrected),
+        })
+    }
+}
+
 /// A parsed .set file.
 #[derive(Clone, Debug)]
 pub struct SetFile {
@@ -282,6 +399,17 @@ impl SetFile {
 
     /// Decodes `etc.audiomaze.phaseSpaceData` into a recording in millimetres.
     pub fn mocap(&self, opts: &LoadOptions) -> Result<Mocap, IoError> {
+        self.mocap_reading(opts, Samples::Read)
+    }
+
+    /// The motion capture's layout, array and rate without its samples (a recording of no
+    /// frames), for storing a correction into the file: when `opts` gives the units, which
+    /// the samples would otherwise be read to guess. Without them, as [`SetFile::mocap`].
+    pub fn mocap_layout(&self, opts: &LoadOptions) -> Result<Mocap, IoError> {
+        self.mocap_reading(opts, Samples::Skip)
+    }
+
+    fn mocap_reading(&self, opts: &LoadOptions, samples: Samples) -> Result<Mocap, IoError> {
         let err = |p: String| IoError::format(&self.path, p);
         let found = self.mocap_array().ok_or_else(|| {
             err("no motion-capture data: EEG.etc.audiomaze.phaseSpaceData is missing".into())
@@ -354,38 +482,7 @@ impl SetFile {
                 )));
             }
         };
-        let values = real.to_f32();
         let (t_n, m_n) = (layout.frames, layout.markers);
-        let mut raw = Vec::with_capacity(t_n * m_n);
-        for t in 0..t_n {
-            for m in 0..m_n {
-                let p = [0, 1, 2].map(|k| values[layout.index(t, m, k)]);
-                let conf_bad = layout.per_marker == 4 && values[layout.index(t, m, 3)] <= 0.0;
-                if conf_bad || p == [0.0; 3] || p.iter().any(|v| !v.is_finite()) {
-                    raw.push([f32::NAN; 3]);
-                } else {
-                    raw.push(p);
-                }
-            }
-        }
-        let mut warnings = Vec::new();
-        let units = match opts.units {
-            Some(u) => u,
-            None => {
-                let u = LengthUnit::guess_from_extent(median_frame_extent(&raw, m_n))
-                    .unwrap_or(LengthUnit::Metres);
-                warnings.push(format!(
-                    "units guessed as {u} from the body's size (override with --units)"
-                ));
-                u
-            }
-        };
-        let to_mm = units.mm_per_unit() as f32;
-        for p in raw.iter_mut() {
-            for v in p.iter_mut() {
-                *v *= to_mm;
-            }
-        }
         let rate_hz = match opts.rate_hz.or(srate_field) {
             Some(r) => r,
             None => {
@@ -409,6 +506,62 @@ impl SetFile {
         let labels = labels
             .filter(|l| l.len() == m_n)
             .unwrap_or_else(|| (1..=m_n).map(|i| i.to_string()).collect());
+        if let (Samples::Skip, Some(units)) = (samples, opts.units) {
+            let mut source = SourceInfo::new("set", units);
+            source.units_guessed = false;
+            let recording = Recording::new_missing(rate_hz, labels, 0, source)
+                .map_err(|e| err(e.to_string()))?;
+            return Ok(Mocap {
+                recording,
+                layout,
+                original: numeric.clone(),
+                data_field,
+            });
+        }
+        // Read where they lie in the file's buffer when stored as single (an hour is 0.9 GB
+        // there; a copy of it as numbers made the load's peak); other classes are converted.
+        let converted;
+        let value: Box<dyn Fn(usize) -> f32> = if real.mi == MiType::Single {
+            let bytes = &real.le_bytes[..];
+            Box::new(move |i: usize| {
+                let c = &bytes[4 * i..4 * i + 4];
+                f32::from_le_bytes([c[0], c[1], c[2], c[3]])
+            })
+        } else {
+            converted = real.to_f32();
+            Box::new(|i: usize| converted[i])
+        };
+        let mut raw = Vec::with_capacity(t_n * m_n);
+        for t in 0..t_n {
+            for m in 0..m_n {
+                let p = [0, 1, 2].map(|k| value(layout.index(t, m, k)));
+                let conf_bad = layout.per_marker == 4 && value(layout.index(t, m, 3)) <= 0.0;
+                if conf_bad || p == [0.0; 3] || p.iter().any(|v| !v.is_finite()) {
+                    raw.push([f32::NAN; 3]);
+                } else {
+                    raw.push(p);
+                }
+            }
+        }
+        drop(value);
+        let mut warnings = Vec::new();
+        let units = match opts.units {
+            Some(u) => u,
+            None => {
+                let u = LengthUnit::guess_from_extent(median_frame_extent(&raw, m_n))
+                    .unwrap_or(LengthUnit::Metres);
+                warnings.push(format!(
+                    "units guessed as {u} from the body's size (override with --units)"
+                ));
+                u
+            }
+        };
+        let to_mm = units.mm_per_unit() as f32;
+        for p in raw.iter_mut() {
+            for v in p.iter_mut() {
+                *v *= to_mm;
+            }
+        }
         let mut source = SourceInfo::new("set", units);
         source.units_guessed = opts.units.is_none();
         source.warnings = warnings;
@@ -432,69 +585,79 @@ impl SetFile {
         corrected: &Recording,
         info: &CorrectionInfo,
     ) -> Result<(), IoError> {
+        let encoded = EncodedCorrection::new(
+            &self.path,
+            mocap.shape(),
+            mocap.recording.source.units,
+            corrected,
+            info,
+        )?;
+        self.store_encoded(mocap, encoded)
+    }
+
+    /// Stores a correction encoded before the file was read again (see
+    /// [`EncodedCorrection`]): the channels it did not write (the Conf of measured samples,
+    /// a trigger) are taken from this file's phaseSpaceData, which must have the shape it
+    /// was encoded for.
+    pub fn store_encoded(
+        &mut self,
+        mocap: &Mocap,
+        encoded: EncodedCorrection,
+    ) -> Result<(), IoError> {
         let path = self.path.clone();
         let err = |p: String| IoError::format(&path, p);
-        let layout = mocap.layout;
-        if corrected.frames() != layout.frames || corrected.markers() != layout.markers {
+        if mocap.shape() != encoded.shape {
             return Err(err(format!(
-                "the corrected recording has {} frames of {} markers, phaseSpaceData {} of {}",
-                corrected.frames(),
-                corrected.markers(),
-                layout.frames,
-                layout.markers
+                "phaseSpaceData is {:?} now, the correction was encoded for {:?}",
+                mocap.shape(),
+                encoded.shape
             )));
         }
         let Kind::Numeric { real, .. } = &mocap.original.kind else {
             return Err(err("phaseSpaceData is not numeric".into()));
         };
-        fn fill<T: Copy>(
-            values: &mut [T],
-            layout: &MocapLayout,
-            corrected: &Recording,
-            per_unit: f64,
-            from_f64: impl Fn(f64) -> T,
-        ) {
-            for t in 0..layout.frames {
-                let pos = corrected.frame_mm(t);
-                let prov = corrected.frame_provenance(t);
-                for m in 0..layout.markers {
-                    let pr = prov[m];
-                    for k in 0..3 {
-                        values[layout.index(t, m, k)] = from_f64(if pr.has_value() {
-                            pos[m][k] as f64 * per_unit
-                        } else {
-                            f64::NAN
-                        });
-                    }
-                    if layout.per_marker == 4 {
-                        // Conf: measured samples keep theirs; filled ones say 1, missing ones -1.
-                        match pr.kind() {
-                            ProvenanceKind::Measured => {}
-                            _ if pr.has_value() => values[layout.index(t, m, 3)] = from_f64(1.0),
-                            _ => values[layout.index(t, m, 3)] = from_f64(-1.0),
-                        }
-                    }
-                }
+        let EncodedCorrection {
+            shape,
+            mut bytes,
+            written,
+            info: info_array,
+        } = encoded;
+        let width = bytes.len() / shape.numel.max(1);
+        // The original's elements in the output's type: as stored when the file holds
+        // doubles as doubles and singles as singles; widened otherwise (MATLAB may store
+        // integer-valued doubles as smaller integers).
+        let converted;
+        let double = shape.class == Some(Class::Double);
+        let original: &[u8] = match (double, real.mi) {
+            (true, MiType::Double) | (false, MiType::Single) => &real.le_bytes,
+            (true, _) => {
+                converted = Data::from_f64(&real.to_f64()).le_bytes;
+                &converted
+            }
+            _ => {
+                converted = Data::from_f32(&real.to_f32()).le_bytes;
+                &converted
+            }
+        };
+        if original.len() != bytes.len() {
+            return Err(err(format!(
+                "phaseSpaceData holds {} bytes, the correction {}",
+                original.len(),
+                bytes.len()
+            )));
+        }
+        for (i, chunk) in bytes.chunks_exact_mut(width).enumerate() {
+            if written[i / 64] & (1 << (i % 64)) == 0 {
+                chunk.copy_from_slice(&original[i * width..(i + 1) * width]);
             }
         }
-        let per_unit = 1.0 / mocap.recording.source.units.mm_per_unit();
-        let data = match mocap.original.class() {
-            Some(Class::Double) => {
-                let mut v = real.to_f64();
-                fill(&mut v, &layout, corrected, per_unit, |x| x);
-                Data::from_f64(&v)
-            }
-            Some(Class::Single) => {
-                let mut v = real.to_f32();
-                fill(&mut v, &layout, corrected, per_unit, |x| x as f32);
-                Data::from_f32(&v)
-            }
-            other => {
-                return Err(err(format!(
-                    "phaseSpaceData is {}; only single and double arrays can be stored",
-                    other.map_or("unknown", |c| c.name())
-                )));
-            }
+        let data = Data {
+            mi: if double {
+                MiType::Double
+            } else {
+                MiType::Single
+            },
+            le_bytes: bytes.into(),
         };
         let mut out = mocap.original.clone();
         out.name.clear();
@@ -513,7 +676,6 @@ impl SetFile {
             }
             _ => out,
         };
-        let info_array = info.to_array(corrected);
         self.set_audiomaze(CORRECTED_NAME, stored)?;
         self.set_audiomaze(INFO_NAME, info_array)
     }

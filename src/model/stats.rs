@@ -162,10 +162,17 @@ pub fn median(values: &mut [f64]) -> Option<f64> {
 /// deviation (the standard deviation, for normal data, that outliers do not move). None
 /// when empty.
 pub fn robust_spread(values: &[f64]) -> Option<(f64, f64)> {
-    let mut v = values.to_vec();
+    robust_spread_of(values.to_vec())
+}
+
+/// [`robust_spread`] of values the caller no longer needs, in their own buffer (no copies
+/// of a long series).
+pub fn robust_spread_of(mut v: Vec<f64>) -> Option<(f64, f64)> {
     let med = median(&mut v)?;
-    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
-    Some((med, 1.4826 * median(&mut dev)?))
+    for x in v.iter_mut() {
+        *x = (*x - med).abs();
+    }
+    Some((med, 1.4826 * median(&mut v)?))
 }
 
 /// A distance learned from the data: its robust centre and spread (see [`robust_spread`])

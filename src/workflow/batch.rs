@@ -350,8 +350,14 @@ fn run_in_pool(
                     return Err("interrupted before it was stored (the next run does it)".into());
                 }
                 let rec = corrected[i].as_ref().ok_or("not corrected")?;
-                let (written, _) = store_block(block, rec, &outputs[i], &info, opts.backup)
-                    .map_err(|e| e.to_string())?;
+                let (written, _) = store_block(
+                    block,
+                    std::borrow::Cow::Borrowed(rec),
+                    &outputs[i],
+                    &info,
+                    opts.backup,
+                )
+                .map_err(|e| e.to_string())?;
                 let result = BlockResult::done(
                     subject.clone(),
                     path.to_owned(),
@@ -815,8 +821,13 @@ pub fn run_phase(
                         let mut rec = block.recording.clone();
                         apply_block(&mut rec, at, &model, &opts.plan, &grouped_input, opts)?;
                         let target = opts.output.target(path, &subject, true);
-                        let (written, _) =
-                            store_block(&mut block, &rec, &target, &info, opts.backup)?;
+                        let (written, _) = store_block(
+                            &mut block,
+                            std::borrow::Cow::Borrowed(&rec),
+                            &target,
+                            &info,
+                            opts.backup,
+                        )?;
                         events(BatchEvent::Stored(written.clone()));
                         Ok(BlockResult::done(
                             subject.clone(),

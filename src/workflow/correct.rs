@@ -79,6 +79,8 @@ pub fn correct(
         .collect();
     let run_report = run_estimated_from(&input, &mut recordings, &model, &opts.plan, control)?;
     drop(input);
+    // What the stages freed goes back before the store needs room.
+    crate::sys::release_free_memory();
     let networks = match &opts.save_networks {
         Some(dir) => save_artefacts(&run_report, study, dir)?,
         None => Vec::new(),
@@ -94,20 +96,28 @@ pub fn correct(
             crate::engine::stage::check(control)?;
             let started = Instant::now();
             let target = opts.output.target(&block.path, name, study.by_folder);
-            let corrected = &recordings[s][b];
             let mut result = BlockResult::done(
                 name.clone(),
                 block.path.clone(),
                 target.clone(),
                 &model,
-                (&block.recording, corrected),
+                (&block.recording, &recordings[s][b]),
                 0.0,
             );
-            // The block's recording as read is not needed any more (storing takes the
-            // corrected one and the file's own read again): its samples go before the store
-            // needs room.
+            // Neither the block's recording as read nor the corrected one is needed after
+            // this (storing reads the file's own again and encodes the corrected one): the
+            // first goes before the store needs room, the second is given to it to let go
+            // once encoded.
             block.recording = block.recording.without_frames();
-            let (written, note) = store_block(block, corrected, &target, &info, opts.backup)?;
+            let shell = recordings[s][b].without_frames();
+            let corrected = std::mem::replace(&mut recordings[s][b], shell);
+            let (written, note) = store_block(
+                block,
+                std::borrow::Cow::Owned(corrected),
+                &target,
+                &info,
+                opts.backup,
+            )?;
             notes.extend(note);
             result.output = Some(written);
             result.seconds = started.elapsed().as_secs_f64();

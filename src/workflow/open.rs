@@ -4,7 +4,7 @@
 //! model order, and what storing a correction back into the file needs kept beside it.
 
 use super::WorkflowError;
-use crate::io::eeglab::{Mocap, SetFile};
+use crate::io::eeglab::{Mocap, MocapShape, SetFile};
 use crate::io::{self, Format, LoadOptions};
 use crate::model::{MarkerIndex, MarkerModel, Recording};
 use std::path::{Path, PathBuf};
@@ -53,6 +53,9 @@ pub(super) struct SetRead {
     pub(super) hash: [u8; 32],
     /// How its phaseSpaceData was read (the same reading gives the same columns).
     pub(super) opts: LoadOptions,
+    /// Its phaseSpaceData's layout, class and size, for encoding a correction before the
+    /// file is read again.
+    pub(super) shape: MocapShape,
 }
 
 /// Whether a block's markers are all of the file's, in file order.
@@ -61,18 +64,29 @@ fn is_identity(columns: &[MarkerIndex], file_markers: usize) -> bool {
 }
 
 /// Reads the .set `path` again for storing into it: it must be the file opened (`hash`).
-/// Returns the file, its motion capture read as when it was opened, and the hash.
+/// Returns the file, its motion capture read as when it was opened, and the hash. With
+/// `units` (the ones the opened recording has), the samples are not read: the recording
+/// returned has no frames (what a correction of every marker in file order needs).
 pub(super) fn reread_set(
     path: &Path,
     read: &SetRead,
+    units: Option<crate::model::LengthUnit>,
 ) -> Result<(SetFile, Mocap, [u8; 32]), WorkflowError> {
-    let (set, mocap, hash) = read_set(path, &read.opts)?;
+    let (set, hash) = SetFile::read_hashed(path)?;
     if hash != read.hash {
         return Err(WorkflowError::Input(format!(
             "{}: the file changed on disk since it was opened; nothing was stored (open it again to correct what it holds now)",
             path.display()
         )));
     }
+    let mut mocap = match units {
+        Some(units) => set.mocap_layout(&LoadOptions {
+            units: Some(units),
+            ..read.opts.clone()
+        })?,
+        None => set.mocap(&read.opts)?,
+    };
+    mocap.recording.source.path = Some(path.to_owned());
     Ok((set, mocap, hash))
 }
 
@@ -134,11 +148,13 @@ pub fn open(
     let (read, set_read) = if is_set {
         let (_, mocap, hash) = read_set(path, &opts)?;
         io::require_frames(&mocap.recording, path)?;
+        let shape = mocap.shape();
         (
             mocap.recording,
             Some(SetRead {
                 hash,
                 opts: opts.clone(),
+                shape,
             }),
         )
     } else {

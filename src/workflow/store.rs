@@ -8,7 +8,7 @@ use super::open::{Block, FileData, FileRecording, reread_set};
 use super::study::StudyPaths;
 use crate::engine::run::{RunReport, Scoped};
 use crate::engine::stage::{Artefact, Stage};
-use crate::io::eeglab::CorrectionInfo;
+use crate::io::eeglab::{CorrectionInfo, EncodedCorrection};
 use crate::io::{self, IoError, SaveOptions};
 use crate::model::{MarkerModel, Recording};
 use std::path::{Path, PathBuf};
@@ -49,9 +49,12 @@ pub fn correction_info(model: &MarkerModel, stages: &[&Stage]) -> CorrectionInfo
 /// Stores a block's corrected recording (model order) at `target` (the block's own file for
 /// a correction in place). Returns the path written and a note when it differs from the one
 /// asked for (a v7.3 .set written as MAT v7 beside it).
+///
+/// `corrected` may be given owned: its samples are then let go as soon as they are encoded,
+/// before the file is written (an hour's are 0.9 GB).
 pub fn store_block(
     block: &mut Block,
-    corrected: &Recording,
+    corrected: std::borrow::Cow<'_, Recording>,
     target: &Path,
     info: &CorrectionInfo,
     backup: bool,
@@ -61,11 +64,13 @@ pub fn store_block(
     }
     // The file's recording with the corrected markers in their columns (the file's own
     // taken, not copied, where it was read for this).
-    let full_of = |file: std::borrow::Cow<'_, Recording>| -> Result<Recording, WorkflowError> {
+    let full_of = |file: std::borrow::Cow<'_, Recording>,
+                   corrected: std::borrow::Cow<'_, Recording>|
+     -> Result<Recording, WorkflowError> {
         match block.file_recording {
             FileRecording::Kept => {
                 let mut full = file.into_owned();
-                full.put_markers(corrected, &block.columns)
+                full.put_markers(&corrected, &block.columns)
                     .map_err(|e| IoError::format(&block.path, e.to_string()))?;
                 Ok(full)
             }
@@ -74,7 +79,7 @@ pub fn store_block(
             FileRecording::Bound => {
                 let (labels, source) = (file.labels().to_vec(), file.source.clone());
                 drop(file);
-                let mut full = corrected.clone();
+                let mut full = corrected.into_owned();
                 full.set_labels(labels);
                 full.source = source;
                 Ok(full)
@@ -83,21 +88,29 @@ pub fn store_block(
     };
     match &block.file {
         FileData::Set(read) => {
-            let (mut set, mut mocap, _) = reread_set(&block.path, read)?;
-            let shell = mocap.recording.without_frames();
-            let file = std::mem::replace(&mut mocap.recording, shell);
-            match block.file_recording {
+            let set = match block.file_recording {
                 // What is stored of a recording is its samples, provenance and expected
-                // errors (the labels are the file's): the corrected one as it is, no copy.
+                // errors (the labels are the file's): the corrected one as it is, no copy,
+                // encoded and let go before the file is read again, which then needs its
+                // layout only (the units are the opened recording's).
                 FileRecording::Bound => {
-                    drop(file);
-                    set.store_corrected(&mocap, corrected, info)?;
+                    let units = block.recording.source.units;
+                    let encoded =
+                        EncodedCorrection::new(&block.path, read.shape, units, &corrected, info)?;
+                    drop(corrected);
+                    let (mut set, mocap, _) = reread_set(&block.path, read, Some(units))?;
+                    set.store_encoded(&mocap, encoded)?;
+                    set
                 }
                 FileRecording::Kept => {
-                    let full = full_of(std::borrow::Cow::Owned(file))?;
+                    let (mut set, mut mocap, _) = reread_set(&block.path, read, None)?;
+                    let shell = mocap.recording.without_frames();
+                    let file = std::mem::replace(&mut mocap.recording, shell);
+                    let full = full_of(std::borrow::Cow::Owned(file), corrected)?;
                     set.store_corrected(&mocap, &full, info)?;
+                    set
                 }
-            }
+            };
             let written = set.write(target, backup)?;
             drop(set);
             if written == block.path {
@@ -117,7 +130,7 @@ pub fn store_block(
             Ok((written, note))
         }
         FileData::Other(file) => {
-            let full = full_of(std::borrow::Cow::Borrowed(file))?;
+            let full = full_of(std::borrow::Cow::Borrowed(file), corrected)?;
             io::save(
                 &full,
                 target,
@@ -227,7 +240,14 @@ mod tests {
         let mut bytes = std::fs::read(&path).unwrap();
         bytes[10] ^= 0x01;
         std::fs::write(&path, &bytes).unwrap();
-        let err = store_block(&mut block, &corrected, &path, &info, true).unwrap_err();
+        let err = store_block(
+            &mut block,
+            std::borrow::Cow::Borrowed(&corrected),
+            &path,
+            &info,
+            true,
+        )
+        .unwrap_err();
         let msg = err.to_string();
         assert!(
             msg.contains("walk.set") && msg.contains("changed on disk since it was opened"),
@@ -251,11 +271,25 @@ mod tests {
         let mut block = super::super::open::open(&path, &Default::default(), None).unwrap();
         let corrected = corrected_of(&block);
         let info = correction_info(block.model().unwrap(), &[]);
-        store_block(&mut block, &corrected, &path, &info, true).unwrap();
+        store_block(
+            &mut block,
+            std::borrow::Cow::Borrowed(&corrected),
+            &path,
+            &info,
+            true,
+        )
+        .unwrap();
         let first = std::fs::read(&path).unwrap();
         assert_ne!(first, original);
         // The app stores a second correction of the same open file.
-        store_block(&mut block, &corrected, &path, &info, true).unwrap();
+        store_block(
+            &mut block,
+            std::borrow::Cow::Borrowed(&corrected),
+            &path,
+            &info,
+            true,
+        )
+        .unwrap();
         assert_eq!(
             std::fs::read(dir.path().join("walk.set.bak")).unwrap(),
             original
@@ -267,5 +301,39 @@ mod tests {
         // And what is stored reads back as the correction.
         let set = crate::io::eeglab::SetFile::read(&path).unwrap();
         assert!(set.audiomaze("phaseSpaceCorrected").is_some());
+    }
+
+    #[test]
+    fn a_correction_encoded_before_the_file_is_read_again_stores_as_the_direct_way() {
+        // The store encodes a correction of every marker in file order before reading the
+        // file again (so the corrected recording can go first); the file must come out as
+        // storing into the file read afresh makes it, Conf and trigger channels included.
+        let dir = tempfile::tempdir().unwrap();
+        let path = demo_set(dir.path());
+        let mut block = super::super::open::open(&path, &Default::default(), None).unwrap();
+        assert_eq!(block.file_recording, FileRecording::Bound);
+        let corrected = corrected_of(&block);
+        let info = correction_info(block.model().unwrap(), &[]);
+        let via_block = dir.path().join("out").join("walk.set");
+        store_block(
+            &mut block,
+            std::borrow::Cow::Owned(corrected.clone()),
+            &via_block,
+            &info,
+            false,
+        )
+        .unwrap();
+        let FileData::Set(read) = &block.file else {
+            panic!("a .set block")
+        };
+        let mut set = crate::io::eeglab::SetFile::read(&path).unwrap();
+        let mocap = set.mocap(&read.opts).unwrap();
+        set.store_corrected(&mocap, &corrected, &info).unwrap();
+        let direct = dir.path().join("direct.set");
+        set.write(&direct, false).unwrap();
+        assert_eq!(
+            std::fs::read(&via_block).unwrap(),
+            std::fs::read(&direct).unwrap()
+        );
     }
 }

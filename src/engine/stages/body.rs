@@ -364,11 +364,13 @@ impl BodyTrial {
     }
 }
 
-/// Tries both estimators on stretches of body `b`'s seen frames (see [`BodyTrial`]).
+/// Tries both estimators on stretches of body `b`'s seen frames (see [`BodyTrial`]). Each
+/// trial hides its stretch of `poses[b]` and puts it back before the next (the poses come
+/// out as they went in: copying every body's poses per trial held 0.55 GB more at an hour).
 pub fn try_estimators(
     rec: &Recording,
     model: &MarkerModel,
-    poses: &[BodyPoses],
+    poses: &mut [BodyPoses],
     sums: &[(usize, PcaSums)],
     b: usize,
     gaps: &[(usize, usize)],
@@ -376,8 +378,13 @@ pub fn try_estimators(
 ) -> BodyTrial {
     let n = rec.frames();
     let ms = &model.rigid_bodies[b].markers;
-    let template = &poses[b].template;
-    let seen = |f: usize| poses[b].world_from_body[f].is_some();
+    let template = poses[b].template.clone();
+    let seen_frames: Vec<bool> = poses[b]
+        .world_from_body
+        .iter()
+        .map(Option::is_some)
+        .collect();
+    let seen = |f: usize| seen_frames[f];
     // Each trial copies a real gap: its length and, frame by frame, which markers were
     // missing there, the body's (two of three hand markers seen is not the whole hand
     // hidden) and the others' (a hand hidden with its wrist is harder than one hidden alone:
@@ -409,16 +416,17 @@ pub fn try_estimators(
         let z = a + len;
         // The PCA models without the stretch; the body's pose hidden there.
         let models = BodyModels::from_sums(rec, poses, sums, (a, z));
-        let mut hidden = poses.to_vec();
-        for f in a..z {
-            hidden[b].world_from_body[f] = None;
-        }
+        let kept: Vec<_> = poses[b].world_from_body[a..z]
+            .iter_mut()
+            .map(Option::take)
+            .collect();
+        let hidden = &*poses;
         for (k, est) in [BodyEstimator::Pca, BodyEstimator::RelativePose]
             .into_iter()
             .enumerate()
         {
             let hide = |f: usize| missing_at(from + (f - a));
-            let got = gap_poses(rec, model, &hidden, &models, b, (a, z), est, &hide);
+            let got = gap_poses(rec, model, hidden, &models, b, (a, z), est, &hide);
             for (f, p) in (a..z).zip(got) {
                 let Some((pose, _)) = p else { continue };
                 let here = hide(f);
@@ -433,6 +441,7 @@ pub fn try_estimators(
                 }
             }
         }
+        poses[b].world_from_body[a..z].copy_from_slice(&kept);
         done += 1;
     }
     let [p, r] = &mut errs;
@@ -532,7 +541,9 @@ impl BlockStage for BodyStage {
         }
         check(cx.control)?;
         cx.control.progress(0.0, "models of the body plan");
-        let poses = cx.poses.get(rec, model).to_vec();
+        // The stage fills the poses as it fills the bodies, and the cache is forgotten after
+        // it (the body stage does not keep the rigid bodies as they were): taken, not copied.
+        let mut poses = cx.poses.take(rec, model);
         let sums = body_sums(rec, model, &poses);
         let models = BodyModels::from_sums(rec, &poses, &sums, (0, 0));
         report.components = models
@@ -542,7 +553,6 @@ impl BlockStage for BodyStage {
             .collect();
         let n = model.rigid_bodies.len();
         // The least hidden body first: once filled, it can be the reference of the others.
-        let mut poses = poses;
         let mut by_missing: Vec<usize> = (0..n).collect();
         by_missing.sort_by_key(|&b| missing[b]);
         let mut reports: Vec<Option<BodyFillReport>> = vec![None; n];
@@ -559,7 +569,7 @@ impl BlockStage for BodyStage {
             };
             if missing[b] > 0 {
                 let gaps = body_gaps(&poses, b);
-                let trial = try_estimators(rec, model, &poses, &sums, b, &gaps, bp.trials);
+                let trial = try_estimators(rec, model, &mut poses, &sums, b, &gaps, bp.trials);
                 let estimator = trial.choice();
                 let tried_mm = trial.error_mm(estimator);
                 // A body that neither estimator recovers well on its own seen stretches is
@@ -652,10 +662,15 @@ mod tests {
                     }
                 }
             }
-            let poses = crate::engine::bodies::all_body_poses(&rec, &model);
+            let mut poses = crate::engine::bodies::all_body_poses(&rec, &model);
+            let before: Vec<_> = poses.iter().map(|p| p.world_from_body.clone()).collect();
             let sums = body_sums(&rec, &model, &poses);
             let gaps = body_gaps(&poses, hand);
-            try_estimators(&rec, &model, &poses, &sums, hand, &gaps, 5)
+            let trial = try_estimators(&rec, &model, &mut poses, &sums, hand, &gaps, 5);
+            // Each trial hid a stretch of the hand's poses and put it back.
+            let after: Vec<_> = poses.iter().map(|p| p.world_from_body.clone()).collect();
+            assert!(before == after, "the poses come out as they went in");
+            trial
         };
         let (alone, with_arm) = (trial(false), trial(true));
         let (Some(a), Some(w)) = (alone.pca_mm, with_arm.pca_mm) else {

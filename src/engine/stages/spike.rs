@@ -31,7 +31,7 @@ use crate::engine::stage::{
     BlockAt, BlockContext, BlockStage, Report, Run, Section, Stage, StageError, Table, check, same,
 };
 use crate::model::marker_model::SpikeParams;
-use crate::model::stats::{median, robust_spread};
+use crate::model::stats::{median, robust_spread, robust_spread_of};
 use crate::model::{FillMethod, MarkerIndex, MarkerModel, Provenance, Recording};
 use nalgebra::Vector3;
 use rayon::prelude::*;
@@ -180,23 +180,25 @@ pub fn find_jumps(
                 .norm(),
         )
     };
-    let d2: Vec<Vec<(MarkerIndex, Vector3<f64>)>> = (0..n)
+    // Computed where needed rather than kept: kept per frame, they were the stage's peak
+    // (1.7 GB at an hour, for one marker).
+    let d2 = |f: usize| -> Vec<(MarkerIndex, Vector3<f64>)> {
+        if f == 0 || f + 1 >= n {
+            return Vec::new();
+        }
+        partners
+            .iter()
+            .filter_map(|&j| Some((j, rel(f + 1, j)? - 2.0 * rel(f, j)? + rel(f - 1, j)?)))
+            .collect()
+    };
+    let sizes: Vec<f64> = (0..n)
         .into_par_iter()
-        .map(|f| {
-            if f == 0 || f + 1 >= n {
-                return Vec::new();
-            }
-            partners
-                .iter()
-                .filter_map(|&j| Some((j, rel(f + 1, j)? - 2.0 * rel(f, j)? + rel(f - 1, j)?)))
-                .collect()
-        })
+        .flat_map_iter(|f| d2(f).into_iter().map(|(_, v)| v.norm()))
         .collect();
-    let sizes: Vec<f64> = d2.iter().flatten().map(|(_, v)| v.norm()).collect();
     if sizes.len() < 50 {
         return (Vec::new(), None);
     }
-    let (med, spread) = robust_spread(&sizes).unwrap_or((0.0, 0.0));
+    let (med, spread) = robust_spread_of(sizes).unwrap_or((0.0, 0.0));
     let thr = (med + p.k * spread).max(p.floor_mm);
     // Where no partner is seen, the marker's own world second difference against its own
     // robust statistics (a 320 mm return of a wrist marker while the hand's other markers
@@ -212,7 +214,7 @@ pub fn find_jumps(
             .filter_map(|f| Some(world(f)?.norm()))
             .collect();
         (sizes.len() >= 50)
-            .then(|| robust_spread(&sizes))
+            .then(|| robust_spread_of(sizes))
             .flatten()
             .map(|(med, spread)| (med + p.k * spread).max(p.floor_mm))
     };
@@ -222,10 +224,10 @@ pub fn find_jumps(
     // seen, that decides which of the two jumped; with two, a partner jumping at the same
     // frame does not bend the step: CMU's heel returned from a 95 mm jump as its toe jumped
     // 78 mm, and the median of both partners gave a return 39 mm off the step out).
-    let step: Vec<Option<Vector3<f64>>> = d2
-        .iter()
-        .enumerate()
-        .map(|(f, ds)| {
+    let step: Vec<Option<Vector3<f64>>> = (0..n)
+        .into_par_iter()
+        .map(|f| {
+            let ds = d2(f);
             if ds.is_empty() {
                 let v = world(f)?;
                 return (v.norm() > world_thr?).then_some(v);

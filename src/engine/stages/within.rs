@@ -45,9 +45,9 @@ struct Within;
 
 impl BlockStage for Within {
     fn run(&self, rec: &mut Recording, cx: &BlockContext) -> Result<Box<dyn Report>, StageError> {
-        let (out, report) = correct_within_with(rec, cx.model, cx.control)?;
-        *rec = out;
-        Ok(Box::new(report))
+        Ok(Box::new(correct_within_in_place(
+            rec, cx.model, cx.control,
+        )?))
     }
 }
 
@@ -820,16 +820,31 @@ pub fn correct_within_with(
     model: &MarkerModel,
     control: &dyn Control,
 ) -> Result<(Recording, WithinReport), StageError> {
-    let p = &model.params.rigid;
     let mut out = rec.clone();
+    let report = correct_within_in_place(&mut out, model, control)?;
+    Ok((out, report))
+}
+
+/// [`correct_within_with`] on `rec` itself, without a copy (an hour's is 0.7 GB). The same
+/// result: a body reads and writes only its own markers, and no marker is in two bodies
+/// (the model says so), so what one body changed is never seen by another. Stopped by
+/// `control`, `rec` keeps the bodies done so far.
+pub fn correct_within_in_place(
+    rec: &mut Recording,
+    model: &MarkerModel,
+    control: &dyn Control,
+) -> Result<WithinReport, StageError> {
+    let p = &model.params.rigid;
     let mut report = WithinReport::default();
     for (bi, body) in model.rigid_bodies.iter().enumerate() {
         check(control)?;
         control.progress(bi as f64 / model.rigid_bodies.len() as f64, &body.name);
         let ms = &body.markers;
         let template = body_template(rec, ms, p, &|_| false);
+        let complete_before = complete_share(rec, ms);
         let mut c = correct_body(rec, ms, &template, p, 0..rec.frames());
-        apply_edits(&mut out, ms, &c.edits);
+        apply_edits(rec, ms, &c.edits);
+        let out = &*rec;
         let count = |pick: &dyn Fn(Provenance) -> bool| {
             let mut per = vec![0usize; ms.len()];
             for e in c.edits.iter().filter(|e| pick(e.provenance)) {
@@ -843,8 +858,8 @@ pub fn correct_within_with(
             markers: ms.iter().map(|m| m.one_based()).collect(),
             template_spread_mm: template.spread_mm.clone(),
             template_frames: template.frames_used,
-            complete_before: complete_share(rec, ms),
-            complete_after: complete_share(&out, ms),
+            complete_before,
+            complete_after: complete_share(out, ms),
             filled: c
                 .edits
                 .iter()
@@ -873,7 +888,7 @@ pub fn correct_within_with(
             gap_frames_left: c.gap_frames_left,
         });
     }
-    Ok((out, report))
+    Ok(report)
 }
 
 #[cfg(test)]

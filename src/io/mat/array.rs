@@ -184,14 +184,13 @@ pub struct Data {
 macro_rules! from_vec {
     ($name:ident, $t:ty, $mi:expr) => {
         pub fn $name(values: &[$t]) -> Data {
+            let mut bytes = Vec::with_capacity(std::mem::size_of_val(values));
+            for v in values {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
             Data {
                 mi: $mi,
-                le_bytes: Bytes::from(
-                    values
-                        .iter()
-                        .flat_map(|v| v.to_le_bytes())
-                        .collect::<Vec<u8>>(),
-                ),
+                le_bytes: Bytes::from(bytes),
             }
         }
     };
