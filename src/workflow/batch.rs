@@ -818,25 +818,31 @@ pub fn run_phase(
                             Ok((gs.summary_from_json(own)?, gs.reduced_from_json(red)?))
                         };
                         let mut block = open(path, &opts.load, Some(&model))?;
-                        let mut rec = block.recording.clone();
+                        // The recording as read is corrected itself (no copy: the result
+                        // takes what it needs of it first), and given to the store to let
+                        // go once encoded.
+                        let mut result = BlockResult::before(
+                            subject.clone(),
+                            path.to_owned(),
+                            &model,
+                            &block.recording,
+                        );
+                        let shell = block.recording.without_frames();
+                        let mut rec = std::mem::replace(&mut block.recording, shell);
                         apply_block(&mut rec, at, &model, &opts.plan, &grouped_input, opts)?;
                         let target = opts.output.target(path, &subject, true);
+                        result.after(&model, &rec, target.clone(), 0.0);
                         let (written, _) = store_block(
                             &mut block,
-                            std::borrow::Cow::Borrowed(&rec),
+                            std::borrow::Cow::Owned(rec),
                             &target,
                             &info,
                             opts.backup,
                         )?;
                         events(BatchEvent::Stored(written.clone()));
-                        Ok(BlockResult::done(
-                            subject.clone(),
-                            path.to_owned(),
-                            written,
-                            &model,
-                            (&block.recording, &rec),
-                            started.elapsed().as_secs_f64(),
-                        ))
+                        result.output = Some(written);
+                        result.seconds = started.elapsed().as_secs_f64();
+                        Ok(result)
                     })();
                     let result = r.unwrap_or_else(|e| {
                         events(BatchEvent::Failed(path.to_owned(), e.to_string()));

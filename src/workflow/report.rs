@@ -71,25 +71,52 @@ impl BlockResult {
         (before, after): (&Recording, &Recording),
         seconds: f64,
     ) -> BlockResult {
+        let mut result = BlockResult::before(subject, path, model, before);
+        result.after(model, after, output, seconds);
+        result
+    }
+
+    /// [`BlockResult::done`] in two steps, so that the block's recording as read can go
+    /// before it is corrected: this one reads it (the "after" shares are its own until
+    /// [`BlockResult::after`]).
+    pub fn before(
+        subject: String,
+        path: PathBuf,
+        model: &MarkerModel,
+        before: &Recording,
+    ) -> BlockResult {
         BlockResult {
             subject,
             path,
-            output: Some(output),
+            output: None,
             status: BlockStatus::Done,
             error: None,
             complete: model
                 .rigid_bodies
                 .iter()
-                .map(|b| BodyComplete {
-                    body: b.name.clone(),
-                    before: complete_share(before, &b.markers),
-                    after: complete_share(after, &b.markers),
+                .map(|b| {
+                    let share = complete_share(before, &b.markers);
+                    BodyComplete {
+                        body: b.name.clone(),
+                        before: share,
+                        after: share,
+                    }
                 })
                 .collect(),
-            frames: after.frames(),
-            seconds,
+            frames: before.frames(),
+            seconds: 0.0,
             warnings: before.source.warnings.clone(),
         }
+    }
+
+    /// The corrected recording's shares, where it was stored and how long it took.
+    pub fn after(&mut self, model: &MarkerModel, after: &Recording, output: PathBuf, seconds: f64) {
+        for (c, b) in self.complete.iter_mut().zip(&model.rigid_bodies) {
+            c.after = complete_share(after, &b.markers);
+        }
+        self.frames = after.frames();
+        self.output = Some(output);
+        self.seconds = seconds;
     }
 
     pub fn failed(subject: String, path: PathBuf, error: String, seconds: f64) -> BlockResult {

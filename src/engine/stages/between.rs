@@ -63,9 +63,7 @@ impl Grouped for Between {
         reduced: &Vec<BlockSummary>,
         model: &MarkerModel,
     ) -> Box<dyn Report> {
-        let (out, report) = correct_between_from(rec, at.block, reduced, model);
-        *rec = out;
-        Box::new(report)
+        Box::new(correct_between_from(rec, at.block, reduced, model))
     }
 }
 
@@ -97,9 +95,9 @@ impl Grouped for Across {
         reduced: &Vec<SubjectSummary>,
         model: &MarkerModel,
     ) -> Box<dyn Report> {
-        let (out, report) = correct_across_from(rec, at.subject, at.block, own, reduced, model);
-        *rec = out;
-        Box::new(report)
+        Box::new(correct_across_from(
+            rec, at.subject, at.block, own, reduced, model,
+        ))
     }
 }
 
@@ -467,15 +465,14 @@ pub fn summarize_subject(blocks: &[BlockSummary]) -> SubjectSummary {
 }
 
 /// The between stage for one block (`summaries[bi]` is its own, the others its subject's
-/// other blocks): the between stage's apply step.
+/// other blocks): the between stage's apply step, in place (an hour's copy is 0.7 GB).
 pub fn correct_between_from(
-    block: &Recording,
+    out: &mut Recording,
     bi: usize,
     summaries: &[BlockSummary],
     model: &MarkerModel,
-) -> (Recording, DeadMarkerReport) {
+) -> DeadMarkerReport {
     let p = &model.params.rigid;
-    let mut out = block.clone();
     let mut report = DeadMarkerReport {
         stage: FillMethod::RigidBetween.name().to_owned(),
         ..Default::default()
@@ -489,7 +486,7 @@ pub fn correct_between_from(
         }
         let ms = &body.markers;
         let own = &summaries[bi].bodies[j];
-        let before = complete_share(&out, ms);
+        let before = complete_share(out, ms);
         if own.dead.iter().any(|&d| d) {
             let donors: Vec<(usize, &Template)> = summaries
                 .iter()
@@ -498,7 +495,7 @@ pub fn correct_between_from(
                 .map(|(o, s)| (o, &s.bodies[j].template))
                 .collect();
             let fill = fill_dead(
-                &mut out,
+                out,
                 ms,
                 &own.template,
                 &own.dead,
@@ -523,24 +520,23 @@ pub fn correct_between_from(
             block: bi,
             body: body.name.clone(),
             complete_before: before,
-            complete_after: complete_share(&out, ms),
+            complete_after: complete_share(out, ms),
         });
     }
-    (out, report)
+    report
 }
 
 /// The across stage for block `bi` of subject `si` (`own` its summary, `subjects` every
-/// subject's): the across stage's apply step.
+/// subject's): the across stage's apply step, in place.
 pub fn correct_across_from(
-    block: &Recording,
+    out: &mut Recording,
     si: usize,
     bi: usize,
     own: &BlockSummary,
     subjects: &[SubjectSummary],
     model: &MarkerModel,
-) -> (Recording, DeadMarkerReport) {
+) -> DeadMarkerReport {
     let p = &model.params.rigid;
-    let mut out = block.clone();
     let mut report = DeadMarkerReport {
         stage: FillMethod::RigidAcross.name().to_owned(),
         ..Default::default()
@@ -557,9 +553,9 @@ pub fn correct_across_from(
             .filter(|(o, _)| *o != si)
             .map(|(o, s)| (o, &s.templates[j]))
             .collect();
-        let before = complete_share(&out, ms);
+        let before = complete_share(out, ms);
         let fill = fill_dead(
-            &mut out,
+            out,
             ms,
             &own.bodies[j].template,
             dead,
@@ -583,10 +579,10 @@ pub fn correct_across_from(
             block: si,
             body: format!("{} (block {})", body.name, bi),
             complete_before: before,
-            complete_after: complete_share(&out, ms),
+            complete_after: complete_share(out, ms),
         });
     }
-    (out, report)
+    report
 }
 
 /// Combines templates of one body (one person): each aligned rigidly onto the first that can
