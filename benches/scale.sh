@@ -9,7 +9,9 @@
 #
 # Usage: benches/scale.sh [SECONDS ...]   (default: 600; the issue's lengths are 600 3600 14400)
 # Env:   MOCAPFIX (default target/release/mocapfix), WORK (default a temporary folder),
-#        STAGES (default all), EXTRA (more options for correct, e.g. --no-expected-error).
+#        STAGES (default all), EXTRA (more options for correct, e.g. --no-expected-error),
+#        FORMAT (default set; c3d for 4 h, whose correction beside the raw data is more than
+#        the 4 GB a variable of a MAT v7 file can hold).
 # Needs GNU time (/usr/bin/time, Debian package `time`) and python3.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -24,7 +26,7 @@ lengths=("$@")
 [ ${#lengths[@]} -gt 0 ] || lengths=(600)
 echo "mocapfix $("$bin" --version | awk '{print $2}'), $(nproc) cores, stages $stages ${EXTRA:-}, in $work"
 for s in "${lengths[@]}"; do
-  set_file="$work/demo_$s.set"
+  set_file="$work/demo_$s.${FORMAT:-set}"
   "$bin" demo "$set_file" --seconds "$s" --seed 5 > /dev/null 2>&1 || { echo "demo $s s failed" >&2; exit 1; }
   cat "$set_file" > /dev/null
   t_cat=$( { /usr/bin/time -f %e cat "$set_file" > /dev/null; } 2>&1 )
@@ -48,7 +50,7 @@ r = json.load(open(report))
 t, peak = r["timing_s"], r.get("peak_rss_mb", {})
 load = t["load"]
 size_gb = os.path.getsize(path) / 1e9
-print(f"\n{int(s)} s at 480 Hz ({size_gb:.2f} GB .set): correct {wall_s:.1f} s wall, peak RSS {rss_gb:.2f} GB (GNU time)")
+print(f"\n{int(s)} s at 480 Hz ({size_gb:.2f} GB .{path.rsplit('.', 1)[-1]}): correct {wall_s:.1f} s wall, peak RSS {rss_gb:.2f} GB (GNU time)")
 print(f"  cat {t_cat:.2f} s, info {t_info:.2f} s ({t_info / max(t_cat, 0.01):.1f}x cat), load {load:.2f} s, stages {t['stages']:.1f} s, store {t['store']:.2f} s")
 print("  | stage | s | x load | peak GB |")
 print("  |---|---|---|---|")

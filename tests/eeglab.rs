@@ -492,3 +492,34 @@ fn v73_set_is_read_and_a_correction_goes_to_a_v7_file_beside_it() {
     }
     assert!(back.audiomaze("phaseSpaceCorrected").is_some());
 }
+
+/// A correction as large as phaseSpaceData beside it (4 h at 480 Hz: 3.6 GB each) would
+/// overflow the 4 GB a MAT v7 variable holds: refused up front, naming the file and the way
+/// out.
+#[test]
+fn a_correction_too_large_for_a_mat_variable_is_refused_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = demo(2.0);
+    for (layout, name, holder) in [
+        (SetLayout::FieldsAsVariables, "s.set", "etc"),
+        (SetLayout::EegVariable, "e.set", "EEG"),
+    ] {
+        let path = write_demo(dir.path(), name, layout, &d);
+        let set = SetFile::read(&path).unwrap();
+        let shape = set.mocap(&opts()).unwrap().shape();
+        set.check_correction_fits(&shape).unwrap();
+        // The same layout, 5 h long: its correction alone is over 4 GB (a real file of
+        // that length holds as much again in phaseSpaceData, so 2.4 h is the limit there).
+        let mut long = shape;
+        long.layout.frames = 480 * 5 * 3600;
+        long.numel = 129 * long.layout.frames;
+        let msg = set.check_correction_fits(&long).unwrap_err().to_string();
+        assert!(
+            msg.contains(name)
+                && msg.contains(holder)
+                && msg.contains("4 GB")
+                && msg.contains("convert"),
+            "{msg}"
+        );
+    }
+}

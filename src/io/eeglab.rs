@@ -397,6 +397,47 @@ impl SetFile {
         self.audiomaze(DATA_NAME)
     }
 
+    /// Whether a correction of the motion capture (`shape`) still fits into the variable
+    /// that will hold it (`etc`, or `EEG`): a level 5 MAT variable holds at most 4 GB, and
+    /// phaseSpaceCorrected is as large as phaseSpaceData (PhaseSpace's 129 single channels at
+    /// 480 Hz are 0.89 GB an hour each: about 2.3 h is the longest recording whose correction
+    /// fits beside it). The error, naming the file, says so before hours of correcting; the
+    /// estimate leaves out the correction's smaller fields, so a file within a few percent
+    /// of the limit may still be refused when stored.
+    pub fn check_correction_fits(&self, shape: &MocapShape) -> Result<(), IoError> {
+        let holder = match self.layout {
+            SetLayout::EegVariable => self.mat.get("EEG"),
+            SetLayout::FieldsAsVariables => self.mat.get("etc"),
+        };
+        let Some(holder) = holder else {
+            return Ok(());
+        };
+        let width = match shape.class {
+            Some(Class::Double) => 8,
+            _ => 4,
+        };
+        let replaced = self
+            .audiomaze(CORRECTED_NAME)
+            .map_or(0, super::mat::encoded_len);
+        // The corrected array and the provenance codes (one byte per sample).
+        let added = shape.numel * width + shape.layout.frames * shape.layout.markers;
+        let total = super::mat::encoded_len(holder) - replaced + added;
+        if total - 8 > u32::MAX as usize {
+            return Err(IoError::format(
+                &self.path,
+                format!(
+                    "a correction cannot be stored in this .set: {} with phaseSpaceCorrected beside phaseSpaceData would hold {:.1} GB, more than the 4 GB a variable of a MAT v7 file can hold (mocapfix does not write v7.3); convert it first (mocapfix convert FILE.set FILE.c3d) and correct that",
+                    match self.layout {
+                        SetLayout::EegVariable => "EEG",
+                        SetLayout::FieldsAsVariables => "etc",
+                    },
+                    total as f64 / 1e9
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// Decodes `etc.audiomaze.phaseSpaceData` into a recording in millimetres.
     pub fn mocap(&self, opts: &LoadOptions) -> Result<Mocap, IoError> {
         self.mocap_reading(opts, Samples::Read)

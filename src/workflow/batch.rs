@@ -187,7 +187,10 @@ fn run_in_pool(
     let loaded: Vec<Result<Block, String>> = list
         .par_iter()
         .map(|&(_, _, p)| {
-            let r = open(p, &opts.load, Some(&model)).map_err(|e| e.to_string());
+            // A block whose correction could not be stored fails now, not after its stages.
+            let r = open(p, &opts.load, Some(&model))
+                .and_then(|b| b.check_storable().map(|()| b))
+                .map_err(|e| e.to_string());
             match &r {
                 Ok(_) => events(BatchEvent::Loaded(p.to_owned())),
                 Err(e) => events(BatchEvent::Failed(p.to_owned(), e.clone())),
@@ -818,6 +821,7 @@ pub fn run_phase(
                             Ok((gs.summary_from_json(own)?, gs.reduced_from_json(red)?))
                         };
                         let mut block = open(path, &opts.load, Some(&model))?;
+                        block.check_storable()?;
                         // The recording as read is corrected itself (no copy: the result
                         // takes what it needs of it first), and given to the store to let
                         // go once encoded.

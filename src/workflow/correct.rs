@@ -63,6 +63,10 @@ pub fn correct(
         std::fs::create_dir_all(d).map_err(|e| IoError::os(d, e))?;
     }
     let (mut blocks, mut model) = open_study(study, &opts.load, opts.model.as_ref())?;
+    // A correction that could not be stored is refused before the stages run.
+    for block in blocks.iter().flatten() {
+        block.check_storable()?;
+    }
     opts.overrides
         .apply(&mut model)
         .map_err(|e| WorkflowError::Input(e.to_string()))?;

@@ -56,6 +56,22 @@ pub(super) struct SetRead {
     /// Its phaseSpaceData's layout, class and size, for encoding a correction before the
     /// file is read again.
     pub(super) shape: MocapShape,
+    /// Why a correction could not be stored into it, if it could not (too large for a MAT
+    /// v7 variable): a correction says so before it starts.
+    pub(super) cannot_store: Option<String>,
+}
+
+impl Block {
+    /// An error naming the file if a correction of this block could not be stored into it.
+    pub fn check_storable(&self) -> Result<(), WorkflowError> {
+        match &self.file {
+            FileData::Set(read) => match &read.cannot_store {
+                Some(why) => Err(WorkflowError::Input(why.clone())),
+                None => Ok(()),
+            },
+            FileData::Other(_) => Ok(()),
+        }
+    }
 }
 
 /// Whether a block's markers are all of the file's, in file order.
@@ -146,15 +162,21 @@ pub fn open(
     }
     // A .set's recording is read, bound, then let go with the file's bytes (see `SetRead`).
     let (read, set_read) = if is_set {
-        let (_, mocap, hash) = read_set(path, &opts)?;
+        let (set, mocap, hash) = read_set(path, &opts)?;
         io::require_frames(&mocap.recording, path)?;
         let shape = mocap.shape();
+        let cannot_store = set
+            .check_correction_fits(&shape)
+            .err()
+            .map(|e| e.to_string());
+        drop(set);
         (
             mocap.recording,
             Some(SetRead {
                 hash,
                 opts: opts.clone(),
                 shape,
+                cannot_store,
             }),
         )
     } else {

@@ -59,6 +59,11 @@ pub enum Version {
 }
 
 /// Guesses a file's version from its first bytes.
+/// Bytes `a` takes encoded as a level 5 miMATRIX element, uncompressed, tag included.
+pub(crate) fn encoded_len(a: &Array) -> usize {
+    v5::matrix_len(a)
+}
+
 pub fn detect_version(bytes: &[u8]) -> Option<Version> {
     if bytes.len() >= 128 {
         let endian = &bytes[126..128];

@@ -659,8 +659,8 @@ fn field_name_len(stored: u32, fields: &[String]) -> u32 {
     }
 }
 
-/// Bytes of a whole miMATRIX element for `a`, tag included.
-fn matrix_len(a: &Array) -> usize {
+/// Bytes of a whole miMATRIX element for `a`, tag included (uncompressed).
+pub(crate) fn matrix_len(a: &Array) -> usize {
     if is_zero_byte_empty(a) {
         return 8;
     }
