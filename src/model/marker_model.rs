@@ -505,6 +505,14 @@ impl Params {
                 bad(entry, format!("must be a percentile in (0, 100], got {v}"))
             }
         };
+        // `note` says what 0 means, where it means something.
+        let non_negative = |entry: &str, v: f64, note: &str| -> Result<(), ModelError> {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                bad(entry, format!("must be >= 0{note}, got {v}"))
+            }
+        };
         let r = &self.rigid;
         if r.template_min_markers < 3 || r.fit_min_markers < 3 {
             return bad(
@@ -514,19 +522,9 @@ impl Params {
             );
         }
         positive("rigid.outlier_residual_mm", r.outlier_residual_mm)?;
-        if !(r.min_spread_mm.is_finite() && r.min_spread_mm >= 0.0) {
-            return bad(
-                "rigid.min_spread_mm",
-                format!("must be >= 0, got {}", r.min_spread_mm),
-            );
-        }
+        non_negative("rigid.min_spread_mm", r.min_spread_mm, "")?;
         positive("rigid.max_gap_s", r.max_gap_s)?;
-        if !(r.lowpass_hz.is_finite() && r.lowpass_hz >= 0.0) {
-            return bad(
-                "rigid.lowpass_hz",
-                format!("must be >= 0 (0: no low-pass), got {}", r.lowpass_hz),
-            );
-        }
+        non_negative("rigid.lowpass_hz", r.lowpass_hz, " (0: no low-pass)")?;
         if !(0.0..=1.0).contains(&r.dead_fraction) {
             return bad(
                 "rigid.dead_fraction",
@@ -535,9 +533,7 @@ impl Params {
         }
         positive("distance.outlier_factor", self.distance.outlier_factor)?;
         positive("distance.robust_k", self.distance.robust_k)?;
-        if !(self.distance.floor_mm.is_finite() && self.distance.floor_mm >= 0.0) {
-            return bad("distance.floor_mm", "must be >= 0".into());
-        }
+        non_negative("distance.floor_mm", self.distance.floor_mm, "")?;
         positive("distance.stable_ratio", self.distance.stable_ratio)?;
         if !(0.0..0.5).contains(&self.distance.envelope_share) {
             return bad("distance.envelope_share", "must be in [0, 0.5)".into());
@@ -552,16 +548,18 @@ impl Params {
         if self.posture.max_neighbours == 0 {
             return bad("posture.max_neighbours", "must be at least 1".into());
         }
-        if !(self.posture.exclude_window_s.is_finite() && self.posture.exclude_window_s >= 0.0) {
-            return bad("posture.exclude_window_s", "must be >= 0".into());
-        }
-        if !(self.posture.smooth_hz.is_finite() && self.posture.smooth_hz >= 0.0) {
-            return bad("posture.smooth_hz", "must be >= 0 (0: no smoothing)".into());
-        }
+        non_negative(
+            "posture.exclude_window_s",
+            self.posture.exclude_window_s,
+            "",
+        )?;
+        non_negative(
+            "posture.smooth_hz",
+            self.posture.smooth_hz,
+            " (0: no smoothing)",
+        )?;
         positive("spike.k", self.spike.k)?;
-        if !(self.spike.floor_mm.is_finite() && self.spike.floor_mm >= 0.0) {
-            return bad("spike.floor_mm", "must be >= 0".into());
-        }
+        non_negative("spike.floor_mm", self.spike.floor_mm, "")?;
         positive("spike.max_jump_s", self.spike.max_jump_s)?;
         if self.local.neighbours < 3 {
             return bad(
@@ -577,21 +575,14 @@ impl Params {
                 format!("must be in (0.5, 1], got {}", self.clamp.quantile),
             );
         }
-        if !(self.clamp.margin_mm.is_finite() && self.clamp.margin_mm >= 0.0) {
-            return bad(
-                "clamp.margin_mm",
-                format!("must be >= 0, got {}", self.clamp.margin_mm),
-            );
-        }
+        non_negative("clamp.margin_mm", self.clamp.margin_mm, "")?;
         positive("local.max_gap_s", self.local.max_gap_s)?;
         positive("local.max_test_error_mm", self.local.max_test_error_mm)?;
         positive(
             "local.soft_body_max_test_error_mm",
             self.local.soft_body_max_test_error_mm,
         )?;
-        if !(self.local.min_thickness_mm.is_finite() && self.local.min_thickness_mm >= 0.0) {
-            return bad("local.min_thickness_mm", "must be >= 0".into());
-        }
+        non_negative("local.min_thickness_mm", self.local.min_thickness_mm, "")?;
         positive("spike.unpaired_share", self.spike.unpaired_share)?;
         if !(1..=100).contains(&self.body.trials) {
             return bad("body.trials", "must be 1 to 100".into());
@@ -600,22 +591,21 @@ impl Params {
         if !(1..=10).contains(&self.expected.reruns) {
             return bad("expected.reruns", "must be 1 to 10".into());
         }
-        if !(self.expected.jumps_per_minute.is_finite() && self.expected.jumps_per_minute >= 0.0) {
-            return bad("expected.jumps_per_minute", "must be >= 0".into());
-        }
-        if !(self.expected.replace_ratio.is_finite() && self.expected.replace_ratio >= 0.0) {
-            return bad("expected.replace_ratio", "must be >= 0".into());
-        }
+        non_negative(
+            "expected.jumps_per_minute",
+            self.expected.jumps_per_minute,
+            "",
+        )?;
+        non_negative("expected.replace_ratio", self.expected.replace_ratio, "")?;
         if let Some(x) = self.expected.max_mm {
             positive("expected.max_mm", x)?;
         }
         positive("expected.pca_window_s", self.expected.pca_window_s)?;
-        if !(self.expected.rerun_max_s.is_finite() && self.expected.rerun_max_s >= 0.0) {
-            return bad(
-                "expected.rerun_max_s",
-                "must be >= 0 (0: the whole recording)".into(),
-            );
-        }
+        non_negative(
+            "expected.rerun_max_s",
+            self.expected.rerun_max_s,
+            " (0: the whole recording)",
+        )?;
         percentile("learned.keep_percentile", self.learned.keep_percentile)?;
         if !(1..=16).contains(&self.learned.ensemble) {
             return bad("learned.ensemble", "must be 1 to 16 networks".into());
@@ -1349,6 +1339,35 @@ mod tests {
             e.starts_with("params.distance.outlier_factor: must be a positive"),
             "{e}"
         );
+        // Every entry that may be 0 but not less names itself and the value.
+        for (section, key) in [
+            ("rigid", "min_spread_mm"),
+            ("rigid", "lowpass_hz"),
+            ("distance", "floor_mm"),
+            ("posture", "exclude_window_s"),
+            ("posture", "smooth_hz"),
+            ("spike", "floor_mm"),
+            ("clamp", "margin_mm"),
+            ("local", "min_thickness_mm"),
+            ("expected", "jumps_per_minute"),
+            ("expected", "replace_ratio"),
+            ("expected", "rerun_max_s"),
+        ] {
+            let e = err(&format!(
+                "name='x'\nmarkers=5\n[params.{section}]\n{key}=-0.5\n"
+            ));
+            assert!(
+                e.starts_with(&format!("params.{section}.{key}: must be >= 0"))
+                    && e.ends_with("got -0.5"),
+                "{e}"
+            );
+            assert!(
+                MarkerModel::from_toml(&format!(
+                    "name='x'\nmarkers=5\n[params.{section}]\n{key}=0.0\n"
+                ))
+                .is_ok()
+            );
+        }
         let e = err("name='x'\nmarkers=5\n[params.rigid]\nbogus=1\n");
         assert!(e.contains("bogus"), "{e}");
         assert_eq!(err("name='x'\n"), ModelError::NoMarkers.to_string());
