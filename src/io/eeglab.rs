@@ -18,6 +18,7 @@ use super::mat::{Array, Class, Data, Kind, MatFile, MiType};
 use super::{IoError, LoadOptions};
 use crate::model::stats::median_frame_extent;
 use crate::model::{LengthUnit, ProvenanceKind, Recording, SourceInfo};
+use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
 /// How EEG's fields are stored in the file.
@@ -561,30 +562,32 @@ impl SetFile {
         }
         // Read where they lie in the file's buffer when stored as single (an hour is 0.9 GB
         // there; a copy of it as numbers made the load's peak); other classes are converted.
-        let converted;
-        let value: Box<dyn Fn(usize) -> f32> = if real.mi == MiType::Single {
+        // Frames are decoded in parallel, each on its own.
+        fn decode(raw: &mut [[f32; 3]], layout: &MocapLayout, value: impl Fn(usize) -> f32 + Sync) {
+            raw.par_chunks_mut(layout.markers.max(1))
+                .enumerate()
+                .for_each(|(t, frame)| {
+                    for (m, out) in frame.iter_mut().enumerate() {
+                        let p = [0, 1, 2].map(|k| value(layout.index(t, m, k)));
+                        let conf_bad =
+                            layout.per_marker == 4 && value(layout.index(t, m, 3)) <= 0.0;
+                        if !(conf_bad || p == [0.0; 3] || p.iter().any(|v| !v.is_finite())) {
+                            *out = p;
+                        }
+                    }
+                });
+        }
+        let mut raw = vec![[f32::NAN; 3]; t_n * m_n];
+        if real.mi == MiType::Single {
             let bytes = &real.le_bytes[..];
-            Box::new(move |i: usize| {
+            decode(&mut raw, &layout, |i: usize| {
                 let c = &bytes[4 * i..4 * i + 4];
                 f32::from_le_bytes([c[0], c[1], c[2], c[3]])
-            })
+            });
         } else {
-            converted = real.to_f32();
-            Box::new(|i: usize| converted[i])
-        };
-        let mut raw = Vec::with_capacity(t_n * m_n);
-        for t in 0..t_n {
-            for m in 0..m_n {
-                let p = [0, 1, 2].map(|k| value(layout.index(t, m, k)));
-                let conf_bad = layout.per_marker == 4 && value(layout.index(t, m, 3)) <= 0.0;
-                if conf_bad || p == [0.0; 3] || p.iter().any(|v| !v.is_finite()) {
-                    raw.push([f32::NAN; 3]);
-                } else {
-                    raw.push(p);
-                }
-            }
+            let converted = real.to_f32();
+            decode(&mut raw, &layout, |i: usize| converted[i]);
         }
-        drop(value);
         let mut warnings = Vec::new();
         let units = match opts.units {
             Some(u) => u,
@@ -598,11 +601,11 @@ impl SetFile {
             }
         };
         let to_mm = units.mm_per_unit() as f32;
-        for p in raw.iter_mut() {
+        raw.par_iter_mut().for_each(|p| {
             for v in p.iter_mut() {
                 *v *= to_mm;
             }
-        }
+        });
         let mut source = SourceInfo::new("set", units);
         source.units_guessed = opts.units.is_none();
         source.warnings = warnings;
@@ -1112,6 +1115,65 @@ pub fn new_dataset(d: &NewDataset) -> MatFile {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A double phaseSpaceData laid out time x xyz x marker decodes sample by sample: in the
+    /// unit given, a NaN or an all-zero sample missing, the rest in millimetres.
+    #[test]
+    fn a_double_time_xyz_marker_array_decodes_to_millimetres() {
+        let (frames, markers) = (5, 3);
+        let layout = MocapLayout {
+            orientation: Orientation::TimeXyzMarker,
+            frames,
+            markers,
+            per_marker: 3,
+            trigger: false,
+        };
+        let truth = |t: usize, m: usize, k: usize| (t * 100 + m * 10 + k) as f64 + 0.25;
+        let mut values = vec![0.0; frames * 3 * markers];
+        for t in 0..frames {
+            for m in 0..markers {
+                for k in 0..3 {
+                    values[layout.index(t, m, k)] = truth(t, m, k);
+                }
+            }
+        }
+        values[layout.index(1, 2, 1)] = f64::NAN;
+        for k in 0..3 {
+            values[layout.index(3, 0, k)] = 0.0;
+        }
+        let data = Array::double("", vec![frames, 3, markers], &values);
+        let audiomaze = Array::struct_1x1("", vec![(DATA_NAME.to_owned(), data)]);
+        let mut mat = MatFile::new_v5(super::super::mat::Endian::Little);
+        mat.set(Array::struct_1x1(
+            "etc",
+            vec![(AUDIOMAZE.to_owned(), audiomaze)],
+        ));
+        let set = SetFile {
+            path: PathBuf::from("t.set"),
+            mat,
+            layout: SetLayout::FieldsAsVariables,
+        };
+        let opts = LoadOptions {
+            units: Some(LengthUnit::Centimetres),
+            rate_hz: Some(100.0),
+            mocap_layout: Some(Orientation::TimeXyzMarker),
+            markers: Some(markers),
+        };
+        let rec = set.mocap(&opts).unwrap().recording;
+        assert_eq!((rec.frames(), rec.markers()), (frames, markers));
+        for t in 0..frames {
+            for m in 0..markers {
+                let got = rec.position_mm(t, crate::model::MarkerIndex(m));
+                if (t, m) == (1, 2) || (t, m) == (3, 0) {
+                    assert!(got.is_none(), "{t},{m} missing");
+                } else {
+                    for (k, &v) in got.unwrap().iter().enumerate() {
+                        assert_eq!(v, (truth(t, m, k) as f32) * 10.0, "{t},{m},{k}");
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn layouts_from_dims_and_marker_count() {
