@@ -99,6 +99,7 @@ impl Drop for PeakSampler {
 /// Hands the memory the allocator keeps free back to the system (glibc's `malloc_trim`;
 /// nothing elsewhere). Between stages: glibc keeps what freed blocks below its mmap threshold
 /// leave in its arenas, one per thread, and a stage's peak then adds to the next one's.
+/// `MOCAPFIX_NO_TRIM` set turns it off, to measure what it saves.
 pub fn release_free_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if std::env::var_os("MOCAPFIX_NO_TRIM").is_none() {

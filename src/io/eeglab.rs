@@ -224,6 +224,18 @@ pub struct MocapShape {
     pub numel: usize,
 }
 
+impl MocapShape {
+    /// Bytes per element of phaseSpaceData's class, which a correction is stored in; None
+    /// for a class other than single and double.
+    fn width(&self) -> Option<usize> {
+        match self.class {
+            Some(Class::Double) => Some(8),
+            Some(Class::Single) => Some(4),
+            _ => None,
+        }
+    }
+}
+
 impl Mocap {
     pub fn shape(&self) -> MocapShape {
         MocapShape {
@@ -269,15 +281,11 @@ impl EncodedCorrection {
                 layout.markers
             )));
         }
-        let width = match shape.class {
-            Some(Class::Double) => 8,
-            Some(Class::Single) => 4,
-            other => {
-                return Err(err(format!(
-                    "phaseSpaceData is {}; only single and double arrays can be stored",
-                    other.map_or("unknown", |c| c.name())
-                )));
-            }
+        let Some(width) = shape.width() else {
+            return Err(err(format!(
+                "phaseSpaceData is {}; only single and double arrays can be stored",
+                shape.class.map_or("unknown", |c| c.name())
+            )));
         };
         let per_unit = 1.0 / units.mm_per_unit();
         let mut bytes = vec![0u8; shape.numel * width];
@@ -406,17 +414,15 @@ impl SetFile {
     /// estimate leaves out the correction's smaller fields, so a file within a few percent
     /// of the limit may still be refused when stored.
     pub fn check_correction_fits(&self, shape: &MocapShape) -> Result<(), IoError> {
-        let holder = match self.layout {
-            SetLayout::EegVariable => self.mat.get("EEG"),
-            SetLayout::FieldsAsVariables => self.mat.get("etc"),
+        let holder_name = match self.layout {
+            SetLayout::EegVariable => "EEG",
+            SetLayout::FieldsAsVariables => "etc",
         };
-        let Some(holder) = holder else {
+        let Some(holder) = self.mat.get(holder_name) else {
             return Ok(());
         };
-        let width = match shape.class {
-            Some(Class::Double) => 8,
-            _ => 4,
-        };
+        // (Another class is refused when the correction is encoded.)
+        let width = shape.width().unwrap_or(4);
         let replaced = self
             .audiomaze(CORRECTED_NAME)
             .map_or(0, super::mat::encoded_len);
@@ -427,11 +433,7 @@ impl SetFile {
             return Err(IoError::format(
                 &self.path,
                 format!(
-                    "a correction cannot be stored in this .set: {} with phaseSpaceCorrected beside phaseSpaceData would hold {:.1} GB, more than the 4 GB a variable of a MAT v7 file can hold (mocapfix does not write v7.3); convert it first (mocapfix convert FILE.set FILE.c3d) and correct that",
-                    match self.layout {
-                        SetLayout::EegVariable => "EEG",
-                        SetLayout::FieldsAsVariables => "etc",
-                    },
+                    "a correction cannot be stored in this .set: {holder_name} with phaseSpaceCorrected beside phaseSpaceData would hold {:.1} GB, more than the 4 GB a variable of a MAT v7 file can hold (mocapfix does not write v7.3); convert it first (mocapfix convert FILE.set FILE.c3d) and correct that",
                     total as f64 / 1e9
                 ),
             ));
@@ -666,7 +668,8 @@ impl SetFile {
             written,
             info: info_array,
         } = encoded;
-        let width = bytes.len() / shape.numel.max(1);
+        // (Encoding refused a class other than single and double.)
+        let width = shape.width().unwrap_or(4);
         // The original's elements in the output's type: as stored when the file holds
         // doubles as doubles and singles as singles; widened otherwise (MATLAB may store
         // integer-valued doubles as smaller integers).
