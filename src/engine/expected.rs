@@ -313,6 +313,20 @@ fn candidate_wins(
         .is_some_and(|(d, _)| *d < -margin_mm)
 }
 
+/// Whether the reruns compared the PCA candidate with the stage's method `x` on marker `m`'s
+/// gaps of `class` at all (any pool of [`candidate_wins`]).
+fn compared(
+    pairs: &HashMap<Key, (f32, bool)>,
+    model: &MarkerModel,
+    m: usize,
+    x: FillMethod,
+    cell: Cell,
+) -> bool {
+    keys_of(model, m, x, cell, false)
+        .iter()
+        .any(|k| pairs.contains_key(k))
+}
+
 fn lookup(
     medians: &HashMap<Key, (f32, bool)>,
     model: &MarkerModel,
@@ -1183,9 +1197,14 @@ fn could_take_candidate(
         // stage), or by the paired differences, or taken where the stage left nothing.
         let method = method_of(p);
         let per_gap = method.is_some_and(|x| x == FillMethod::Spline || SELF_TESTED.contains(&x));
+        // (Where the reruns never compared the two, the stage's fill may have no estimate
+        // at all, and then the candidate takes it: see `assign`.)
         if gap_fill
             && (per_gap
-                || method.is_none_or(|x| candidate_wins(pairs, model, m, x, Cell::any(class), 0.0)))
+                || method.is_none_or(|x| {
+                    candidate_wins(pairs, model, m, x, Cell::any(class), 0.0)
+                        || !compared(pairs, model, m, x, Cell::any(class))
+                }))
         {
             return true;
         }
@@ -1347,10 +1366,33 @@ fn assign(
                 } else {
                     0.0
                 };
+                // The stage's estimate: its own per gap, else the reruns' pools of the
+                // method, else the stage's own, else thinner pools.
+                let fill_estimate = || {
+                    own_gap.or_else(|| {
+                        let method = method_of(p)?;
+                        let pooled = lookup(&medians, model, m, method, cell);
+                        match pooled {
+                            Some((_, Level::Marker | Level::Group | Level::Method)) => pooled,
+                            _ => stage_estimate(mi, f..g).or(pooled),
+                        }
+                    })
+                };
+                // A stage's fill that no rerun compared with the candidate and that no
+                // estimate of its own method speaks for (none, or only the pool of every
+                // method's fills of the gap length) cannot say how sure it is, and the
+                // candidate can: it takes the place (CMU 135_02's elbow, hidden 3 s with its
+                // wrist: the PCA stage's fill, which no rerun made, erred 23 mm per
+                // coordinate, the candidate 3.4).
+                let unknown = |x: FillMethod| {
+                    !compared(pairs, model, m, x, Cell::any(class))
+                        && fill_estimate().is_none_or(|(_, level)| level == Level::Class)
+                };
                 let wins = |((eg, _), per_gap): ((f32, Level), bool)| match (own_gap, per_gap) {
                     (Some((es, _)), true) if decides => eg < es,
                     _ => method_of(p).is_none_or(|x| {
                         candidate_wins(pairs, model, m, x, Cell::any(class), margin_mm)
+                            || unknown(x)
                     }),
                 };
                 if let Some(((eg, lg), _)) = candidate.filter(|&c| wins(c)) {
@@ -1381,21 +1423,12 @@ fn assign(
                         || input.position_mm(k, mi).map(|x| x.map(f32::to_bits))
                             != corrected.position_mm(k, mi).map(|x| x.map(f32::to_bits))
                 });
-                if let (Some(method), true, true) = (method_of(p), changed, m < model.marker_count)
-                {
+                if let (Some(_), true, true) = (method_of(p), changed, m < model.marker_count) {
                     let stretch = Stretch {
                         marker: mi,
                         frames: f..g,
                         provenance: p,
-                        // The reruns' pools of the method itself first, then the stage's
-                        // own estimate, then pools of other methods or thin evidence.
-                        estimate: own_gap.or_else(|| {
-                            let pooled = lookup(&medians, model, m, method, cell);
-                            match pooled {
-                                Some((_, Level::Marker | Level::Group | Level::Method)) => pooled,
-                                _ => stage_estimate(mi, f..g).or(pooled),
-                            }
-                        }),
+                        estimate: fill_estimate(),
                     };
                     judge.judge(corrected, &stretch, &mut tally);
                 }
@@ -1835,6 +1868,75 @@ mod tests {
         let mut own = clear.clone();
         own.insert(Key::Marker(m, x, cell), (0.3, true));
         assert!(!candidate_wins(&own, &model, m, x, cell, 0.0));
+    }
+
+    #[test]
+    fn a_fill_no_rerun_could_estimate_gives_way_to_a_candidate_that_can_be() {
+        let model = MarkerModel::audiomaze32();
+        let elbow = MarkerIndex(11);
+        let truth = crate::demo::truth(2.0, 1);
+        // A real gap of the elbow, filled by the PCA stage 50 mm off.
+        let mut input = truth.clone();
+        for f in 100..150 {
+            input.set_missing(f, elbow);
+        }
+        let fill = Provenance::filled(FillMethod::Pca);
+        let mut corrected = input.clone();
+        for f in 100..150 {
+            let t = truth.position_mm(f, elbow).unwrap();
+            corrected.set(f, elbow, [t[0] + 50.0, t[1], t[2]], fill);
+        }
+        let values: Vec<[f32; 3]> = (100..150)
+            .map(|f| truth.position_mm(f, elbow).unwrap())
+            .collect();
+        let offered = Candidates::one_gap(elbow.0, 100, values, 2.0);
+        let class = class_of(50, truth.rate_hz());
+        // The reruns scored the candidate on the elbow's gaps of that length (4 gaps of 5
+        // samples erring 3 mm) and no PCA stage fill anywhere.
+        let pools_with = |stage_too: bool| {
+            let mut pools = Pools::default();
+            for g in 0..4 {
+                let e = [3.0; 5];
+                let cell = Cell::any(class);
+                pools.add_run((0, g), elbow.0, FillMethod::GlobalPca, cell, &e);
+                if stage_too {
+                    pools.add_run((0, g), elbow.0, FillMethod::Pca, cell, &e);
+                }
+            }
+            pools.expand(&model);
+            pools
+        };
+        let run = |mut pools: Pools| {
+            let mut out = corrected.clone();
+            let pairs = pools.pair_medians();
+            assert!(pairs.is_empty(), "no rerun compared the two");
+            let could = could_take_candidate(&pairs, &model, &input, &out, elbow.0, (100, 150));
+            let report = assign(
+                &mut pools,
+                &model,
+                &input,
+                &mut out,
+                &ExpectedParams::default(),
+                &offered,
+                &pairs,
+            );
+            (out, report, could)
+        };
+        // The stage's fill has no estimate: the candidate, which has one, takes its place.
+        let (out, report, could) = run(pools_with(false));
+        assert!(could, "the candidate is computed where it could be taken");
+        assert_eq!(report.chosen_pca, 50);
+        assert_eq!(report.no_estimate, 0);
+        assert_eq!(
+            out.provenance(120, elbow),
+            Provenance::filled(FillMethod::GlobalPca)
+        );
+        assert_eq!(out.position_mm(120, elbow), truth.position_mm(120, elbow));
+        // With an estimate of its own, and no comparison, the stage's fill stays.
+        let (out, report, _) = run(pools_with(true));
+        assert_eq!(report.chosen_pca, 0);
+        assert_eq!(out.provenance(120, elbow), fill);
+        assert_eq!(report.estimated, 50);
     }
 
     #[test]
