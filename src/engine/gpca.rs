@@ -329,8 +329,17 @@ impl Learned {
         if usable.len() < MIN_TRAIN {
             return None;
         }
+        // Every `step`-th frame of the recording, not of the usable ones: a sample removed
+        // elsewhere in the window (an LED jump two seconds away) leaves the grid, and so the
+        // model, as it was (counted along the usable frames, it shifted every training frame
+        // after it, and CMU 135_02's wrist hidden 3 s erred 13 or 20 mm per coordinate by
+        // whether two samples 150 frames before the gap were removed).
         let step = usable.len().div_ceil(MAX_TRAIN);
-        let train: Vec<usize> = usable.iter().step_by(step).copied().collect();
+        let mut train: Vec<usize> = usable.iter().copied().filter(|f| f % step == 0).collect();
+        if train.len() < MIN_TRAIN {
+            // (An occlusion pattern in step with the grid.)
+            train = usable.iter().step_by(step).copied().collect();
+        }
         let p = |f: usize, k: usize| position_of(rec, f, k);
         // Weights: a predictor's by its median distance to m over the training frames.
         let dist: Vec<f64> = predictors
