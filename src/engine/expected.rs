@@ -508,6 +508,8 @@ pub struct PoolRow {
 /// The estimate on one block.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
 pub struct BlockExpected {
+    /// The reruns that scored the block ([`reruns_for`]).
+    pub reruns: usize,
     /// Samples measured and kept that the reruns hid or jumped.
     pub trial_samples: usize,
     /// Where the block was longer than `rerun_max_s`: how long the excerpt each rerun ran
@@ -571,8 +573,8 @@ impl ExpectedReport {
             "expected error: {} fills and replacements estimated from {} hidden or jumped samples ({} rerun{}{}); {} of them by the PCA over all markers, which the reruns found better there; {} without an estimate; {} replacements reverted (moved less than {} x their expected error){}",
             b.estimated,
             b.trial_samples,
-            self.reruns,
-            if self.reruns == 1 { "" } else { "s" },
+            b.reruns,
+            if b.reruns == 1 { "" } else { "s" },
             match b.rerun_excerpt_s {
                 Some(x) => format!(", each on an excerpt of {x:.0} s"),
                 None => String::new(),
@@ -670,7 +672,7 @@ pub fn run_estimated_from(
         return run(study, model, plan, control);
     }
     let params = &model.params.expected;
-    let share = 1.0 / (1.0 + params.reruns as f64);
+    let share = 1.0 / (1.0 + study_reruns(input, params) as f64);
     let mut report = run(
         study,
         model,
@@ -781,7 +783,14 @@ pub fn estimate(
                 .collect()
         })
         .collect();
-    for r in 0..params.reruns {
+    // Per block how many reruns score it (by its own length, so that a block gets the same
+    // result alone as among others); the plan reruns as often as the block that needs most.
+    let counts: Vec<Vec<usize>> = input
+        .iter()
+        .map(|s| s.iter().map(|rec| reruns_for(rec, params)).collect())
+        .collect();
+    let reruns = study_reruns(input, params);
+    for r in 0..reruns {
         check(control)?;
         let mut t = Instant::now();
         let mut jumped: Vec<Vec<Vec<bool>>> = Vec::new();
@@ -838,8 +847,8 @@ pub fn estimate(
         let part = Share {
             outer: control,
             prefix: "",
-            lo: r as f64 / params.reruns as f64,
-            width: 1.0 / params.reruns as f64,
+            lo: r as f64 / reruns as f64,
+            width: 1.0 / reruns as f64,
         };
         parts.observe += lap(&mut t);
         run(&mut trial, model, plan, &part)?;
@@ -847,6 +856,11 @@ pub fn estimate(
         for (s, blocks) in input.iter().enumerate() {
             for (b, rec) in blocks.iter().enumerate() {
                 check(control)?;
+                if r >= counts[s][b] {
+                    // (Hidden and run as the others, so that the blocks it shares stages
+                    // with see it as in every rerun, but not scored.)
+                    continue;
+                }
                 // The input and the real run over the frames the rerun covered.
                 let span = spans[s][b].clone();
                 let excerpts = (span.len() < rec.frames()).then(|| {
@@ -921,6 +935,7 @@ pub fn estimate(
                 &pairs,
             );
             be.trial_samples = trial_samples[s][b];
+            be.reruns = counts[s][b];
             be.rerun_excerpt_s = excerpt_s[s][b];
             out.push(be);
             parts.assign += lap(&mut t);
@@ -928,7 +943,7 @@ pub fn estimate(
         blocks.push(out);
     }
     Ok(ExpectedReport {
-        reruns: params.reruns,
+        reruns,
         max_mm: params.max_mm,
         replace_ratio: params.replace_ratio,
         seconds: t0.elapsed().as_secs_f64(),
@@ -936,6 +951,35 @@ pub fn estimate(
         peak_rss_bytes: memory.finish(),
         blocks,
     })
+}
+
+/// How many reruns score block `rec`: `params.reruns`, or more, up to `params.max_reruns`,
+/// until together they cover `params.rerun_cover_s` of it (a rerun covers the whole block, or
+/// an excerpt of `params.rerun_max_s` of a longer one).
+pub fn reruns_for(rec: &Recording, params: &ExpectedParams) -> usize {
+    let mut covered_s = rec.duration_s();
+    if params.rerun_max_s > 0.0 {
+        covered_s = covered_s.min(params.rerun_max_s);
+    }
+    let wanted = if params.rerun_cover_s > 0.0 && covered_s > 0.0 {
+        (params.rerun_cover_s / covered_s)
+            .ceil()
+            .min(params.max_reruns as f64) as usize
+    } else {
+        0
+    };
+    wanted.clamp(params.reruns, params.max_reruns.max(params.reruns))
+}
+
+/// How often the plan reruns over `input`: as often as its block that needs most
+/// ([`reruns_for`]).
+fn study_reruns(input: &[Vec<&Recording>], params: &ExpectedParams) -> usize {
+    input
+        .iter()
+        .flatten()
+        .map(|rec| reruns_for(rec, params))
+        .max()
+        .unwrap_or(params.reruns)
 }
 
 /// The frames a rerun of a recording of `frames` covers: all of them, or for one longer than
@@ -1582,6 +1626,32 @@ mod tests {
     }
 
     #[test]
+    fn a_short_block_gets_more_reruns_up_to_the_most_allowed() {
+        let params = ExpectedParams::default();
+        // 100 Hz: 43 s (CMU 135_02's length), 100 s, 2 min, an hour (an excerpt of 10 min).
+        let count = |s: usize, p: &ExpectedParams| reruns_for(&line(100 * s), p);
+        assert_eq!(count(43, &params), 4);
+        assert_eq!(count(100, &params), 3);
+        assert_eq!(count(120, &params), 2);
+        assert_eq!(count(3600, &params), 2);
+        let off = ExpectedParams {
+            rerun_cover_s: 0.0,
+            ..Default::default()
+        };
+        assert_eq!(count(43, &off), 2);
+        let more = ExpectedParams {
+            reruns: 3,
+            max_reruns: 6,
+            ..Default::default()
+        };
+        assert_eq!((count(43, &more), count(3600, &more)), (6, 3));
+        // The study reruns as often as its shortest block asks.
+        let (short, long) = (line(4300), line(12000));
+        assert_eq!(study_reruns(&[vec![&long], vec![&short]], &params), 4);
+        assert_eq!(study_reruns(&[vec![&long]], &params), 2);
+    }
+
+    #[test]
     fn a_long_recordings_reruns_cover_an_excerpt_and_a_short_ones_all_of_it() {
         let demo = generate(&DemoConfig {
             seconds: 24.0,
@@ -2110,9 +2180,20 @@ mod tests {
             })
             .recording
         };
-        let model = MarkerModel::audiomaze32();
+        let mut model = MarkerModel::audiomaze32();
+        // The first block asks for more reruns than the second (4 s and 8 s against 24 s to
+        // cover): those do not score the second.
+        model.params.expected.rerun_cover_s = 24.0;
         let plan = [&stages::within::STAGE];
         let (a, b) = (block(3), block(4));
+        let a = a.slice_frames(0..a.frames() / 2);
+        assert_eq!(
+            (
+                reruns_for(&a, &model.params.expected),
+                reruns_for(&b, &model.params.expected)
+            ),
+            (4, 3)
+        );
         let mut together = vec![vec![a.clone()], vec![b.clone()]];
         run_estimated(&mut together, &model, &plan, &Unattended).unwrap();
         let mut alone = vec![vec![b.clone()]];

@@ -367,10 +367,18 @@ impl Default for BodyParams {
 #[serde(default, deny_unknown_fields)]
 pub struct ExpectedParams {
     pub enabled: bool,
-    /// Reruns with the pattern shifted differently (each costs one more run of the plan).
-    /// On the pipeline scenario 1 / 2 / 3 reruns put 83 / 92 / 94 % of the demo's marker x
-    /// gap-length classes within a factor of 1.5 of the actual error (docs/validation.md).
+    /// Reruns with the pattern shifted differently (each costs one more run of the plan), at
+    /// least. On the pipeline scenario 1 / 2 / 3 reruns put 83 / 92 / 94 % of the demo's
+    /// marker x gap-length classes within a factor of 1.5 of the actual error
+    /// (docs/validation.md).
     pub reruns: usize,
+    /// A block gets more reruns, up to `max_reruns`, until they cover this many seconds of it
+    /// together: a short recording has few occlusions to learn from per rerun (on CMU 135_02,
+    /// 43 s, with three markers hidden for 3 s, two reruns gave each pool two occlusions),
+    /// and its reruns are cheap. 0: `reruns` for every block.
+    pub rerun_cover_s: f64,
+    /// The most reruns `rerun_cover_s` asks for.
+    pub max_reruns: usize,
     /// LED jumps added per minute of recording in a rerun, to measure replacements.
     pub jumps_per_minute: f64,
     /// Seed of the shifts and jumps.
@@ -404,6 +412,8 @@ impl Default for ExpectedParams {
         ExpectedParams {
             enabled: true,
             reruns: 2,
+            rerun_cover_s: 240.0,
+            max_reruns: 4,
             jumps_per_minute: 20.0,
             seed: 1,
             replace_ratio: 1.0,
@@ -591,6 +601,17 @@ impl Params {
         if !(1..=10).contains(&self.expected.reruns) {
             return bad("expected.reruns", "must be 1 to 10".into());
         }
+        if !(self.expected.reruns..=10).contains(&self.expected.max_reruns) {
+            return bad(
+                "expected.max_reruns",
+                format!("must be expected.reruns ({}) to 10", self.expected.reruns),
+            );
+        }
+        non_negative(
+            "expected.rerun_cover_s",
+            self.expected.rerun_cover_s,
+            " (0: expected.reruns for every block)",
+        )?;
         non_negative(
             "expected.jumps_per_minute",
             self.expected.jumps_per_minute,
@@ -1352,6 +1373,7 @@ mod tests {
             ("expected", "jumps_per_minute"),
             ("expected", "replace_ratio"),
             ("expected", "rerun_max_s"),
+            ("expected", "rerun_cover_s"),
         ] {
             let e = err(&format!(
                 "name='x'\nmarkers=5\n[params.{section}]\n{key}=-0.5\n"
@@ -1368,6 +1390,11 @@ mod tests {
                 .is_ok()
             );
         }
+        let e = err("name='x'\nmarkers=5\n[params.expected]\nreruns=3\nmax_reruns=2\n");
+        assert_eq!(
+            e,
+            "params.expected.max_reruns: must be expected.reruns (3) to 10"
+        );
         let e = err("name='x'\nmarkers=5\n[params.rigid]\nbogus=1\n");
         assert!(e.contains("bogus"), "{e}");
         assert_eq!(err("name='x'\n"), ModelError::NoMarkers.to_string());
