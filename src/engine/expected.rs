@@ -962,9 +962,8 @@ pub fn reruns_for(rec: &Recording, params: &ExpectedParams) -> usize {
         covered_s = covered_s.min(params.rerun_max_s);
     }
     let wanted = if params.rerun_cover_s > 0.0 && covered_s > 0.0 {
-        (params.rerun_cover_s / covered_s)
-            .ceil()
-            .min(params.max_reruns as f64) as usize
+        // (Saturates for a block of no length.)
+        (params.rerun_cover_s / covered_s).ceil() as usize
     } else {
         0
     };
@@ -1467,7 +1466,7 @@ fn assign(
                         || input.position_mm(k, mi).map(|x| x.map(f32::to_bits))
                             != corrected.position_mm(k, mi).map(|x| x.map(f32::to_bits))
                 });
-                if let (Some(_), true, true) = (method_of(p), changed, m < model.marker_count) {
+                if method_of(p).is_some() && changed && m < model.marker_count {
                     let stretch = Stretch {
                         marker: mi,
                         frames: f..g,
@@ -1645,6 +1644,12 @@ mod tests {
             ..Default::default()
         };
         assert_eq!((count(43, &more), count(3600, &more)), (6, 3));
+        // More reruns asked for than `max_reruns` allows extra: that many for every block.
+        let many = ExpectedParams {
+            reruns: 6,
+            ..Default::default()
+        };
+        assert_eq!((count(43, &many), count(3600, &many)), (6, 6));
         // The study reruns as often as its shortest block asks.
         let (short, long) = (line(4300), line(12000));
         assert_eq!(study_reruns(&[vec![&long], vec![&short]], &params), 4);

@@ -377,7 +377,7 @@ pub struct ExpectedParams {
     /// 43 s, with three markers hidden for 3 s, two reruns gave each pool two occlusions),
     /// and its reruns are cheap. 0: `reruns` for every block.
     pub rerun_cover_s: f64,
-    /// The most reruns `rerun_cover_s` asks for.
+    /// The most reruns `rerun_cover_s` asks for (a block never gets fewer than `reruns`).
     pub max_reruns: usize,
     /// LED jumps added per minute of recording in a rerun, to measure replacements.
     pub jumps_per_minute: f64,
@@ -601,11 +601,8 @@ impl Params {
         if !(1..=10).contains(&self.expected.reruns) {
             return bad("expected.reruns", "must be 1 to 10".into());
         }
-        if !(self.expected.reruns..=10).contains(&self.expected.max_reruns) {
-            return bad(
-                "expected.max_reruns",
-                format!("must be expected.reruns ({}) to 10", self.expected.reruns),
-            );
+        if !(1..=10).contains(&self.expected.max_reruns) {
+            return bad("expected.max_reruns", "must be 1 to 10".into());
         }
         non_negative(
             "expected.rerun_cover_s",
@@ -1390,10 +1387,12 @@ mod tests {
                 .is_ok()
             );
         }
-        let e = err("name='x'\nmarkers=5\n[params.expected]\nreruns=3\nmax_reruns=2\n");
-        assert_eq!(
-            e,
-            "params.expected.max_reruns: must be expected.reruns (3) to 10"
+        let e = err("name='x'\nmarkers=5\n[params.expected]\nmax_reruns=11\n");
+        assert_eq!(e, "params.expected.max_reruns: must be 1 to 10");
+        // A model that asks for more reruns than `max_reruns` (as models written before it
+        // existed may) stays valid: it gets what it asks for.
+        assert!(
+            MarkerModel::from_toml("name='x'\nmarkers=5\n[params.expected]\nreruns=6\n").is_ok()
         );
         let e = err("name='x'\nmarkers=5\n[params.rigid]\nbogus=1\n");
         assert!(e.contains("bogus"), "{e}");
