@@ -8,7 +8,7 @@
 
 use super::aggregate::distance_mm;
 use crate::engine::stage::{Stage, StageError, Unattended};
-use crate::model::{MarkerIndex, MarkerModel, Recording};
+use crate::model::{FillMethod, MarkerIndex, MarkerModel, ProvenanceKind, Recording};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -226,6 +226,9 @@ pub struct JumpScore {
     /// The median expected error the correction gave the samples it changed, mm (None: it
     /// changed none, or gave them none).
     pub expected_mm: Option<f64>,
+    /// The method that gave most of the samples it changed their value (None: it changed
+    /// none, or removed them).
+    pub method: Option<crate::model::FillMethod>,
 }
 
 /// A calibration row counts with fills from this many gaps.
@@ -481,7 +484,8 @@ fn jump_scores(
         let mi = MarkerIndex(m);
         // The sample's displacement as observed and after the correction, if it is a jump,
         // whether the correction changed it, and the expected error it gave it.
-        let sample = |f: usize| -> Option<(f64, Option<f64>, bool, Option<f32>)> {
+        #[allow(clippy::type_complexity)]
+        let sample = |f: usize| -> Option<(f64, Option<f64>, bool, Option<f32>, Option<FillMethod>)> {
             if !jumped[f * markers + m] {
                 return None;
             }
@@ -494,7 +498,11 @@ fn jump_scores(
             let p = corrected.position_mm(f, mi);
             let changed = p.is_none_or(|p| distance_mm(p, as64(o)) > opts.moved_mm);
             let expected = corrected.expected_error_mm(f, mi).filter(|_| changed);
-            Some((seen, p.map(|p| distance_mm(p, t)), changed, expected))
+            let method = match corrected.provenance(f, mi).kind() {
+                ProvenanceKind::Filled(x) | ProvenanceKind::Replaced(x) if changed => Some(x),
+                _ => None,
+            };
+            Some((seen, p.map(|p| distance_mm(p, t)), changed, expected, method))
         };
         let mut f = 0;
         while f < frames {
@@ -526,10 +534,27 @@ fn jump_scores(
                     .count(),
                 after_mm: crate::model::stats::median(&mut after),
                 expected_mm: crate::model::stats::median(&mut expected),
+                method: most_common(run.iter().filter_map(|x| x.4)),
             });
         }
     }
     out
+}
+
+/// The method that occurs most often in `methods` (the first of those tied; None if empty).
+fn most_common(methods: impl Iterator<Item = FillMethod>) -> Option<FillMethod> {
+    let mut counts: Vec<(FillMethod, usize)> = Vec::new();
+    for m in methods {
+        match counts.iter_mut().find(|(x, _)| *x == m) {
+            Some((_, n)) => *n += 1,
+            None => counts.push((m, 1)),
+        }
+    }
+    counts
+        .iter()
+        .rev()
+        .max_by_key(|(_, n)| *n)
+        .map(|(m, _)| *m)
 }
 
 /// Of the jumps the correction changed whole and gave an expected error, how many, and the
