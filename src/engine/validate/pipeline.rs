@@ -485,25 +485,32 @@ fn jump_scores(
         // The sample's displacement as observed and after the correction, if it is a jump,
         // whether the correction changed it, and the expected error it gave it.
         #[allow(clippy::type_complexity)]
-        let sample = |f: usize| -> Option<(f64, Option<f64>, bool, Option<f32>, Option<FillMethod>)> {
-            if !jumped[f * markers + m] {
-                return None;
-            }
-            let t = as64(truth.position_mm(f, mi)?);
-            let o = obs.position_mm(f, mi)?;
-            let seen = distance_mm(o, t);
-            if seen < opts.jump_mm.0 {
-                return None;
-            }
-            let p = corrected.position_mm(f, mi);
-            let changed = p.is_none_or(|p| distance_mm(p, as64(o)) > opts.moved_mm);
-            let expected = corrected.expected_error_mm(f, mi).filter(|_| changed);
-            let method = match corrected.provenance(f, mi).kind() {
-                ProvenanceKind::Filled(x) | ProvenanceKind::Replaced(x) if changed => Some(x),
-                _ => None,
+        let sample =
+            |f: usize| -> Option<(f64, Option<f64>, bool, Option<f32>, Option<FillMethod>)> {
+                if !jumped[f * markers + m] {
+                    return None;
+                }
+                let t = as64(truth.position_mm(f, mi)?);
+                let o = obs.position_mm(f, mi)?;
+                let seen = distance_mm(o, t);
+                if seen < opts.jump_mm.0 {
+                    return None;
+                }
+                let p = corrected.position_mm(f, mi);
+                let changed = p.is_none_or(|p| distance_mm(p, as64(o)) > opts.moved_mm);
+                let expected = corrected.expected_error_mm(f, mi).filter(|_| changed);
+                let method = match corrected.provenance(f, mi).kind() {
+                    ProvenanceKind::Filled(x) | ProvenanceKind::Replaced(x) if changed => Some(x),
+                    _ => None,
+                };
+                Some((
+                    seen,
+                    p.map(|p| distance_mm(p, t)),
+                    changed,
+                    expected,
+                    method,
+                ))
             };
-            Some((seen, p.map(|p| distance_mm(p, t)), changed, expected, method))
-        };
         let mut f = 0;
         while f < frames {
             let Some(first) = sample(f) else {
@@ -550,11 +557,7 @@ fn most_common(methods: impl Iterator<Item = FillMethod>) -> Option<FillMethod> 
             None => counts.push((m, 1)),
         }
     }
-    counts
-        .iter()
-        .rev()
-        .max_by_key(|(_, n)| *n)
-        .map(|(m, _)| *m)
+    counts.iter().rev().max_by_key(|(_, n)| *n).map(|(m, _)| *m)
 }
 
 /// Of the jumps the correction changed whole and gave an expected error, how many, and the
