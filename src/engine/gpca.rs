@@ -740,6 +740,10 @@ impl Sums {
     }
 }
 
+/// The ridge on the least-squares scores of the components from the predictors (a little,
+/// for components the predictors hardly see).
+const SCORES_RIDGE: f64 = 1e-6;
+
 /// A principal-component model of standardised, weighted rows (the predictors' `known`
 /// coordinates, then the target's three).
 struct Model {
@@ -816,16 +820,22 @@ impl Model {
         out
     }
 
-    /// The prediction with `n` components: the least-squares scores from the predictors,
-    /// folded into one linear map from the predictors' standardised, weighted coordinates
-    /// to the target's.
+    /// The prediction with `n` components: the least-squares scores from the predictors
+    /// (ridge [`SCORES_RIDGE`]), folded into one linear map from the predictors'
+    /// standardised, weighted coordinates to the target's.
+    ///
+    /// With A the first n eigenvectors' predictor rows and B their target rows (3 x n), the
+    /// map is B (A'A + rI)^-1 A'. The eigenvectors are orthonormal, so A'A = I - B'B, and
+    /// (push-through) B ((1 + r)I - B'B)^-1 = ((1 + r)I - BB')^-1 B: the n x n system is a
+    /// 3 x 3 one. (The n x n Cholesky per component count was a fifth of the candidate's
+    /// time.)
     fn with(&self, n: usize) -> Option<Prediction> {
         let v = self.vectors.columns(0, n);
-        let vk = v.rows(0, self.known);
-        let gram = vk.tr_mul(&vk) + DMatrix::identity(n, n) * 1e-6;
-        let scores_from_known = gram.cholesky()?.solve(&vk.transpose());
+        let a = v.rows(0, self.known);
+        let b = v.rows(self.known, 3);
+        let system = DMatrix::identity(3, 3) * (1.0 + SCORES_RIDGE) - &b * b.transpose();
         Some(Prediction {
-            map: v.rows(self.known, 3) * scores_from_known,
+            map: system.cholesky()?.solve(&(&b * a.transpose())),
         })
     }
 }
