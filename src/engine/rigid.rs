@@ -1,12 +1,19 @@
-//! Rigid-body geometry: least-squares rigid transforms (Kabsch on nalgebra's SVD,
-//! reflection-safe) and body templates (iterative generalised-Procrustes alignment with a
+//! Rigid-body geometry: least-squares rigid transforms (Horn's quaternion method, solved as
+//! in QCP, with Kabsch on nalgebra's SVD where that is ill-conditioned; always a proper
+//! rotation) and body templates (iterative generalised-Procrustes alignment with a
 //! per-marker median in body coordinates, robust to outliers).
+//!
+//! The rotation is written here rather than taken from nalgebra's SVD alone: every stage fits
+//! every frame of every body, and the PCA candidate every training frame of every local
+//! frame it tries, and nalgebra's 3 x 3 SVD (a general symmetric eigensolver on H'H) was a
+//! quarter of the stages' time and of the candidate's. No crate offers QCP for nalgebra.
 //!
 //! Naming follows `world_from_body`: a transform that maps body coordinates into the world.
 
 use crate::model::stats::median;
 use nalgebra::{
-    Isometry3, Matrix3, Point3, Rotation3, Similarity3, Translation3, UnitQuaternion, Vector3,
+    Isometry3, Matrix3, Matrix4, Point3, Quaternion, Rotation3, Similarity3, Translation3,
+    UnitQuaternion, Vector3,
 };
 
 /// A fitted rigid transform and how well it fits.
@@ -79,12 +86,22 @@ fn align_weighted(
     };
     let (cb, cw) = (centroid(body), centroid(world));
     let mut h = Matrix3::zeros();
-    let mut body_variance = 0.0;
+    let (mut body_variance, mut world_variance) = (0.0, 0.0);
     for (i, (b, w)) in body.iter().zip(world).enumerate() {
         let k = weight(i);
         let (db, dw) = (b.coords - cb, w.coords - cw);
         h += k * db * dw.transpose();
         body_variance += k * db.norm_squared();
+        world_variance += k * dw.norm_squared();
+    }
+    if let Some((rotation, trace)) = horn_rotation(&h, (body_variance + world_variance) / 2.0) {
+        return Some(Alignment {
+            body_centroid: cb,
+            world_centroid: cw,
+            rotation,
+            trace,
+            body_variance,
+        });
     }
     let svd = h.svd(true, true);
     let (u, v_t) = (svd.u?, svd.v_t?);
@@ -100,6 +117,83 @@ fn align_weighted(
         trace: (0..3).map(|i| svd.singular_values[i] * d[(i, i)]).sum(),
         body_variance,
     })
+}
+
+/// The rotation's eigenvalue must be separated from the next by at least this share of the
+/// bound on them for [`horn_rotation`] to take it (else the SVD decides).
+const HORN_MIN_GAP: f64 = 1e-3;
+
+/// The proper rotation that best maps centred body points onto centred world points, from
+/// their cross-covariance `h` (the sum of body x world'), and its score (the largest
+/// eigenvalue of Horn's 4 x 4 key matrix: the trace of D S in Umeyama's terms). `bound` is
+/// half the two point sets' summed squared norms, which no eigenvalue exceeds.
+///
+/// Horn 1987 (J. Opt. Soc. Am. A 4(4)): the rotation's quaternion is the key matrix's
+/// eigenvector of its largest eigenvalue. As in QCP (Theobald 2005, Acta Cryst. A61; Liu,
+/// Agrafiotis & Theobald 2010, J. Comput. Chem. 31), the eigenvalue is found by Newton's
+/// method on the characteristic polynomial from `bound` (from above it converges
+/// monotonically) and the eigenvector is the adjugate's largest column. None where that
+/// eigenvalue is not separated from the next by [`HORN_MIN_GAP`] of the bound (collinear or
+/// coincident points), where the eigenvector is ill-determined.
+fn horn_rotation(h: &Matrix3<f64>, bound: f64) -> Option<(UnitQuaternion<f64>, f64)> {
+    let (sxx, sxy, sxz) = (h[(0, 0)], h[(0, 1)], h[(0, 2)]);
+    let (syx, syy, syz) = (h[(1, 0)], h[(1, 1)], h[(1, 2)]);
+    let (szx, szy, szz) = (h[(2, 0)], h[(2, 1)], h[(2, 2)]);
+    #[rustfmt::skip]
+    let key = Matrix4::new(
+        sxx + syy + szz, syz - szy,        szx - sxz,        sxy - syx,
+        syz - szy,       sxx - syy - szz,  sxy + syx,        szx + sxz,
+        szx - sxz,       sxy + syx,        -sxx + syy - szz, syz + szy,
+        sxy - syx,       szx + sxz,        syz + szy,        -sxx - syy + szz,
+    );
+    // det(key - x I) = x^4 + c2 x^2 + c1 x + c0 (the key matrix has no trace).
+    let c2 = -2.0 * h.norm_squared();
+    let c1 = -8.0 * h.determinant();
+    let c0 = key.determinant();
+    if !(bound.is_finite() && bound > 0.0 && c0.is_finite()) {
+        return None;
+    }
+    let mut x = bound;
+    for _ in 0..50 {
+        let value = ((x * x + c2) * x + c1) * x + c0;
+        let slope = (4.0 * x * x + 2.0 * c2) * x + c1;
+        if slope <= 0.0 {
+            return None;
+        }
+        let step = value / slope;
+        x -= step;
+        if step.abs() <= 1e-14 * bound {
+            break;
+        }
+    }
+    // At the root the slope is the product of the eigenvalue's distances to the other three,
+    // each at most twice the bound.
+    let slope = (4.0 * x * x + 2.0 * c2) * x + c1;
+    if !(slope >= HORN_MIN_GAP * (2.0 * bound).powi(3)) {
+        return None;
+    }
+    // The adjugate of key - x I is slope q q': its largest column is q, scaled.
+    let a = key - Matrix4::identity() * x;
+    let others =
+        |skip: usize| -> [usize; 3] { std::array::from_fn(|i| i + usize::from(i >= skip)) };
+    let minor = |skip_r: usize, skip_c: usize| {
+        let (rows, cols) = (others(skip_r), others(skip_c));
+        Matrix3::from_fn(|i, j| a[(rows[i], cols[j])]).determinant()
+    };
+    let column = |c: usize| {
+        nalgebra::Vector4::from_fn(|r, _| {
+            let sign = if (r + c) % 2 == 0 { 1.0 } else { -1.0 };
+            sign * minor(r, c)
+        })
+    };
+    let q = (0..4)
+        .map(column)
+        .max_by(|p, q| p.norm_squared().total_cmp(&q.norm_squared()))?;
+    if !(q.norm_squared() > 0.0 && q.iter().all(|v| v.is_finite())) {
+        return None;
+    }
+    let rotation = UnitQuaternion::new_normalize(Quaternion::new(q[0], q[1], q[2], q[3]));
+    Some((rotation, x))
 }
 
 /// The root mean square distance between the mapped body points and the world points.
@@ -299,6 +393,97 @@ mod tests {
             ),
             axis.normalize() * rng.random_range(0.0..3.0),
         )
+    }
+
+    /// Kabsch on the SVD alone, as the fits were before [`horn_rotation`].
+    fn svd_rotation(body: &[Point3<f64>], world: &[Point3<f64>]) -> UnitQuaternion<f64> {
+        let n = body.len() as f64;
+        let cb = body.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+        let cw = world.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+        let h = body.iter().zip(world).fold(Matrix3::zeros(), |h, (b, w)| {
+            h + (b.coords - cb) * (w.coords - cw).transpose()
+        });
+        let svd = h.svd(true, true);
+        let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
+        let mut d = Matrix3::identity();
+        if (v_t.transpose() * u.transpose()).determinant() < 0.0 {
+            d[(2, 2)] = -1.0;
+        }
+        UnitQuaternion::from_matrix(&(v_t.transpose() * d * u.transpose()))
+    }
+
+    #[test]
+    fn the_quaternion_fit_is_the_svd_fit() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut quaternion = 0;
+        for trial in 0..2000 {
+            // Three to six markers, some nearly planar, some mirrored by noise as large as
+            // the body (where the best proper rotation is far from any that fits).
+            let k = 3 + trial % 4;
+            let body: Vec<Point3<f64>> = (0..k)
+                .map(|_| {
+                    Point3::new(
+                        rng.random_range(-100.0..100.0),
+                        rng.random_range(-100.0..100.0),
+                        rng.random_range(-100.0..100.0) * if trial % 3 == 0 { 0.01 } else { 1.0 },
+                    )
+                })
+                .collect();
+            let pose = random_pose(&mut rng);
+            let noise = [0.0, 1.0, 30.0, 150.0][trial % 4];
+            let world: Vec<Point3<f64>> = body
+                .iter()
+                .map(|b| pose * b + Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0)) * noise)
+                .collect();
+            let a = align(&body, &world).unwrap();
+            let expected = svd_rotation(&body, &world);
+            assert!(
+                a.rotation.angle_to(&expected) < 1e-9,
+                "trial {trial}: {} rad apart",
+                a.rotation.angle_to(&expected)
+            );
+            // The score is the trace of the rotated cross-covariance.
+            let n = k as f64;
+            let cb = body.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n;
+            let cw = world.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n;
+            let score: f64 = body
+                .iter()
+                .zip(&world)
+                .map(|(b, w)| (a.rotation * (b.coords - cb)).dot(&(w.coords - cw)))
+                .sum();
+            assert!(
+                (a.trace - score).abs() < 1e-9 * score.abs().max(1.0),
+                "trial {trial}"
+            );
+            let h = body.iter().zip(&world).fold(Matrix3::zeros(), |h, (b, w)| {
+                h + (b.coords - cb) * (w.coords - cw).transpose()
+            });
+            let bound = (body
+                .iter()
+                .map(|b| (b.coords - cb).norm_squared())
+                .sum::<f64>()
+                + world
+                    .iter()
+                    .map(|w| (w.coords - cw).norm_squared())
+                    .sum::<f64>())
+                / 2.0;
+            quaternion += usize::from(horn_rotation(&h, bound).is_some());
+        }
+        // The quaternion decided nearly every one (the SVD the ill-conditioned: 12 here), within
+        // 2.3e-11 rad of the SVD.
+        assert!(quaternion > 1900, "{quaternion} of 2000 by the quaternion");
+        // Collinear points leave the rotation about their line open: the SVD decides.
+        let line: Vec<Point3<f64>> = (0..4)
+            .map(|i| Point3::new(i as f64 * 30.0, 0.0, 0.0))
+            .collect();
+        let c = line.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / 4.0;
+        let h = line.iter().fold(Matrix3::zeros(), |h, p| {
+            h + (p.coords - c) * (p.coords - c).transpose()
+        });
+        assert!(
+            horn_rotation(&h, line.iter().map(|p| (p.coords - c).norm_squared()).sum()).is_none()
+        );
+        assert!(align(&line, &line).is_some());
     }
 
     #[test]
