@@ -833,9 +833,9 @@ impl Model {
         let v = self.vectors.columns(0, n);
         let a = v.rows(0, self.known);
         let b = v.rows(self.known, 3);
-        let system = DMatrix::identity(3, 3) * (1.0 + SCORES_RIDGE) - &b * b.transpose();
+        let system = DMatrix::identity(3, 3) * (1.0 + SCORES_RIDGE) - b * b.transpose();
         Some(Prediction {
-            map: system.cholesky()?.solve(&(&b * a.transpose())),
+            map: system.cholesky()?.solve(&(b * a.transpose())),
         })
     }
 }

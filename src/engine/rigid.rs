@@ -169,7 +169,10 @@ fn horn_rotation(h: &Matrix3<f64>, bound: f64) -> Option<(UnitQuaternion<f64>, f
     // At the root the slope is the product of the eigenvalue's distances to the other three,
     // each at most twice the bound.
     let slope = (4.0 * x * x + 2.0 * c2) * x + c1;
-    if !(slope >= HORN_MIN_GAP * (2.0 * bound).powi(3)) {
+    // (Written so that a NaN slope fails too.)
+    if slope.partial_cmp(&(HORN_MIN_GAP * (2.0 * bound).powi(3)))
+        != Some(std::cmp::Ordering::Greater)
+    {
         return None;
     }
     // The adjugate of key - x I is slope q q': its largest column is q, scaled.
@@ -182,7 +185,7 @@ fn horn_rotation(h: &Matrix3<f64>, bound: f64) -> Option<(UnitQuaternion<f64>, f
     };
     let column = |c: usize| {
         nalgebra::Vector4::from_fn(|r, _| {
-            let sign = if (r + c) % 2 == 0 { 1.0 } else { -1.0 };
+            let sign = if (r + c).is_multiple_of(2) { 1.0 } else { -1.0 };
             sign * minor(r, c)
         })
     };
