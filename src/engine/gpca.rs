@@ -340,21 +340,37 @@ impl Learned {
             // (An occlusion pattern in step with the grid.)
             train = usable.iter().step_by(step).copied().collect();
         }
-        let p = |f: usize, k: usize| position_of(rec, f, k);
+        // The training frames' predictors and m, read once for every frame tried below:
+        // training frame i's marker k is `points[i * slots + slot[k]]`.
+        let slots = predictors.len() + 1;
+        let mut slot = vec![usize::MAX; rec.markers()];
+        for (j, &k) in predictors.iter().chain([m].iter()).enumerate() {
+            slot[k] = j;
+        }
+        let points: Vec<[f64; 3]> = train
+            .iter()
+            .flat_map(|&f| {
+                predictors
+                    .iter()
+                    .copied()
+                    .chain(std::iter::once(m))
+                    .map(move |k| position_of(rec, f, k))
+            })
+            .collect();
+        let p = |i: usize, k: usize| points[i * slots + slot[k]];
         // Weights: a predictor's by its median distance to m over the training frames.
         let dist: Vec<f64> = predictors
             .iter()
             .map(|&k| {
-                let mut d: Vec<f64> = train
-                    .iter()
-                    .map(|&f| {
-                        let (x, y) = (p(f, k), p(f, m));
+                let mut d: Vec<f64> = (0..train.len())
+                    .map(|i| {
+                        let (x, y) = (p(i, k), p(i, m));
                         ((x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2) + (x[2] - y[2]).powi(2))
                             .sqrt()
                     })
                     .collect();
-                d.sort_by(f64::total_cmp);
-                d[d.len() / 2]
+                let mid = d.len() / 2;
+                *d.select_nth_unstable_by(mid, f64::total_cmp).1
             })
             .collect();
         let cols = 3 * predictors.len() + 3;
@@ -391,9 +407,12 @@ impl Learned {
         // The model's frame: the predictors' centroid, or a local frame (see [`Anchor`]),
         // whichever predicts m best on the held-out frames nearest the gap.
         let probe_in = |anchor: Option<Anchor>| {
-            let rows: Vec<Vec<f64>> = train
-                .iter()
-                .map(|&f| row_of(rec, predictors, anchor.as_ref(), m, f, true))
+            let rows: Vec<Vec<f64>> = (0..train.len())
+                .map(|i| {
+                    let at = |k: usize| p(i, k);
+                    let world_from_local = world_from_local(&at, predictors, anchor.as_ref());
+                    row_at(&at, predictors, &world_from_local, Some(m))
+                })
                 .collect();
             // The rows whose frames `mask` marks (`keep`) or does not.
             let pick = |mask: &[bool], keep: bool| -> Vec<&Vec<f64>> {
@@ -463,12 +482,13 @@ impl Learned {
 
     /// The model's m at frame `f` (every predictor seen there).
     fn predict_at(&self, rec: &Recording, f: usize) -> [f64; 3] {
-        let anchor = self.anchor.as_ref();
+        let at = at_frame(rec, f);
+        let world_from_local = world_from_local(&at, &self.predictors, self.anchor.as_ref());
         let q = self.with.predict(
             &self.model,
-            &row_of(rec, &self.predictors, anchor, 0, f, false),
+            &row_at(&at, &self.predictors, &world_from_local, None),
         );
-        let q = world_from_local(rec, &self.predictors, anchor, f) * Point3::new(q[0], q[1], q[2]);
+        let q = world_from_local * Point3::new(q[0], q[1], q[2]);
         [q.x, q.y, q.z]
     }
 
@@ -521,11 +541,11 @@ fn position_of(rec: &Recording, f: usize, k: usize) -> [f64; 3] {
         .map_or([f64::NAN; 3], |v| [v[0] as f64, v[1] as f64, v[2] as f64])
 }
 
-/// The predictors' centroid at frame `f`.
-fn centroid_of(rec: &Recording, predictors: &[usize], f: usize) -> [f64; 3] {
+/// The predictors' centroid in a frame whose markers `at` gives.
+fn centroid_of(at: &impl Fn(usize) -> [f64; 3], predictors: &[usize]) -> [f64; 3] {
     let mut c = [0.0; 3];
     for &k in predictors {
-        let q = position_of(rec, f, k);
+        let q = at(k);
         for i in 0..3 {
             c[i] += q[i];
         }
@@ -653,16 +673,22 @@ impl Anchor {
     }
 }
 
-/// The transform from the model's coordinates to the world at frame `f`: the rigid fit of the
-/// anchor's template onto its markers there, or else a shift to the predictors' centroid.
+/// The markers of frame `f` of `rec`, as [`world_from_local`] and [`row_at`] take them:
+/// marker k's position (mm, NaN where missing).
+fn at_frame(rec: &Recording, f: usize) -> impl Fn(usize) -> [f64; 3] + '_ {
+    move |k| position_of(rec, f, k)
+}
+
+/// The transform from the model's coordinates to the world in a frame whose markers `at`
+/// gives: the rigid fit of the anchor's template onto its markers there, or else a shift to
+/// the predictors' centroid.
 fn world_from_local(
-    rec: &Recording,
+    at: &impl Fn(usize) -> [f64; 3],
     predictors: &[usize],
     anchor: Option<&Anchor>,
-    f: usize,
 ) -> nalgebra::Isometry3<f64> {
     let shift = || {
-        let c = centroid_of(rec, predictors, f);
+        let c = centroid_of(at, predictors);
         nalgebra::Isometry3::translation(c[0], c[1], c[2])
     };
     let Some(anchor) = anchor else {
@@ -672,35 +698,30 @@ fn world_from_local(
         .markers
         .iter()
         .map(|&k| {
-            let q = position_of(rec, f, k);
+            let q = at(k);
             Point3::new(q[0], q[1], q[2])
         })
         .collect();
     super::rigid::fit_rigid(&anchor.template, &world).map_or_else(shift, |fit| fit.world_from_body)
 }
 
-/// A model row at frame `f`: the predictors' coordinates, then (with the target) m's, all in
-/// the model's frame ([`world_from_local`]).
-fn row_of(
-    rec: &Recording,
+/// A model row in a frame whose markers `at` gives, whose model frame is `world_from_local`
+/// there: the predictors' coordinates, then (with a target) the target's, all in the model's
+/// frame.
+fn row_at(
+    at: &impl Fn(usize) -> [f64; 3],
     predictors: &[usize],
-    anchor: Option<&Anchor>,
-    m: usize,
-    f: usize,
-    with_target: bool,
+    world_from_local: &nalgebra::Isometry3<f64>,
+    target: Option<usize>,
 ) -> Vec<f64> {
-    let to_local = world_from_local(rec, predictors, anchor, f).inverse();
+    let to_local = world_from_local.inverse();
     let local = |k: usize| {
-        let q = position_of(rec, f, k);
+        let q = at(k);
         to_local * Point3::new(q[0], q[1], q[2])
     };
     let mut r = Vec::with_capacity(3 * predictors.len() + 3);
-    for &k in predictors {
+    for &k in predictors.iter().chain(target.as_ref()) {
         let q = local(k);
-        r.extend([q.x, q.y, q.z]);
-    }
-    if with_target {
-        let q = local(m);
         r.extend([q.x, q.y, q.z]);
     }
     r
