@@ -94,15 +94,20 @@ fn align_weighted(
         body_variance += k * db.norm_squared();
         world_variance += k * dw.norm_squared();
     }
-    if let Some((rotation, trace)) = horn_rotation(&h, (body_variance + world_variance) / 2.0) {
-        return Some(Alignment {
-            body_centroid: cb,
-            world_centroid: cw,
-            rotation,
-            trace,
-            body_variance,
-        });
-    }
+    let (rotation, trace) =
+        horn_rotation(&h, (body_variance + world_variance) / 2.0).or_else(|| svd_rotation(&h))?;
+    Some(Alignment {
+        body_centroid: cb,
+        world_centroid: cw,
+        rotation,
+        trace,
+        body_variance,
+    })
+}
+
+/// [`horn_rotation`]'s result by Kabsch on nalgebra's SVD of `h`, reflection-safe: where the
+/// quaternion's eigenvalue is ill-separated (None if the SVD fails).
+fn svd_rotation(h: &Matrix3<f64>) -> Option<(UnitQuaternion<f64>, f64)> {
     let svd = h.svd(true, true);
     let (u, v_t) = (svd.u?, svd.v_t?);
     let mut d = Matrix3::identity();
@@ -110,13 +115,10 @@ fn align_weighted(
         d[(2, 2)] = -1.0;
     }
     let r = v_t.transpose() * d * u.transpose();
-    Some(Alignment {
-        body_centroid: cb,
-        world_centroid: cw,
-        rotation: UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
-        trace: (0..3).map(|i| svd.singular_values[i] * d[(i, i)]).sum(),
-        body_variance,
-    })
+    Some((
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+        (0..3).map(|i| svd.singular_values[i] * d[(i, i)]).sum(),
+    ))
 }
 
 /// The rotation's eigenvalue must be separated from the next by at least this share of the
@@ -398,21 +400,15 @@ mod tests {
         )
     }
 
-    /// Kabsch on the SVD alone, as the fits were before [`horn_rotation`].
-    fn svd_rotation(body: &[Point3<f64>], world: &[Point3<f64>]) -> UnitQuaternion<f64> {
+    /// The rotation by [`svd_rotation`] alone, as the fits were before [`horn_rotation`].
+    fn svd_fit(body: &[Point3<f64>], world: &[Point3<f64>]) -> UnitQuaternion<f64> {
         let n = body.len() as f64;
         let cb = body.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
         let cw = world.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
         let h = body.iter().zip(world).fold(Matrix3::zeros(), |h, (b, w)| {
             h + (b.coords - cb) * (w.coords - cw).transpose()
         });
-        let svd = h.svd(true, true);
-        let (u, v_t) = (svd.u.unwrap(), svd.v_t.unwrap());
-        let mut d = Matrix3::identity();
-        if (v_t.transpose() * u.transpose()).determinant() < 0.0 {
-            d[(2, 2)] = -1.0;
-        }
-        UnitQuaternion::from_matrix(&(v_t.transpose() * d * u.transpose()))
+        svd_rotation(&h).unwrap().0
     }
 
     #[test]
@@ -439,7 +435,7 @@ mod tests {
                 .map(|b| pose * b + Vector3::from_fn(|_, _| rng.random_range(-1.0..1.0)) * noise)
                 .collect();
             let a = align(&body, &world).unwrap();
-            let expected = svd_rotation(&body, &world);
+            let expected = svd_fit(&body, &world);
             assert!(
                 a.rotation.angle_to(&expected) < 1e-9,
                 "trial {trial}: {} rad apart",
