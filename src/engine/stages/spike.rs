@@ -157,6 +157,45 @@ pub type Jumps = (Vec<(usize, usize)>, Option<f64>);
 
 /// The jumps of marker `m` against `partners` (`rigid`: they are its rigid body's others,
 /// whose distances to it are constant).
+/// Frames per chunk of [`d2_table`].
+const D2_CHUNK: usize = 4096;
+
+/// The second difference of marker `m`'s position relative to each of `partners` at frames
+/// `start..start + D2_CHUNK` (up to `n`), frame-major (`[i * partners.len() + j]` for frame
+/// `start + i`, partner `j`): None at the first and last frame and where `m` or the partner
+/// is not measured at the frame, the one before or the one after. Each relative position is
+/// read once.
+fn d2_table(
+    rec: &Recording,
+    m: MarkerIndex,
+    partners: &[MarkerIndex],
+    start: usize,
+    n: usize,
+) -> Vec<Option<Vector3<f64>>> {
+    let end = (start + D2_CHUNK).min(n);
+    let np = partners.len();
+    // Relative positions at frames start - 1 ..= end (where they exist).
+    let lo = start.saturating_sub(1);
+    let hi = (end + 1).min(n);
+    let mut rel: Vec<Option<Vector3<f64>>> = Vec::with_capacity((hi - lo) * np);
+    for f in lo..hi {
+        let own = measured(rec, f, m);
+        rel.extend(partners.iter().map(|&j| Some(own? - measured(rec, f, j)?)));
+    }
+    let at = |f: usize, j: usize| rel[(f - lo) * np + j];
+    let mut out = Vec::with_capacity((end - start) * np);
+    for f in start..end {
+        for j in 0..np {
+            out.push(if f == 0 || f + 1 >= n {
+                None
+            } else {
+                (|| Some(at(f + 1, j)? - 2.0 * at(f, j)? + at(f - 1, j)?))()
+            });
+        }
+    }
+    out
+}
+
 pub fn find_jumps(
     rec: &Recording,
     m: MarkerIndex,
@@ -180,8 +219,30 @@ pub fn find_jumps(
                 .norm(),
         )
     };
-    // Computed where needed rather than kept: kept per frame, they were the stage's peak
-    // (1.7 GB at an hour, for one marker).
+    // Computed a chunk of frames at a time rather than kept: kept per frame, they were the
+    // stage's peak (1.7 GB at an hour, for one marker). Within a chunk each relative position
+    // is read once (frame by frame it was read three times). Per frame, the largest and the
+    // number of them are kept, so that the frames where a step can be are found again
+    // without computing the rest a second time.
+    let np = partners.len();
+    let mut largest: Vec<(f64, u32)> = vec![(0.0, 0); n];
+    let sizes: Vec<f64> = largest
+        .par_chunks_mut(D2_CHUNK)
+        .enumerate()
+        .flat_map_iter(|(c, out)| {
+            let table = d2_table(rec, m, partners, c * D2_CHUNK, n);
+            let mut norms = Vec::with_capacity(table.len());
+            for (i, o) in out.iter_mut().enumerate() {
+                for v in table[i * np..(i + 1) * np].iter().flatten() {
+                    let x = v.norm();
+                    norms.push(x);
+                    *o = (o.0.max(x), o.1 + 1);
+                }
+            }
+            norms
+        })
+        .collect();
+    // The second differences at one frame, with their partners (for the frames found above).
     let d2 = |f: usize| -> Vec<(MarkerIndex, Vector3<f64>)> {
         if f == 0 || f + 1 >= n {
             return Vec::new();
@@ -191,10 +252,6 @@ pub fn find_jumps(
             .filter_map(|&j| Some((j, rel(f + 1, j)? - 2.0 * rel(f, j)? + rel(f - 1, j)?)))
             .collect()
     };
-    let sizes: Vec<f64> = (0..n)
-        .into_par_iter()
-        .flat_map_iter(|f| d2(f).into_iter().map(|(_, v)| v.norm()))
-        .collect();
     if sizes.len() < 50 {
         return (Vec::new(), None);
     }
@@ -224,39 +281,45 @@ pub fn find_jumps(
     // seen, that decides which of the two jumped; with two, a partner jumping at the same
     // frame does not bend the step: CMU's heel returned from a 95 mm jump as its toe jumped
     // 78 mm, and the median of both partners gave a return 39 mm off the step out).
+    let step_at = |f: usize, ds: &[(MarkerIndex, Vector3<f64>)]| -> Option<Vector3<f64>> {
+        if ds.is_empty() {
+            let v = world(f)?;
+            return (v.norm() > world_thr?).then_some(v);
+        }
+        let flagged: Vec<(MarkerIndex, Vector3<f64>)> =
+            ds.iter().copied().filter(|(_, v)| v.norm() > thr).collect();
+        if flagged.is_empty() || flagged.len() * 2 <= ds.len() && ds.len() > 1 {
+            return None;
+        }
+        // The marker that jumped accelerates far more than the markers it moves with (a
+        // 20 mm step against a body's few mm per frame squared); a fast limb whose
+        // markers all accelerate is not a jump, however few partners are seen.
+        let own = acc(f, m)?;
+        let calm: Vec<Vector3<f64>> = flagged
+            .iter()
+            .filter(|(j, _)| acc(f, *j).is_some_and(|a| OWN_ACCELERATION_RATIO * a < own))
+            .map(|(_, v)| *v)
+            .collect();
+        if calm.is_empty() {
+            return None;
+        }
+        let mut c: [Vec<f64>; 3] = Default::default();
+        for v in &calm {
+            for k in 0..3 {
+                c[k].push(v[k]);
+            }
+        }
+        let [x, y, z] = &mut c;
+        Some(Vector3::new(median(x)?, median(y)?, median(z)?))
+    };
+    // A frame with no second difference takes the world one; one whose largest is within the
+    // threshold has no partner flagged, and no step.
     let step: Vec<Option<Vector3<f64>>> = (0..n)
         .into_par_iter()
-        .map(|f| {
-            let ds = d2(f);
-            if ds.is_empty() {
-                let v = world(f)?;
-                return (v.norm() > world_thr?).then_some(v);
-            }
-            let flagged: Vec<(MarkerIndex, Vector3<f64>)> =
-                ds.iter().copied().filter(|(_, v)| v.norm() > thr).collect();
-            if flagged.is_empty() || flagged.len() * 2 <= ds.len() && ds.len() > 1 {
-                return None;
-            }
-            // The marker that jumped accelerates far more than the markers it moves with (a
-            // 20 mm step against a body's few mm per frame squared); a fast limb whose
-            // markers all accelerate is not a jump, however few partners are seen.
-            let own = acc(f, m)?;
-            let calm: Vec<Vector3<f64>> = flagged
-                .iter()
-                .filter(|(j, _)| acc(f, *j).is_some_and(|a| OWN_ACCELERATION_RATIO * a < own))
-                .map(|(_, v)| *v)
-                .collect();
-            if calm.is_empty() {
-                return None;
-            }
-            let mut c: [Vec<f64>; 3] = Default::default();
-            for v in &calm {
-                for k in 0..3 {
-                    c[k].push(v[k]);
-                }
-            }
-            let [x, y, z] = &mut c;
-            Some(Vector3::new(median(x)?, median(y)?, median(z)?))
+        .map(|f| match largest[f] {
+            (_, 0) => step_at(f, &[]),
+            (x, _) if x <= thr => None,
+            _ => step_at(f, &d2(f)),
         })
         .collect();
     let max_len = ((p.max_jump_s * rec.rate_hz()).ceil() as usize).max(1);
