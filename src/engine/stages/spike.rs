@@ -268,6 +268,7 @@ pub fn find_jumps(
     };
     let world_thr = {
         let sizes: Vec<f64> = (1..n.saturating_sub(1))
+            .into_par_iter()
             .filter_map(|f| Some(world(f)?.norm()))
             .collect();
         (sizes.len() >= 50)
