@@ -191,14 +191,20 @@ impl Envelope {
     /// None when `values` is empty.
     pub fn learn(values: &[f64], share: f64) -> Option<Envelope> {
         let (median, spread) = robust_spread(values)?;
+        // The two order statistics by selection, not a sort of the whole series (an hour's
+        // distances are 1.7 million; a sort of each was half the outlier stage's time).
         let mut v = values.to_vec();
-        v.sort_by(f64::total_cmp);
-        let at = |q: f64| v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+        let last = v.len() - 1;
+        let mut at = |q: f64| {
+            let i = ((q * last as f64).round() as usize).min(last);
+            *v.select_nth_unstable_by(i, f64::total_cmp).1
+        };
+        let (lo, hi) = (at(share), at(1.0 - share));
         Some(Envelope {
             median,
             spread,
-            lo: at(share),
-            hi: at(1.0 - share),
+            lo,
+            hi,
         })
     }
 

@@ -22,6 +22,7 @@ use crate::model::marker_model::DistanceRule;
 use crate::model::marker_model::{DistanceParams, NonRigidMarker};
 use crate::model::stats::{Envelope, median};
 use crate::model::{FillMethod, MarkerIndex, Provenance, Recording};
+use rayon::prelude::*;
 
 pub static STAGE: Stage = Stage {
     name: "outlier",
@@ -40,6 +41,7 @@ struct Outlier;
 /// The distance between two markers per frame (None where either has no value).
 pub fn marker_distance(rec: &Recording, a: MarkerIndex, b: MarkerIndex) -> Vec<Option<f64>> {
     (0..rec.frames())
+        .into_par_iter()
         .map(|f| Some((position(rec, f, a)? - position(rec, f, b)?).norm()))
         .collect()
 }
@@ -52,6 +54,7 @@ pub fn body_distance(
 ) -> (Vec<Option<f64>>, Option<f64>) {
     let c = centroid(&poses.template);
     let d: Vec<Option<f64>> = (0..rec.frames())
+        .into_par_iter()
         .map(|f| {
             let p = rec.position_mm(f, m)?;
             let q = poses.world_from_body[f]? * c?;
