@@ -192,7 +192,7 @@ impl Envelope {
     pub fn learn(values: &[f64], share: f64) -> Option<Envelope> {
         let (median, spread) = robust_spread(values)?;
         // The two order statistics by selection, not a sort of the whole series (an hour's
-        // distances are 1.7 million; a sort of each was half the outlier stage's time).
+        // distances are 1.7 million: the outlier stage on an hour 7.3-7.9 -> 5.7-6.3 s).
         let mut v = values.to_vec();
         let last = v.len() - 1;
         let mut at = |q: f64| {

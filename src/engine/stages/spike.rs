@@ -155,47 +155,43 @@ type StepEvent = (usize, Vector3<f64>);
 /// too few measured frames with partners).
 pub type Jumps = (Vec<(usize, usize)>, Option<f64>);
 
-/// The jumps of marker `m` against `partners` (`rigid`: they are its rigid body's others,
-/// whose distances to it are constant).
 /// Frames per chunk of [`d2_table`].
 const D2_CHUNK: usize = 4096;
 
 /// The second difference of marker `m`'s position relative to each of `partners` at frames
-/// `start..start + D2_CHUNK` (up to `n`), frame-major (`[i * partners.len() + j]` for frame
-/// `start + i`, partner `j`): None at the first and last frame and where `m` or the partner
-/// is not measured at the frame, the one before or the one after. Each relative position is
-/// read once.
+/// `frames` (of a recording of `n`), frame-major (`[i * partners.len() + j]` for frame
+/// `frames.start + i`, partner `j`): None at the first and last frame and where `m` or the
+/// partner is not measured at the frame, the one before or the one after. Each relative
+/// position is read once.
 fn d2_table(
     rec: &Recording,
     m: MarkerIndex,
     partners: &[MarkerIndex],
-    start: usize,
+    frames: std::ops::Range<usize>,
     n: usize,
 ) -> Vec<Option<Vector3<f64>>> {
-    let end = (start + D2_CHUNK).min(n);
+    let (start, end) = (frames.start, frames.end.min(n));
     let np = partners.len();
     // Relative positions at frames start - 1 ..= end (where they exist).
     let lo = start.saturating_sub(1);
     let hi = (end + 1).min(n);
-    let mut rel: Vec<Option<Vector3<f64>>> = Vec::with_capacity((hi - lo) * np);
+    let mut rel: Vec<Option<Vector3<f64>>> = Vec::with_capacity(hi.saturating_sub(lo) * np);
     for f in lo..hi {
         let own = measured(rec, f, m);
         rel.extend(partners.iter().map(|&j| Some(own? - measured(rec, f, j)?)));
     }
     let at = |f: usize, j: usize| rel[(f - lo) * np + j];
-    let mut out = Vec::with_capacity((end - start) * np);
+    let d2 = |f: usize, j: usize| Some(at(f + 1, j)? - 2.0 * at(f, j)? + at(f - 1, j)?);
+    let mut out = Vec::with_capacity(end.saturating_sub(start) * np);
     for f in start..end {
-        for j in 0..np {
-            out.push(if f == 0 || f + 1 >= n {
-                None
-            } else {
-                (|| Some(at(f + 1, j)? - 2.0 * at(f, j)? + at(f - 1, j)?))()
-            });
-        }
+        let inside = f > 0 && f + 1 < n;
+        out.extend((0..np).map(|j| if inside { d2(f, j) } else { None }));
     }
     out
 }
 
+/// The jumps of marker `m` against `partners` (`rigid`: they are its rigid body's others,
+/// whose distances to it are constant).
 pub fn find_jumps(
     rec: &Recording,
     m: MarkerIndex,
@@ -230,7 +226,7 @@ pub fn find_jumps(
         .par_chunks_mut(D2_CHUNK)
         .enumerate()
         .flat_map_iter(|(c, out)| {
-            let table = d2_table(rec, m, partners, c * D2_CHUNK, n);
+            let table = d2_table(rec, m, partners, c * D2_CHUNK..(c + 1) * D2_CHUNK, n);
             let mut norms = Vec::with_capacity(table.len());
             for (i, o) in out.iter_mut().enumerate() {
                 for v in table[i * np..(i + 1) * np].iter().flatten() {
@@ -244,12 +240,10 @@ pub fn find_jumps(
         .collect();
     // The second differences at one frame, with their partners (for the frames found above).
     let d2 = |f: usize| -> Vec<(MarkerIndex, Vector3<f64>)> {
-        if f == 0 || f + 1 >= n {
-            return Vec::new();
-        }
         partners
             .iter()
-            .filter_map(|&j| Some((j, rel(f + 1, j)? - 2.0 * rel(f, j)? + rel(f - 1, j)?)))
+            .zip(d2_table(rec, m, partners, f..f + 1, n))
+            .filter_map(|(&j, v)| Some((j, v?)))
             .collect()
     };
     if sizes.len() < 50 {
