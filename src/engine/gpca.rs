@@ -406,28 +406,35 @@ impl Learned {
         let nearest = nearest_n((train.len() / 10).clamp(MIN_TRAIN / 2, 120));
         // The model's frame: the predictors' centroid, or a local frame (see [`Anchor`]),
         // whichever predicts m best on the held-out frames nearest the gap.
+        // (The nearest are among the held-out: both take the first frames by distance.)
+        debug_assert!(near.iter().zip(&nearest).all(|(n, e)| *n || !*e));
         let probe_in = |anchor: Option<Anchor>| {
-            let rows: Vec<Vec<f64>> = (0..train.len())
-                .map(|i| {
-                    let at = |k: usize| p(i, k);
-                    let world_from_local = world_from_local(&at, predictors, anchor.as_ref());
-                    row_at(&at, predictors, &world_from_local, Some(m))
-                })
-                .collect();
-            // The rows whose frames `mask` marks (`keep`) or does not.
-            let pick = |mask: &[bool], keep: bool| -> Vec<&Vec<f64>> {
-                rows.iter()
-                    .zip(mask)
-                    .filter(|(_, h)| **h == keep)
-                    .map(|(r, _)| r)
-                    .collect()
-            };
-            let (fit_rows, held_rows) = (pick(&near, false), pick(&near, true));
-            let nearest_rows = pick(&nearest, true);
-            let (fit_sums, held_sums) = (Sums::of(&fit_rows, cols), Sums::of(&held_rows, cols));
+            // The training frames' rows in the anchor's frame, row after row (`cols` values
+            // each, in training order): the held-out ones (`near`) and the others apart, and
+            // which of the held-out rows are the nearest.
+            let held_n = near.iter().filter(|&&h| h).count();
+            let mut fit_data = Vec::with_capacity(cols * (train.len() - held_n));
+            let mut held_data = Vec::with_capacity(cols * held_n);
+            let mut nearest_at = Vec::new();
+            for i in 0..train.len() {
+                let at = |k: usize| p(i, k);
+                let world_from_local = world_from_local(&at, predictors, anchor.as_ref());
+                let out = if near[i] {
+                    if nearest[i] {
+                        nearest_at.push(held_data.len() / cols);
+                    }
+                    &mut held_data
+                } else {
+                    &mut fit_data
+                };
+                push_row(&at, predictors, &world_from_local, Some(m), out);
+            }
+            let held_rows: Vec<&[f64]> = held_data.chunks_exact(cols).collect();
+            let nearest_rows: Vec<&[f64]> = nearest_at.iter().map(|&i| held_rows[i]).collect();
+            let (fit_sums, held_sums) = (Sums::of(&fit_data, cols), Sums::of(&held_data, cols));
             let probe = Model::fit(&fit_sums, &weight, known)?;
             // Each row's predictors standardised once, for every count tried.
-            let error_sum = |with: &Prediction, rows: &[&Vec<f64>], z: &[Vec<f64>]| -> f64 {
+            let error_sum = |with: &Prediction, rows: &[&[f64]], z: &[Vec<f64>]| -> f64 {
                 rows.iter()
                     .zip(z)
                     .map(|(r, z)| {
@@ -439,7 +446,7 @@ impl Learned {
                     })
                     .sum()
             };
-            let standardised = |rows: &[&Vec<f64>]| -> Vec<Vec<f64>> {
+            let standardised = |rows: &[&[f64]]| -> Vec<Vec<f64>> {
                 rows.iter().map(|r| probe.standardise(r)).collect()
             };
             let held_z = standardised(&held_rows);
@@ -714,17 +721,25 @@ fn row_at(
     world_from_local: &nalgebra::Isometry3<f64>,
     target: Option<usize>,
 ) -> Vec<f64> {
-    let to_local = world_from_local.inverse();
-    let local = |k: usize| {
-        let q = at(k);
-        to_local * Point3::new(q[0], q[1], q[2])
-    };
     let mut r = Vec::with_capacity(3 * predictors.len() + 3);
-    for &k in predictors.iter().chain(target.as_ref()) {
-        let q = local(k);
-        r.extend([q.x, q.y, q.z]);
-    }
+    push_row(at, predictors, world_from_local, target, &mut r);
     r
+}
+
+/// [`row_at`] appended to `out`.
+fn push_row(
+    at: &impl Fn(usize) -> [f64; 3],
+    predictors: &[usize],
+    world_from_local: &nalgebra::Isometry3<f64>,
+    target: Option<usize>,
+    out: &mut Vec<f64>,
+) {
+    let to_local = world_from_local.inverse();
+    for &k in predictors.iter().chain(target.as_ref()) {
+        let q = at(k);
+        let q = to_local * Point3::new(q[0], q[1], q[2]);
+        out.extend([q.x, q.y, q.z]);
+    }
 }
 
 /// The sums a model is fitted from: a set of rows' count, column sums and scatter (the sum
@@ -738,16 +753,21 @@ struct Sums {
 }
 
 impl Sums {
-    fn of(rows: &[&Vec<f64>], cols: usize) -> Sums {
-        // One row per column (column-major storage: each row is copied whole).
-        let xt = DMatrix::from_iterator(
-            cols,
-            rows.len(),
-            rows.iter().flat_map(|r| r.iter().copied()),
-        );
+    /// The sums of the rows of `data`, `cols` values to a row, one row after another.
+    fn of(data: &[f64], cols: usize) -> Sums {
+        // Column-major with one column per row: the rows as they lie.
+        let xt = DMatrix::from_column_slice(cols, data.len() / cols, data);
+        // Each column's sum, adding the rows in order (as a sum along the matrix's row
+        // would, read in the order the rows lie).
+        let mut sum = vec![0.0; cols];
+        for row in data.chunks_exact(cols) {
+            for (s, x) in sum.iter_mut().zip(row) {
+                *s += x;
+            }
+        }
         Sums {
-            n: rows.len(),
-            sum: DVector::from_fn(cols, |j, _| xt.row(j).sum()),
+            n: xt.ncols(),
+            sum: DVector::from_vec(sum),
             scatter: &xt * xt.transpose(),
         }
     }
@@ -877,9 +897,10 @@ impl Prediction {
     fn predict_standardised(&self, m: &Model, z: &[f64]) -> [f64; 3] {
         let k = m.known;
         let mut zm = [0.0; 3];
-        for (j, z) in z[..k].iter().enumerate() {
-            for (i, out) in zm.iter_mut().enumerate() {
-                *out += self.map[(i, j)] * z;
+        // (The map is column-major: column j, the three outputs' weights of predictor j.)
+        for (column, z) in self.map.as_slice().chunks_exact(3).zip(&z[..k]) {
+            for (out, w) in zm.iter_mut().zip(column) {
+                *out += w * z;
             }
         }
         std::array::from_fn(|i| {
