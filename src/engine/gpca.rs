@@ -1161,4 +1161,27 @@ mod tests {
             "with the swinging markers as a body {odd_p50} mm"
         );
     }
+
+    #[test]
+    fn sums_of_disjoint_rows_add_up_to_those_of_all_rows() {
+        // Three columns, five rows, one after another.
+        let rows: Vec<f64> = (0..15).map(|i| ((i * 7) % 11) as f64 - 4.5).collect();
+        let all = Sums::of(&rows, 3);
+        let parts = Sums::of(&rows[..6], 3).plus(&Sums::of(&rows[6..], 3));
+        assert_eq!((all.n, parts.n), (5, 5));
+        for j in 0..3 {
+            let column: f64 = rows.iter().skip(j).step_by(3).sum();
+            assert!(
+                (all.sum[j] - column).abs() < 1e-12,
+                "column {j}: {}",
+                all.sum[j]
+            );
+            assert!((parts.sum[j] - column).abs() < 1e-12);
+            for k in 0..3 {
+                let scatter: f64 = rows.chunks(3).map(|r| r[j] * r[k]).sum();
+                assert!((all.scatter[(j, k)] - scatter).abs() < 1e-9);
+                assert!((parts.scatter[(j, k)] - scatter).abs() < 1e-9);
+            }
+        }
+    }
 }
